@@ -1,0 +1,73 @@
+"""The ``prismad`` command line.
+
+Each subcommand lives in the module that owns its work and exposes ``register(subparsers)``;
+this file only assembles them and turns a user's mistake into one clear line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+# (module, attribute) providing ``register(subparsers)`` for each subcommand group.
+_SUBCOMMANDS = [
+    ("prismad.commands.params", "register"),
+    ("prismad.data.cli", "register"),
+    ("prismad.commands.demo", "register"),
+]
+
+
+class UserError(Exception):
+    """A mistake the user can fix (bad path, unknown config, ...): printed as one line."""
+
+
+def write_json(path: str | Path | None, payload: dict) -> None:
+    """Write a subcommand's JSON result (``--json PATH``)."""
+    if not path:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, like every other user error
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="prismad", description="PrismAD: semantic mixture-of-planners for driving")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for module, attr in _SUBCOMMANDS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:  # an optional extra is missing
+            if exc.name and exc.name.startswith(("prismad", "export", "serving", "benchmarks")):
+                raise
+            continue
+        getattr(mod, attr)(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except (UserError, FileNotFoundError, ValueError) as exc:
+        msg = str(exc) if not isinstance(exc, FileNotFoundError) or not exc.filename else (
+            f"no such file: {exc.filename}")
+        print(f"prismad {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"prismad {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,257 @@
+"""Typed model configuration: one dataclass tree, JSON round-trip, named presets.
+
+Presets:
+- ``paper``: the paper's scale (ResNet-50 + FPN, 704x256, 900/100 anchors, 256-d,
+  SparseDrive's layer sizes).
+- ``tiny``: a narrow model that trains on a laptop CPU in minutes (the embedded default).
+- ``xs``: an extra-small model that keeps the test-suite fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+NUM_CAMERAS = 6
+CAMERA_NAMES = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+DET_CLASSES = (
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+)
+MAP_CLASSES = ("divider", "ped_crossing", "boundary")
+EXPERT_NAMES = ("interaction", "geometry", "intent")
+# Command vocabulary (nuScenes / SparseDrive / NeuroNCAP order).
+COMMANDS = ("right", "left", "straight")
+EGO_STATUS_DIM = 10
+BOX_DIM = 11  # x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy, vz
+
+
+@dataclass
+class BackboneConfig:
+    block: str = "bottleneck"  # "basic" (ResNet-18/34) or "bottleneck" (ResNet-50/101)
+    layers: tuple[int, ...] = (3, 4, 6, 3)
+    base_width: int = 64  # channels of the stem; torchvision's ResNets use 64
+    frozen_stages: int = -1  # stages kept frozen (-1: none); ImageNet-initialised users pick 1
+
+
+@dataclass
+class NeckConfig:
+    out_channels: int = 256
+    num_levels: int = 4  # FPN levels, strides 4, 8, 16, 32
+
+
+@dataclass
+class DetectionConfig:
+    num_anchors: int = 900
+    num_temporal: int = 600
+    num_layers: int = 6  # the first one is single-frame (no temporal attention)
+    num_learnable_points: int = 6  # plus 7 fixed key points per box
+    confidence_decay: float = 0.6
+    range_xy: float = 55.0  # anchors/boxes live in [-range, range] metres
+
+
+@dataclass
+class MapConfig:
+    num_anchors: int = 100
+    num_temporal: int = 33
+    num_layers: int = 6
+    num_points: int = 20
+    fix_heights: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0)
+    num_learnable_points: int = 3
+    confidence_decay: float = 0.6
+    range_x: float = 30.0  # SparseDrive's map range: 60 m x 30 m around the ego
+    range_y: float = 15.0
+
+
+@dataclass
+class PlannerConfig:
+    """One motion-planning expert (all three share this architecture)."""
+
+    num_layers: int = 3
+    num_agents: int = 50  # motion queries for the top-A detected agents
+    queue_length: int = 4  # past frames of agent/ego features kept for temporal attention
+    k_interaction: int = 50  # top-k detection tokens for the interaction expert
+    k_geometry: int = 10  # top-k map tokens for the geometry expert
+    motion_modes: int = 6
+    motion_steps: int = 12
+    plan_modes: int = 6
+    plan_steps: int = 6
+    num_commands: int = 3
+
+
+@dataclass
+class RouterConfig:
+    num_layers: int = 1
+    hidden_dims: int = 256
+    noisy_gating: bool = True
+
+
+@dataclass
+class ModelConfig:
+    name: str = "paper"
+    image_height: int = 256
+    image_width: int = 704
+    num_cameras: int = NUM_CAMERAS
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 1024
+    use_ego_status: bool = False
+    default_top_k: int = 3
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    neck: NeckConfig = field(default_factory=NeckConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
+
+    # -- derived sizes -----------------------------------------------------------------
+    @property
+    def num_det_classes(self) -> int:
+        return len(DET_CLASSES)
+
+    @property
+    def num_map_classes(self) -> int:
+        return len(MAP_CLASSES)
+
+    @property
+    def num_experts(self) -> int:
+        return len(EXPERT_NAMES)
+
+    @property
+    def num_map_out(self) -> int:
+        """Map polylines returned per frame (top-M by score)."""
+        return min(self.map.num_anchors, 50)
+
+    def validate(self) -> "ModelConfig":
+        if self.embed_dims % self.num_heads:
+            raise ValueError("embed_dims must be divisible by num_heads")
+        if not 0 < self.detection.num_temporal < self.detection.num_anchors:
+            raise ValueError("detection.num_temporal must be in (0, num_anchors)")
+        if not 0 < self.map.num_temporal < self.map.num_anchors:
+            raise ValueError("map.num_temporal must be in (0, num_anchors)")
+        if self.planner.num_agents > self.detection.num_anchors:
+            raise ValueError("planner.num_agents must not exceed detection.num_anchors")
+        if self.planner.k_interaction > self.detection.num_anchors:
+            raise ValueError("planner.k_interaction must not exceed detection.num_anchors")
+        if self.planner.k_geometry > self.map.num_anchors:
+            raise ValueError("planner.k_geometry must not exceed map.num_anchors")
+        if self.default_top_k not in (1, 2, 3):
+            raise ValueError("default_top_k must be 1, 2 or 3")
+        if self.backbone.block not in ("basic", "bottleneck"):
+            raise ValueError("backbone.block must be 'basic' or 'bottleneck'")
+        if self.neck.num_levels < 1 or self.neck.num_levels > 4:
+            raise ValueError("neck.num_levels must be 1..4")
+        return self
+
+    # -- JSON round-trip ---------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        return _from_dict(cls, data).validate()
+
+    @classmethod
+    def from_json(cls, text: str) -> "ModelConfig":
+        return cls.from_dict(json.loads(text))
+
+
+def _from_dict(cls, data: dict[str, Any]):
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected an object, got {type(data).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = known[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _from_dict(type(default), value)
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig(name="paper")
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        name="tiny",
+        image_height=96,
+        image_width=256,
+        embed_dims=64,
+        num_heads=4,
+        ffn_dims=128,
+        use_ego_status=True,
+        backbone=BackboneConfig(block="basic", layers=(1, 1, 1, 1), base_width=16),
+        neck=NeckConfig(out_channels=64, num_levels=3),
+        detection=DetectionConfig(num_anchors=64, num_temporal=32, num_layers=2,
+                                  num_learnable_points=2, range_xy=40.0),
+        map=MapConfig(num_anchors=24, num_temporal=8, num_layers=2, fix_heights=(0.0,),
+                      num_learnable_points=0),
+        planner=PlannerConfig(num_layers=2, num_agents=12, queue_length=2,
+                              k_interaction=16, k_geometry=8),
+        router=RouterConfig(hidden_dims=64),
+    )
+
+
+def _xs() -> ModelConfig:
+    return ModelConfig(
+        name="xs",
+        image_height=32,
+        image_width=64,
+        embed_dims=32,
+        num_heads=2,
+        ffn_dims=32,
+        use_ego_status=True,
+        backbone=BackboneConfig(block="basic", layers=(1, 1, 1, 1), base_width=8),
+        neck=NeckConfig(out_channels=32, num_levels=2),
+        detection=DetectionConfig(num_anchors=16, num_temporal=8, num_layers=2,
+                                  num_learnable_points=1, range_xy=40.0),
+        map=MapConfig(num_anchors=8, num_temporal=4, num_layers=2, num_points=20,
+                      fix_heights=(0.0,), num_learnable_points=0),
+        planner=PlannerConfig(num_layers=1, num_agents=4, queue_length=2,
+                              k_interaction=6, k_geometry=4),
+        router=RouterConfig(hidden_dims=32),
+    )
+
+
+PRESETS = {"paper": _paper, "tiny": _tiny, "xs": _xs}
+
+
+def get_config(name_or_path: str | Path) -> ModelConfig:
+    """A preset by name, or a JSON file written by :meth:`ModelConfig.to_json`."""
+    key = str(name_or_path)
+    if key in PRESETS:
+        return PRESETS[key]().validate()
+    path = Path(key)
+    if path.suffix == ".json" and path.is_file():
+        return ModelConfig.from_json(path.read_text())
+    raise ValueError(f"unknown config {key!r}: use one of {sorted(PRESETS)} or a config .json file")
