@@ -1,0 +1,102 @@
+"""Reusable building blocks: attention, FFN, MLP heads, anchor encoders."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def mlp(in_dims: int, hidden: int, out_dims: int, num_hidden: int = 2, norm: bool = True) -> nn.Sequential:
+    """Linear-ReLU(-LayerNorm) x num_hidden, then a linear output (SparseDrive's branch shape)."""
+    layers: list[nn.Module] = []
+    d = in_dims
+    for _ in range(num_hidden):
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
+        if norm:
+            layers.append(nn.LayerNorm(hidden))
+        d = hidden
+    layers.append(nn.Linear(d, out_dims))
+    return nn.Sequential(*layers)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with separate positional embeddings for queries and keys.
+
+    ``query``/``key``/``value`` are [N, L, D]; ``key_mask`` [N, S] is True where a key is real.
+    Every row must have at least one real key (callers guarantee it), so no softmax is empty.
+    """
+
+    def __init__(self, dims: int, num_heads: int, attn_dims: int | None = None):
+        super().__init__()
+        self.num_heads = num_heads
+        self.attn_dims = attn_dims or dims
+        self.q_proj = nn.Linear(dims, self.attn_dims)
+        self.k_proj = nn.Linear(dims, self.attn_dims)
+        self.v_proj = nn.Linear(dims, self.attn_dims)
+        self.out_proj = nn.Linear(self.attn_dims, dims)
+
+    def forward(self, query, key, value=None, query_pos=None, key_pos=None, key_mask=None):
+        value = key if value is None else value
+        q = query if query_pos is None else query + query_pos
+        k = key if key_pos is None else key + key_pos
+        n, lq, _ = q.shape
+        ls = k.shape[1]
+        h, dh = self.num_heads, self.attn_dims // self.num_heads
+        q = self.q_proj(q).view(n, lq, h, dh).transpose(1, 2)
+        k = self.k_proj(k).view(n, ls, h, dh).transpose(1, 2)
+        v = self.v_proj(value).view(n, ls, h, dh).transpose(1, 2)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.out_proj(out.transpose(1, 2).reshape(n, lq, self.attn_dims))
+
+
+class FFN(nn.Module):
+    """Pre-norm feed-forward block with a residual (SparseDrive's AsymmetricFFN, in = out)."""
+
+    def __init__(self, dims: int, hidden: int, in_dims: int | None = None):
+        super().__init__()
+        in_dims = in_dims or dims
+        self.pre_norm = nn.LayerNorm(in_dims)
+        self.fc1 = nn.Linear(in_dims, hidden)
+        self.fc2 = nn.Linear(hidden, dims)
+        self.identity = nn.Identity() if in_dims == dims else nn.Linear(in_dims, dims)
+
+    def forward(self, x):
+        y = self.pre_norm(x)
+        return self.identity(x) + self.fc2(F.relu(self.fc1(y)))
+
+
+class BoxEncoder(nn.Module):
+    """Embeds an 11-d box anchor (x, y, z, log lwh, sin/cos yaw, vx, vy, vz) to ``dims``."""
+
+    def __init__(self, dims: int):
+        super().__init__()
+        quarter = dims // 4
+        self.pos = mlp(3, quarter * 2, quarter * 2, num_hidden=1)
+        self.size = mlp(3, quarter // 2, quarter // 2, num_hidden=1)
+        self.yaw = mlp(2, quarter // 2, quarter // 2, num_hidden=1)
+        self.vel = mlp(3, dims - quarter * 3, dims - quarter * 3, num_hidden=1)
+
+    def forward(self, anchor):
+        return torch.cat(
+            [self.pos(anchor[..., 0:3]), self.size(anchor[..., 3:6]),
+             self.yaw(anchor[..., 6:8]), self.vel(anchor[..., 8:11])], dim=-1)
+
+
+class PolylineEncoder(nn.Module):
+    """Embeds a flattened polyline anchor (P points x 2) to ``dims``."""
+
+    def __init__(self, num_points: int, dims: int):
+        super().__init__()
+        self.net = mlp(num_points * 2, dims, dims, num_hidden=2)
+
+    def forward(self, anchor):
+        return self.net(anchor)
+
+
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x`` [B, N, ...], ``index`` [B, K] -> [B, K, ...] (per-row gather along dim 1)."""
+    shape = index.shape + x.shape[2:]
+    idx = index.reshape(index.shape + (1,) * (x.dim() - 2)).expand(shape)
+    return torch.gather(x, 1, idx)

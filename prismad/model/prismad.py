@@ -1,0 +1,320 @@
+"""PrismAD: sparse perception -> semantic partition -> three planning experts -> router -> fusion.
+
+``PrismAD.forward(inputs, state)`` is a pure function of the DESIGN §4 inputs and temporal
+state; it returns the DESIGN §4 outputs, the new state and auxiliary tensors for training.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from prismad.config import EXPERT_NAMES, ModelConfig
+from prismad.config import ModelConfig as _Cfg
+from prismad.interface import state_specs
+from prismad.model.backbone import build_image_encoder
+from prismad.model.experts import PlanningExpert
+from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
+from prismad.model.layers import gather_rows
+from prismad.model.partition import EgoEncoder, SemanticPartition
+from prismad.model.perception import SparseHead
+from prismad.model.router import Router, check_routing_inputs, gate, top_k_active
+
+STAGES = (1, 2, 3)
+_STATE_NAMES = state_specs(_Cfg())  # names only; shapes differ per config
+
+
+class PrismAD(nn.Module):
+    def __init__(self, cfg: ModelConfig, with_base_planner: bool = False):
+        super().__init__()
+        self.cfg = cfg.validate()
+        p = cfg.planner
+        self.encoder = build_image_encoder(cfg)  # .backbone (ResNet) and .neck (FPN)
+        self.det_head = SparseHead(cfg, "box")
+        self.map_head = SparseHead(cfg, "polyline")
+        self.ego_encoder = EgoEncoder(cfg)
+        self.partition = SemanticPartition(cfg)
+        self.experts = nn.ModuleList(PlanningExpert(cfg) for _ in EXPERT_NAMES)
+        self.router = Router(cfg)
+        # Stage 1's single planner reads every token group; stage 2 copies it into the experts.
+        self.base_planner = PlanningExpert(cfg) if with_base_planner else None
+        # Shared k-means anchors (the training step computes them from data and stores them).
+        self.register_buffer("motion_anchors", default_motion_anchors(cfg))
+        self.register_buffer("plan_anchors", default_plan_anchors(cfg))
+        self.stage = 3
+        self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
+        self.expert_rows = [0, 0, 0]  # rows each expert processed in the last forward
+
+    # -- training hooks ------------------------------------------------------------------
+    def perception_modules(self) -> list[nn.Module]:
+        return [self.encoder, self.det_head, self.map_head, self.ego_encoder, self.partition]
+
+    def set_stage(self, stage: int) -> None:
+        """1: perception + base planner; 2: experts on their own losses, router off;
+        3: perception and experts frozen (batch-norm statistics too), router trained."""
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}")
+        if stage == 1 and self.base_planner is None:
+            raise ValueError("stage 1 needs a model built with with_base_planner=True")
+        self.stage = stage
+        frozen = self.perception_modules() + list(self.experts) if stage == 3 else []
+        for module in self.modules():
+            for param in module.parameters(recurse=False):
+                param.requires_grad_(True)
+        for module in frozen:
+            for param in module.parameters():
+                param.requires_grad_(False)
+        self.train(self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.stage == 3:
+            for module in self.perception_modules() + list(self.experts):
+                module.eval()
+        return self
+
+    @torch.no_grad()
+    def init_experts_from_base(self) -> None:
+        """Stage 2 starts every expert from the stage-1 planner, then drops it."""
+        if self.base_planner is None:
+            raise ValueError("no base planner to copy")
+        for expert in self.experts:
+            expert.load_state_dict(self.base_planner.state_dict())
+        self.base_planner = None
+
+    # -- forward -------------------------------------------------------------------------
+    def forward(self, inputs: dict, state: dict, execution: str = "sparse") -> tuple[dict, dict, dict]:
+        if execution not in ("sparse", "dense"):
+            raise ValueError("execution must be 'sparse' or 'dense'")
+        cfg = self.cfg
+        top_k, expert_mask = inputs["top_k"], inputs["expert_mask"]
+        if not self.exporting:
+            check_routing_inputs(top_k, expert_mask)
+        valid = state["valid"]
+        st = sanitize_state(state, valid)
+        ego2world = inputs["ego2world"]
+        prev2cur = torch.linalg.solve(ego2world, st["ego2world"])  # inv(cur) @ prev
+        prev2cur = torch.where(valid[:, None, None], prev2cur, torch.eye(4, device=valid.device).expand_as(prev2cur))
+        dt = torch.where(valid, inputs["dt"], torch.zeros_like(inputs["dt"]))
+        ego_status = inputs["ego_status"]
+        command = inputs["command"]
+
+        # 1. Perception: image features, sparse detection and map instances, ego token.
+        feats = self.encoder(inputs["images"])
+        image_wh = (cfg.image_width, cfg.image_height)
+        ego2img = inputs["ego2img"]
+        det = self.det_head(feats, ego2img, image_wh,
+                            {"feat": st["det_feat"], "anchor": st["det_anchor"], "conf": st["det_conf"]},
+                            prev2cur, dt, valid)
+        map_ = self.map_head(feats, ego2img, image_wh,
+                             {"feat": st["map_feat"], "anchor": st["map_anchor"], "conf": st["map_conf"]},
+                             prev2cur, dt, valid)
+        ego_token = self.ego_encoder(feats, ego_status)
+
+        # 2. Semantic partition: X_e = [T_e; x_ego] for e in {interaction, geometry, intent}.
+        groups = self.partition(det, map_, ego_token, command, ego_status)
+
+        # 3. Shared queries: the top-A agents and the ego, with their perception-level history.
+        agents = self._select_agents(det)
+        expert_inputs = self._expert_inputs(agents, det, ego_token, st)
+
+        # 4. Router -> per-head top-K -> weights (stage 2: router off, all experts equal).
+        if self.stage >= 3:
+            logits, _ = self.router(ego_token, groups["det_tokens"], groups["map_tokens"], command, ego_status)
+            active_m = top_k_active(logits[:, :3], top_k, expert_mask)
+            active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
+            w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
+        else:
+            logits = None
+            active_m = active_p = torch.ones_like(expert_mask)
+            w_motion = w_plan = torch.full(expert_mask.shape, 1.0 / 3, device=valid.device)
+        executed = active_m | active_p
+
+        # 5. Experts: each runs only on the rows that activate it (sparse) or on all (dense).
+        b = valid.shape[0]
+        fused = None
+        per_expert = []
+        rows_run = []
+        for e, expert in enumerate(self.experts):
+            x = dict(expert_inputs, tokens=groups[EXPERT_NAMES[e]])
+            if execution == "dense" or self.stage == 2:
+                rows = None
+                out = expert(x)
+                contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
+                rows_run.append(torch.tensor(b))
+            else:
+                rows = executed[:, e].nonzero().squeeze(1)
+                rows_run.append(rows.numel() if not self.exporting else torch.zeros(()))
+                if not self.exporting and rows.numel() == 0:
+                    per_expert.append(None)
+                    continue
+                out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
+                contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
+            per_expert.append(out)
+            if fused is None:
+                fused = empty_fused(b, out)
+            for k in FUSED_KEYS:
+                fused[k] = fused[k] + contrib[k] if rows is None else fused[k].index_add(0, rows, contrib[k])
+        if not self.exporting:
+            self.expert_rows = [int(r) for r in rows_run]
+
+        # 6. Decode the fused outputs to the interface.
+        plan, plan_modes, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
+        map_out = self._select_map(map_)
+        outputs = {
+            "plan": plan,
+            "plan_modes": plan_modes,
+            "plan_mode_scores": plan_prob,
+            "agent_boxes": agents["boxes"],
+            "agent_labels": agents["labels"],
+            "agent_scores": agents["scores"],
+            "agent_motion": fused["motion"],
+            "agent_motion_scores": fused["motion_prob"],
+            **map_out,
+            "route_motion": w_motion,
+            "route_plan": w_plan,
+            "expert_active": executed,
+        }
+        new_state = self._new_state(det, map_, ego_token, st, ego2world)
+        aux = {
+            "det": det,
+            "map": map_,
+            "agent_index": agents["index"],
+            "experts": per_expert,
+            "fused": fused,
+            "router_logits": logits,
+            "active_motion": active_m,
+            "active_plan": active_p,
+            "ego_token": ego_token,
+        }
+        return outputs, new_state, aux
+
+    # -- pieces of forward -----------------------------------------------------------------
+    def _select_agents(self, det: dict) -> dict:
+        a = self.cfg.planner.num_agents
+        score, index = det["conf"].topk(a, dim=1)
+        anchor = gather_rows(det["anchor"], index)
+        labels = gather_rows(det["logits"], index).argmax(-1)
+        sincos = anchor[..., 6:8]
+        sincos = sincos / sincos.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        boxes = torch.cat([anchor[..., 0:3], anchor[..., 3:6].exp(), sincos, anchor[..., 8:10]], -1)
+        return {"index": index, "anchor": anchor, "labels": labels, "scores": score,
+                "boxes": boxes, "sincos": sincos}
+
+    def _expert_inputs(self, agents: dict, det: dict, ego_token, st: dict) -> dict:
+        index = agents["index"]
+        slot = torch.gather(det["slot"], 1, index)  # [B, A], -1 for new instances
+        hist, hist_mask = _history(st["agent_hist"], st["agent_hist_mask"], slot)
+        return {
+            "agent_feat": gather_rows(det["feature"], index),
+            "agent_pos": gather_rows(det["embed"], index),
+            "agent_hist": hist,
+            "agent_hist_mask": hist_mask,
+            "ego_feat": ego_token,
+            "ego_hist": st["ego_hist"][:, :, None],
+            "ego_hist_mask": st["ego_hist_mask"][:, :, None],
+            "motion_anchor": self.motion_anchors[agents["labels"]],
+            "agent_yaw": agents["sincos"],
+            "agent_center": agents["anchor"][..., 0:2],
+            "plan_anchor": self.plan_anchors,
+        }
+
+    def _select_map(self, map_: dict) -> dict:
+        m = self.cfg.num_map_out
+        score, index = map_["conf"].topk(m, dim=1)
+        poly = gather_rows(map_["anchor"], index).view(index.shape[0], m, -1, 2)
+        labels = gather_rows(map_["logits"], index).argmax(-1)
+        return {"map_polylines": poly, "map_labels": labels, "map_scores": score}
+
+    def _new_state(self, det, map_, ego_token, st, ego2world) -> dict:
+        keep = det["bank_keep"]
+        slot = torch.gather(det["slot"], 1, keep)
+        hist, hist_mask = _history(st["agent_hist"], st["agent_hist_mask"], slot)
+        current = gather_rows(det["feature"], keep)[:, None]
+        ego_hist = st["ego_hist"]
+        b = keep.shape[0]
+        return {
+            "valid": torch.ones(b, dtype=torch.bool, device=keep.device),
+            "det_feat": det["bank"]["feat"],
+            "det_anchor": det["bank"]["anchor"],
+            "det_conf": det["bank"]["conf"],
+            "map_feat": map_["bank"]["feat"],
+            "map_anchor": map_["bank"]["anchor"],
+            "map_conf": map_["bank"]["conf"],
+            "agent_hist": torch.cat([hist[:, 1:], current], 1),
+            "agent_hist_mask": torch.cat([hist_mask[:, 1:], torch.ones_like(hist_mask[:, :1])], 1),
+            "ego_hist": torch.cat([ego_hist[:, 1:], ego_token], 1),
+            "ego_hist_mask": torch.cat([st["ego_hist_mask"][:, 1:], torch.ones_like(st["ego_hist_mask"][:, :1])], 1),
+            "ego2world": ego2world,
+        }
+
+    # -- conveniences ------------------------------------------------------------------------
+    def initial_state(self, batch: int) -> dict:
+        from prismad.interface import empty_state
+
+        state = empty_state(self.cfg, batch, backend="torch")
+        dev = self.plan_anchors.device
+        return {k: v.to(dev) for k, v in state.items()}
+
+
+def sanitize_state(state: dict, valid: torch.Tensor) -> dict:
+    """Rows without a valid state see zeros (never their possibly-NaN contents)."""
+    out = {}
+    for name in (s.name for s in _STATE_NAMES):
+        v = state[name]
+        if name == "valid":
+            out[name] = valid
+            continue
+        m = valid.view((-1,) + (1,) * (v.dim() - 1))
+        out[name] = (v & m) if v.dtype == torch.bool else torch.where(m, v, torch.zeros_like(v))
+    ident = torch.eye(4, dtype=out["ego2world"].dtype, device=valid.device).expand_as(out["ego2world"])
+    out["ego2world"] = torch.where(valid[:, None, None], out["ego2world"], ident)
+    return out
+
+
+def _history(hist, hist_mask, slot):
+    """Past features of instances by bank slot: hist [B, T, Nt, D], slot [B, K] (-1: none)."""
+    has = slot >= 0
+    idx = slot.clamp(min=0)
+    b, t = hist.shape[:2]
+    k = idx.shape[1]
+    gathered = torch.gather(hist, 2, idx[:, None, :, None].expand(b, t, k, hist.shape[-1]))
+    mask = torch.gather(hist_mask, 2, idx[:, None, :].expand(b, t, k)) & has[:, None]
+    gathered = torch.where(mask[..., None], gathered, torch.zeros_like(gathered))
+    return gathered, mask
+
+
+def default_motion_anchors(cfg: ModelConfig) -> torch.Tensor:
+    """[classes, modes, steps, 2] agent-frame anchors until k-means from data replace them:
+    straight, gently left and right at a few speeds."""
+    p = cfg.planner
+    t = torch.arange(1, p.motion_steps + 1, dtype=torch.float32) * 0.5
+    speeds = [0.0, 3.0, 8.0, 8.0, 8.0, 13.0][: p.motion_modes]
+    curv = [0.0, 0.0, 0.0, 0.05, -0.05, 0.0][: p.motion_modes]
+    modes = torch.stack([_arc(v, k, t) for v, k in zip(speeds, curv)])
+    return modes[None].repeat(cfg.num_det_classes, 1, 1, 1).contiguous()
+
+
+def default_plan_anchors(cfg: ModelConfig) -> torch.Tensor:
+    """[commands, modes, steps, 2]: right turns, left turns, straight at six speeds."""
+    p = cfg.planner
+    t = torch.arange(1, p.plan_steps + 1, dtype=torch.float32) * 0.5
+    speeds = [1.0 + 11.0 * i / max(p.plan_modes - 1, 1) for i in range(p.plan_modes)]
+    per_cmd = []
+    for k in (-0.12, 0.12, 0.0):  # RIGHT, LEFT, STRAIGHT (y left)
+        per_cmd.append(torch.stack([_arc(v, k * 6.0 / max(v, 6.0), t) for v in speeds]))
+    return torch.stack(per_cmd).contiguous()
+
+
+def _arc(speed: float, curvature: float, t: torch.Tensor) -> torch.Tensor:
+    s = speed * t
+    if abs(curvature) < 1e-9:
+        return torch.stack([s, torch.zeros_like(s)], -1)
+    r = 1.0 / curvature
+    phi = s / r
+    return torch.stack([r * torch.sin(phi), r * (1 - torch.cos(phi))], -1)
+
+
+def count_parameters(module: nn.Module | None) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
+

@@ -1,0 +1,85 @@
+"""Semantics-aware router (paper Eq. 5-9) and the top-K gating rules of DESIGN §1."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from prismad.config import EGO_STATUS_DIM, ModelConfig
+from prismad.model.layers import Attention, mlp
+
+INTERACTION, GEOMETRY, INTENT = 0, 1, 2
+
+
+class Router(nn.Module):
+    """r = RouterAttn([x_ego; x_cmd], [T_det; T_map]);  z = MLP_r(r) in R^6."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d, h = cfg.embed_dims, cfg.router.hidden_dims
+        self.command_embed = nn.Embedding(cfg.planner.num_commands, d)
+        self.status_fc = mlp(EGO_STATUS_DIM, d, d, num_hidden=1) if cfg.use_ego_status else None
+        self.attn = nn.ModuleList(Attention(d, cfg.num_heads) for _ in range(cfg.router.num_layers))
+        self.norm = nn.LayerNorm(d)
+        self.feature_fc = nn.Linear(2 * d, d)
+        self.logits = mlp(d, h, 6, num_hidden=1)
+        self.noise = nn.Linear(d, 6) if cfg.router.noisy_gating else None
+
+    def forward(self, ego_token, det_tokens, map_tokens, command, ego_status):
+        x_cmd = self.command_embed(command)[:, None]
+        if self.status_fc is not None:
+            x_cmd = x_cmd + self.status_fc(ego_status)[:, None]
+        query = torch.cat([ego_token, x_cmd], 1)  # [B, 2, D]
+        kv = torch.cat([det_tokens, map_tokens], 1)
+        for attn in self.attn:
+            query = self.norm(query + attn(query, kv))
+        r = self.feature_fc(query.flatten(1))
+        z = self.logits(r)
+        if self.training and self.noise is not None:
+            # z~ = z + eps * softplus(W_noise r): exploration noise, training only (Eq. 8)
+            z = z + torch.randn_like(z) * F.softplus(self.noise(r))
+        return z, r
+
+
+def check_routing_inputs(top_k: torch.Tensor, expert_mask: torch.Tensor) -> None:
+    """Raise ``ValueError`` for the rules of DESIGN §1 (not traced into exports)."""
+    if top_k.dim() != 1 or expert_mask.dim() != 2 or expert_mask.shape[1] != 3:
+        raise ValueError("top_k must be [B] and expert_mask [B, 3]")
+    if top_k.shape[0] != expert_mask.shape[0]:
+        raise ValueError("top_k and expert_mask must have the same batch size")
+    bad_k = (top_k < 1) | (top_k > 3)
+    if bool(bad_k.any()):
+        row = int(bad_k.nonzero()[0, 0])
+        raise ValueError(f"top_k must be 1, 2 or 3 (row {row}: {int(top_k[row])})")
+    if bool((~expert_mask.any(1)).any()):
+        row = int((~expert_mask.any(1)).nonzero()[0, 0])
+        raise ValueError(f"expert_mask allows no expert (row {row})")
+    if bool((~expert_mask[:, INTERACTION]).any()):
+        row = int((~expert_mask[:, INTERACTION]).nonzero()[0, 0])
+        raise ValueError(f"expert_mask must keep the interaction expert (row {row})")
+
+
+def top_k_active(logits: torch.Tensor, top_k: torch.Tensor, expert_mask: torch.Tensor) -> torch.Tensor:
+    """Active experts [B, 3] for one head, by comparisons only (same in PyTorch and ONNX).
+
+    The interaction expert is always active. The other K - 1 are the highest-logit allowed
+    experts among geometry and intent; a tie goes to the earlier expert. K is clamped to the
+    number of allowed experts.
+    """
+    first = torch.tensor([True, False, False], device=expert_mask.device)
+    allowed = expert_mask | first  # interaction is always allowed (checked beforehand)
+    k_eff = torch.minimum(top_k, allowed.sum(1))
+    n_others = (k_eff - 1)[:, None]  # how many of geometry/intent to add
+    zg, zi = logits[:, GEOMETRY], logits[:, INTENT]
+    geo_first = zg >= zi  # tie-break: geometry (earlier) wins
+    rank_geo = (~geo_first & allowed[:, INTENT]).long()
+    rank_int = (geo_first & allowed[:, GEOMETRY]).long()
+    ranks = torch.stack([torch.zeros_like(rank_geo), rank_geo, rank_int], 1)
+    return allowed & ((ranks < n_others) | first)
+
+
+def gate(logits: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """Softmax over the active experts; inactive weights are exactly 0 (Eq. 9)."""
+    masked = torch.where(active, logits, torch.full_like(logits, float("-inf")))
+    return masked.softmax(-1)

@@ -1,0 +1,61 @@
+"""Shared fixtures: the extra-small model and realistic random inputs for it."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from prismad.config import get_config
+from prismad.model.prismad import PrismAD
+
+
+def simple_rig_ego2img(height: int, width: int) -> torch.Tensor:
+    """A six-camera ring (DESIGN §2 order) at 1.5 m height, 70° horizontal FOV: [6, 4, 4]."""
+    yaws = [0.0, -55.0, 55.0, 180.0, 110.0, -110.0]
+    f = width / 2 / math.tan(math.radians(35))
+    k = torch.tensor([[f, 0, width / 2, 0], [0, f, height / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    mats = []
+    for yaw in yaws:
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        # camera axes in the ego frame: z forward (c, s, 0), x right (s, -c, 0), y down (0, 0, -1)
+        cam2ego = torch.eye(4)
+        cam2ego[:3, 0] = torch.tensor([s, -c, 0.0])
+        cam2ego[:3, 1] = torch.tensor([0.0, 0.0, -1.0])
+        cam2ego[:3, 2] = torch.tensor([c, s, 0.0])
+        cam2ego[:3, 3] = torch.tensor([1.0 * c + 1.0, 1.0 * s, 1.5])
+        mats.append(k @ torch.linalg.inv(cam2ego))
+    return torch.stack(mats)
+
+
+def make_inputs(cfg, batch: int, seed: int = 0, top_k=None, expert_mask=None) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.image_height, cfg.image_width
+    return {
+        "images": torch.randint(0, 256, (batch, 6, h, w, 3), dtype=torch.uint8, generator=g),
+        "ego2img": simple_rig_ego2img(h, w).expand(batch, 6, 4, 4).clone(),
+        "command": torch.randint(0, 3, (batch,), generator=g),
+        "ego_status": torch.randn(batch, 10, generator=g),
+        "ego2world": torch.eye(4).expand(batch, 4, 4).clone(),
+        "dt": torch.full((batch,), 0.5),
+        "top_k": torch.full((batch,), 3, dtype=torch.long) if top_k is None else torch.as_tensor(top_k),
+        "expert_mask": (torch.ones(batch, 3, dtype=torch.bool) if expert_mask is None
+                        else torch.as_tensor(expert_mask, dtype=torch.bool)),
+    }
+
+
+@pytest.fixture(scope="session")
+def xs_cfg():
+    return get_config("xs")
+
+
+@pytest.fixture(scope="session")
+def xs_model(xs_cfg):
+    torch.manual_seed(0)
+    model = PrismAD(xs_cfg).eval()
+    # Random router weights large enough that the routing differs between rows.
+    with torch.no_grad():
+        for p in model.router.logits.parameters():
+            p.mul_(8.0)
+    return model
