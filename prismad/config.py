@@ -64,6 +64,8 @@ class DetectionConfig:
     num_temporal: int = 600
     num_layers: int = 6  # the first one is single-frame (no temporal attention)
     num_learnable_points: int = 6  # plus 7 fixed key points per box
+    decouple_attn: bool = True  # SparseDrive: concatenated positions, 2x-wide attention
+    ffn_dims: int = 1024
     confidence_decay: float = 0.6
     range_xy: float = 55.0  # anchors/boxes live in [-range, range] metres
 
@@ -75,7 +77,11 @@ class MapConfig:
     num_layers: int = 6
     num_points: int = 20
     fix_heights: tuple[float, ...] = (0.0, 0.5, -0.5, 1.0, -1.0)
+    # SparseDrive: each polyline point x each height x this many learnable xy offsets
+    # (0: the fixed points themselves)
     num_learnable_points: int = 3
+    decouple_attn: bool = False
+    ffn_dims: int = 1024
     confidence_decay: float = 0.6
     range_x: float = 30.0  # SparseDrive's map range: 60 m x 30 m around the ego
     range_y: float = 15.0
@@ -95,6 +101,8 @@ class PlannerConfig:
     plan_modes: int = 6
     plan_steps: int = 6
     num_commands: int = 3
+    decouple_attn: bool = True
+    ffn_dims: int = 512
 
 
 @dataclass
@@ -112,7 +120,6 @@ class ModelConfig:
     num_cameras: int = NUM_CAMERAS
     embed_dims: int = 256
     num_heads: int = 8
-    ffn_dims: int = 1024
     use_ego_status: bool = False
     default_top_k: int = 3
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
@@ -208,16 +215,15 @@ def _tiny() -> ModelConfig:
         image_width=256,
         embed_dims=64,
         num_heads=4,
-        ffn_dims=128,
         use_ego_status=True,
         backbone=BackboneConfig(block="basic", layers=(1, 1, 1, 1), base_width=16),
         neck=NeckConfig(out_channels=64, num_levels=3),
         detection=DetectionConfig(num_anchors=64, num_temporal=32, num_layers=2,
-                                  num_learnable_points=2, range_xy=40.0),
+                                  num_learnable_points=2, ffn_dims=128, range_xy=40.0),
         map=MapConfig(num_anchors=24, num_temporal=8, num_layers=2, fix_heights=(0.0,),
-                      num_learnable_points=0),
+                      num_learnable_points=0, ffn_dims=128),
         planner=PlannerConfig(num_layers=2, num_agents=12, queue_length=2,
-                              k_interaction=16, k_geometry=8),
+                              k_interaction=16, k_geometry=8, ffn_dims=128),
         router=RouterConfig(hidden_dims=64),
     )
 
@@ -229,16 +235,15 @@ def _xs() -> ModelConfig:
         image_width=64,
         embed_dims=32,
         num_heads=2,
-        ffn_dims=32,
         use_ego_status=True,
         backbone=BackboneConfig(block="basic", layers=(1, 1, 1, 1), base_width=8),
         neck=NeckConfig(out_channels=32, num_levels=2),
         detection=DetectionConfig(num_anchors=16, num_temporal=8, num_layers=2,
-                                  num_learnable_points=1, range_xy=40.0),
+                                  num_learnable_points=1, ffn_dims=32, range_xy=40.0),
         map=MapConfig(num_anchors=8, num_temporal=4, num_layers=2, num_points=20,
-                      fix_heights=(0.0,), num_learnable_points=0),
+                      fix_heights=(0.0,), num_learnable_points=0, ffn_dims=32),
         planner=PlannerConfig(num_layers=1, num_agents=4, queue_length=2,
-                              k_interaction=6, k_geometry=4),
+                              k_interaction=6, k_geometry=4, ffn_dims=32),
         router=RouterConfig(hidden_dims=32),
     )
 

@@ -20,22 +20,25 @@ class ExpertLayer(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        d = cfg.embed_dims
-        self.temp_attn = Attention(d, cfg.num_heads)
-        self.intra_attn = Attention(d, cfg.num_heads)
+        d, p = cfg.embed_dims, cfg.planner
+        self.temp_attn = Attention(d, cfg.num_heads, p.decouple_attn)
+        self.intra_attn = Attention(d, cfg.num_heads, p.decouple_attn)
         self.norm1 = nn.LayerNorm(d)
-        self.ffn = FFN(d, cfg.ffn_dims)
+        self.ffn = FFN(d, p.ffn_dims)
         self.norm2 = nn.LayerNorm(d)
 
-    def forward(self, query, query_pos, hist, hist_mask, tokens):
-        """query/query_pos [B, Q, D]; hist [B, Q, T, D] with mask [B, Q, T]; tokens [B, K, D]."""
+    def forward(self, query, query_pos, hist, hist_mask, tokens, token_pos):
+        """query/query_pos [B, Q, D]; hist [B, Q, T, D] with mask [B, Q, T];
+        tokens/token_pos [B, K, D] (the expert's group X_e)."""
         b, nq, d = query.shape
         # Each query attends over its own history plus itself (so no key set is empty).
         q = query.reshape(b * nq, 1, d)
         keys = torch.cat([hist, query[:, :, None]], 2).reshape(b * nq, -1, d)
         mask = torch.cat([hist_mask, hist_mask.new_ones(b, nq, 1)], 2).reshape(b * nq, -1)
-        query = query + self.temp_attn(q, keys, key_mask=mask).view(b, nq, d)
-        query = query + self.intra_attn(query, tokens, query_pos=query_pos)
+        qpos = query_pos.reshape(b * nq, 1, d)
+        kpos = qpos.expand(-1, keys.shape[1], -1)  # the same instance: the same position
+        query = query + self.temp_attn(q, keys, query_pos=qpos, key_pos=kpos, key_mask=mask).view(b, nq, d)
+        query = query + self.intra_attn(query, tokens, query_pos=query_pos, key_pos=token_pos)
         query = self.norm1(query)
         return self.norm2(self.ffn(query))
 
@@ -48,27 +51,28 @@ class PlanningExpert(nn.Module):
         d, p = cfg.embed_dims, cfg.planner
         self.p = p
         self.layers = nn.ModuleList(ExpertLayer(cfg) for _ in range(p.num_layers))
+        self.ego_pos = nn.Parameter(torch.zeros(d))  # the ego query's position embedding
         self.motion_anchor_encoder = mlp(p.motion_steps * 2, d, d, num_hidden=1)
         self.plan_anchor_encoder = mlp(p.plan_steps * 2, d, d, num_hidden=1)
         self.motion_reg = mlp(d, d, p.motion_steps * 2, num_hidden=2, norm=False)
         self.motion_cls = mlp(d, d, 1, num_hidden=2)
         self.plan_reg = mlp(d, d, p.plan_steps * 2, num_hidden=2, norm=False)
         self.plan_cls = mlp(d, d, 1, num_hidden=2)
-        self.status_reg = mlp(d, d, EGO_STATUS_DIM, num_hidden=1)
+        self.status_reg = mlp(d, d, EGO_STATUS_DIM, num_hidden=2)
 
     def forward(self, inputs: dict) -> dict:
         """inputs (all rows of this expert): agent_feat/agent_pos [B, A, D], ego_feat [B, 1, D],
-        agent_hist [B, T, A, D] + mask, ego_hist [B, T, 1, D] + mask, tokens [B, K, D],
+        agent_hist [B, T, A, D] + mask, ego_hist [B, T, 1, D] + mask, tokens/token_pos [B, K, D],
         motion_anchor [B, A, M, S, 2] (agent frame), agent_yaw [B, A] (sin, cos in [..., 2]),
         agent_center [B, A, 2], plan_anchor [C, M, S, 2]."""
         agent, ego = inputs["agent_feat"], inputs["ego_feat"]
         b, a, _ = agent.shape
         query = torch.cat([agent, ego], 1)
-        query_pos = torch.cat([inputs["agent_pos"], torch.zeros_like(ego)], 1)
+        query_pos = torch.cat([inputs["agent_pos"], self.ego_pos.expand_as(ego)], 1)
         hist = torch.cat([inputs["agent_hist"], inputs["ego_hist"]], 2).transpose(1, 2)
         hist_mask = torch.cat([inputs["agent_hist_mask"], inputs["ego_hist_mask"]], 2).transpose(1, 2)
         for layer in self.layers:
-            query = layer(query, query_pos, hist, hist_mask, inputs["tokens"])
+            query = layer(query, query_pos, hist, hist_mask, inputs["tokens"], inputs["token_pos"])
         agent_q, ego_q = query[:, :a], query[:, a:]
 
         # Motion decoder: one query per (agent, mode) = agent feature + mode anchor embedding.

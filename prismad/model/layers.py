@@ -21,34 +21,47 @@ def mlp(in_dims: int, hidden: int, out_dims: int, num_hidden: int = 2, norm: boo
 
 
 class Attention(nn.Module):
-    """Multi-head attention with separate positional embeddings for queries and keys.
+    """Multi-head attention with positional embeddings for queries and keys.
 
+    ``decoupled`` (Sparse4Dv3 / SparseDrive): positions are concatenated to the features
+    instead of added, attention runs at twice the width, and values are projected in and out.
     ``query``/``key``/``value`` are [N, L, D]; ``key_mask`` [N, S] is True where a key is real.
     Every row must have at least one real key (callers guarantee it), so no softmax is empty.
     """
 
-    def __init__(self, dims: int, num_heads: int, attn_dims: int | None = None):
+    def __init__(self, dims: int, num_heads: int, decoupled: bool = False):
         super().__init__()
         self.num_heads = num_heads
-        self.attn_dims = attn_dims or dims
-        self.q_proj = nn.Linear(dims, self.attn_dims)
-        self.k_proj = nn.Linear(dims, self.attn_dims)
-        self.v_proj = nn.Linear(dims, self.attn_dims)
-        self.out_proj = nn.Linear(self.attn_dims, dims)
+        self.decoupled = decoupled
+        inner = 2 * dims if decoupled else dims
+        self.inner = inner
+        self.q_proj = nn.Linear(inner, inner)
+        self.k_proj = nn.Linear(inner, inner)
+        self.v_proj = nn.Linear(inner, inner)
+        self.out_proj = nn.Linear(inner, inner)
+        if decoupled:
+            self.value_in = nn.Linear(dims, inner)
+            self.value_out = nn.Linear(inner, dims)
 
     def forward(self, query, key, value=None, query_pos=None, key_pos=None, key_mask=None):
         value = key if value is None else value
-        q = query if query_pos is None else query + query_pos
-        k = key if key_pos is None else key + key_pos
+        if self.decoupled:
+            q = torch.cat([query, torch.zeros_like(query) if query_pos is None else query_pos], -1)
+            k = torch.cat([key, torch.zeros_like(key) if key_pos is None else key_pos], -1)
+            value = self.value_in(value)
+        else:
+            q = query if query_pos is None else query + query_pos
+            k = key if key_pos is None else key + key_pos
         n, lq, _ = q.shape
         ls = k.shape[1]
-        h, dh = self.num_heads, self.attn_dims // self.num_heads
+        h, dh = self.num_heads, self.inner // self.num_heads
         q = self.q_proj(q).view(n, lq, h, dh).transpose(1, 2)
         k = self.k_proj(k).view(n, ls, h, dh).transpose(1, 2)
         v = self.v_proj(value).view(n, ls, h, dh).transpose(1, 2)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.out_proj(out.transpose(1, 2).reshape(n, lq, self.attn_dims))
+        out = self.out_proj(out.transpose(1, 2).reshape(n, lq, self.inner))
+        return self.value_out(out) if self.decoupled else out
 
 
 class FFN(nn.Module):
@@ -68,15 +81,20 @@ class FFN(nn.Module):
 
 
 class BoxEncoder(nn.Module):
-    """Embeds an 11-d box anchor (x, y, z, log lwh, sin/cos yaw, vx, vy, vz) to ``dims``."""
+    """Embeds an 11-d box anchor (x, y, z, log lwh, sin/cos yaw, vx, vy, vz) to ``dims``.
+
+    Concatenates position, size, yaw and velocity embeddings of widths D/2, D/8, D/8, D/4
+    (SparseDrive: 128, 32, 32, 64 at D = 256), each four Linear-ReLU-LN deep.
+    """
 
     def __init__(self, dims: int):
         super().__init__()
-        quarter = dims // 4
-        self.pos = mlp(3, quarter * 2, quarter * 2, num_hidden=1)
-        self.size = mlp(3, quarter // 2, quarter // 2, num_hidden=1)
-        self.yaw = mlp(2, quarter // 2, quarter // 2, num_hidden=1)
-        self.vel = mlp(3, dims - quarter * 3, dims - quarter * 3, num_hidden=1)
+        widths = [dims // 2, dims // 8, dims // 8]
+        widths.append(dims - sum(widths))
+        self.pos = mlp(3, widths[0], widths[0], num_hidden=3)
+        self.size = mlp(3, widths[1], widths[1], num_hidden=3)
+        self.yaw = mlp(2, widths[2], widths[2], num_hidden=3)
+        self.vel = mlp(3, widths[3], widths[3], num_hidden=3)
 
     def forward(self, anchor):
         return torch.cat(
@@ -89,7 +107,7 @@ class PolylineEncoder(nn.Module):
 
     def __init__(self, num_points: int, dims: int):
         super().__init__()
-        self.net = mlp(num_points * 2, dims, dims, num_hidden=2)
+        self.net = mlp(num_points * 2, dims, dims, num_hidden=1)
 
     def forward(self, anchor):
         return self.net(anchor)

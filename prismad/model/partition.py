@@ -57,17 +57,21 @@ class SemanticPartition(nn.Module):
         self.intent = IntentEncoder(cfg)
 
     def forward(self, det, map_, ego_token, command, ego_status):
-        """det/map_: perception outputs (feature, embed, conf); returns the groups and
-        the det/map tokens the router reads."""
-        det_tokens = det["feature"] + det["embed"]
-        map_tokens = map_["feature"] + map_["embed"]
-        inter = gather_rows(det_tokens, det["conf"].topk(self.k_inter, dim=1).indices)
-        geo = gather_rows(map_tokens, map_["conf"].topk(self.k_geo, dim=1).indices)
+        """det/map_: perception outputs (feature, embed, conf).
+
+        Returns, per expert, ``(tokens, positions)`` of X_e = [T_e; x_ego] (the ego token and
+        the intent tokens carry no position), and the det/map tokens the router reads.
+        """
+        di = det["conf"].topk(self.k_inter, dim=1).indices
+        mi = map_["conf"].topk(self.k_geo, dim=1).indices
+        inter, inter_pos = gather_rows(det["feature"], di), gather_rows(det["embed"], di)
+        geo, geo_pos = gather_rows(map_["feature"], mi), gather_rows(map_["embed"], mi)
         intent = self.intent(command, ego_status)
+        zero = torch.zeros_like(ego_token)
         return {
-            "interaction": torch.cat([inter, ego_token], 1),
-            "geometry": torch.cat([geo, ego_token], 1),
-            "intent": torch.cat([intent, ego_token], 1),
-            "det_tokens": inter,
-            "map_tokens": geo,
+            "interaction": (torch.cat([inter, ego_token], 1), torch.cat([inter_pos, zero], 1)),
+            "geometry": (torch.cat([geo, ego_token], 1), torch.cat([geo_pos, zero], 1)),
+            "intent": (torch.cat([intent, ego_token], 1), torch.zeros_like(torch.cat([intent, ego_token], 1))),
+            "det_tokens": inter + inter_pos,
+            "map_tokens": geo + geo_pos,
         }

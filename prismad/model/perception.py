@@ -82,7 +82,7 @@ class DeformableAggregation(nn.Module):
             wl = weights[..., lev, :].permute(0, 3, 2, 1, 4)  # [B, Ncam, G, N, P]
             out = out + torch.einsum("bkgcnp,bkgnp->bgcn", sampled, wl)
         out = out.reshape(b, c, n).transpose(1, 2)
-        return feature + self.output_proj(out)
+        return self.output_proj(out)
 
 
 @dataclass
@@ -91,6 +91,7 @@ class _Kind:
 
     anchor_dim: int
     num_classes: int
+    with_quality: bool
 
 
 class BoxKeyPoints(nn.Module):
@@ -123,48 +124,56 @@ class BoxKeyPoints(nn.Module):
 
 
 class PolylineKeyPoints(nn.Module):
-    """Each polyline point at several fixed heights, plus learnable offsets per point."""
+    """Key points of a ground polyline (SparseDrive): every point at every fixed height, moved
+    by ``num_learnable`` learned xy offsets each (or the fixed points alone when 0)."""
 
     def __init__(self, dims: int, num_points: int, fix_heights, num_learnable: int):
         super().__init__()
         self.n_poly, self.num_learnable = num_points, num_learnable
         self.register_buffer("heights", torch.tensor(fix_heights, dtype=torch.float32), persistent=False)
-        self.learnable_fc = (nn.Linear(dims, num_learnable * num_points * 3) if num_learnable else None)
+        self.n_heights = len(fix_heights)
+        self.learnable_fc = (nn.Linear(dims, self.num_points * 2) if num_learnable else None)
 
     @property
     def num_points(self) -> int:
-        return self.n_poly * (len(self.heights) + self.num_learnable)
+        return self.n_poly * self.n_heights * max(self.num_learnable, 1)
 
     def forward(self, anchor, feature):
         b, n, _ = anchor.shape
-        xy = anchor.view(b, n, self.n_poly, 1, 2)
-        z = self.heights.view(1, 1, 1, -1, 1).expand(b, n, self.n_poly, -1, 1)
-        pts = torch.cat([xy.expand(-1, -1, -1, z.shape[3], -1), z], -1)  # [B, N, P, H, 3]
+        nl = max(self.num_learnable, 1)
+        xy = anchor.view(b, n, self.n_poly, 1, 1, 2).expand(b, n, self.n_poly, self.n_heights, nl, 2)
         if self.learnable_fc is not None:
-            off = self.learnable_fc(feature).view(b, n, self.n_poly, self.num_learnable, 3).tanh()
-            base = torch.cat([xy, torch.zeros_like(xy[..., :1])], -1)
-            pts = torch.cat([pts, base + off], dim=3)
-        return pts.reshape(b, n, -1, 3)
+            xy = xy + self.learnable_fc(feature).view(b, n, self.n_poly, self.n_heights, nl, 2)
+        z = self.heights.view(1, 1, 1, -1, 1, 1).expand(b, n, self.n_poly, self.n_heights, nl, 1)
+        return torch.cat([xy, z], -1).reshape(b, n, -1, 3)
 
 
 class DecoderLayer(nn.Module):
-    """One refinement step of a sparse head (temporal parts only when ``temporal``)."""
+    """One refinement step of a sparse head.
 
-    def __init__(self, cfg: ModelConfig, kind: _Kind, key_points: nn.Module, temporal: bool):
+    ``temporal``: temporal attention to the carried instances, then self-attention, norm.
+    ``self_attn`` without ``temporal``: self-attention and norm only (the map head's first layer).
+    Then deformable aggregation (its output concatenated to the input, SparseDrive's "cat"
+    residual), FFN back to D, norm, and the refinement/classification branches.
+    """
+
+    def __init__(self, cfg: ModelConfig, kind: _Kind, key_points: nn.Module, head_cfg,
+                 temporal: bool, self_attn: bool):
         super().__init__()
         d = cfg.embed_dims
         self.temporal = temporal
-        if temporal:
-            self.temp_attn = Attention(d, cfg.num_heads)
-            self.self_attn = Attention(d, cfg.num_heads)
-            self.norm_attn = nn.LayerNorm(d)
+        self.temp_attn = Attention(d, cfg.num_heads, head_cfg.decouple_attn) if temporal else None
+        self.self_attn = Attention(d, cfg.num_heads, head_cfg.decouple_attn) if (self_attn or temporal) else None
+        self.norm_attn = nn.LayerNorm(d) if self.self_attn is not None else None
         self.key_points = key_points
         self.deformable = DeformableAggregation(d, cfg.num_heads, cfg.num_cameras, cfg.neck.num_levels,
                                                 key_points.num_points)
-        self.ffn = FFN(d, cfg.ffn_dims)
+        self.ffn = FFN(d, head_cfg.ffn_dims, in_dims=2 * d)
         self.norm_ffn = nn.LayerNorm(d)
-        self.reg = mlp(d, d, kind.anchor_dim, num_hidden=2)
+        self.reg = mlp(d, d, kind.anchor_dim, num_hidden=4)
         self.cls = mlp(d, d, kind.num_classes, num_hidden=2)
+        # box quality (centerness, yawness), as SparseDrive's detection refinement
+        self.quality = mlp(d, d, 2, num_hidden=2) if kind.with_quality else None
 
     def forward(self, feature, anchor, anchor_embed, feature_maps, ego2img, image_wh,
                 temp_feature=None, temp_embed=None, temp_valid=None):
@@ -172,14 +181,16 @@ class DecoderLayer(nn.Module):
             t = self.temp_attn(feature, temp_feature, query_pos=anchor_embed, key_pos=temp_embed)
             # rows without a previous frame ignore the (zeroed) temporal instances
             feature = feature + torch.where(temp_valid[:, None, None], t, torch.zeros_like(t))
+        if self.self_attn is not None:
             feature = feature + self.self_attn(feature, feature, query_pos=anchor_embed, key_pos=anchor_embed)
             feature = self.norm_attn(feature)
         kp = self.key_points(anchor, feature)
-        feature = self.deformable(feature, anchor_embed, kp, feature_maps, ego2img, image_wh)
-        feature = self.norm_ffn(self.ffn(feature))
+        agg = self.deformable(feature, anchor_embed, kp, feature_maps, ego2img, image_wh)
+        feature = self.norm_ffn(self.ffn(torch.cat([feature, agg], -1)))
         anchor = anchor + self.reg(feature + anchor_embed)
         logits = self.cls(feature)
-        return feature, anchor, logits
+        quality = self.quality(feature + anchor_embed) if self.quality is not None else None
+        return feature, anchor, logits, quality
 
 
 def warp_boxes(anchor, prev2cur, dt):
@@ -217,13 +228,15 @@ class SparseHead(nn.Module):
         self.kind_name = kind
         if kind == "box":
             hc = cfg.detection
-            self.kind = _Kind(BOX_DIM, cfg.num_det_classes)
+            self.kind = _Kind(BOX_DIM, cfg.num_det_classes, with_quality=True)
+            first_self_attn = False  # SparseDrive's detection head starts at "deformable"
             self.anchor_encoder = BoxEncoder(d)
             make_kp = lambda: BoxKeyPoints(d, hc.num_learnable_points)  # noqa: E731
             init = _init_box_anchors(hc.num_anchors, hc.range_xy)
         else:
             hc = cfg.map
-            self.kind = _Kind(hc.num_points * 2, cfg.num_map_classes)
+            self.kind = _Kind(hc.num_points * 2, cfg.num_map_classes, with_quality=False)
+            first_self_attn = True
             self.anchor_encoder = PolylineEncoder(hc.num_points, d)
             make_kp = lambda: PolylineKeyPoints(d, hc.num_points, hc.fix_heights, hc.num_learnable_points)  # noqa: E731
             init = _init_polyline_anchors(hc.num_anchors, hc.num_points, hc.range_x, hc.range_y)
@@ -232,7 +245,8 @@ class SparseHead(nn.Module):
         self.anchor = nn.Parameter(init)  # learned anchors (SparseDrive: k-means initialised)
         self.register_buffer("init_feature", torch.zeros(hc.num_anchors, d), persistent=False)
         self.layers = nn.ModuleList(
-            DecoderLayer(cfg, self.kind, make_kp(), temporal=i > 0) for i in range(hc.num_layers)
+            DecoderLayer(cfg, self.kind, make_kp(), hc, temporal=i > 0, self_attn=i > 0 or first_self_attn)
+            for i in range(hc.num_layers)
         )
 
     def _warp(self, anchor, prev2cur, dt):
@@ -241,7 +255,7 @@ class SparseHead(nn.Module):
     def forward(self, feature_maps, ego2img, image_wh, bank, prev2cur, dt, valid):
         """bank: dict(feat [B, Nt, D], anchor [B, Nt, A], conf [B, Nt]) already sanitised.
 
-        Returns per-layer (logits, anchor) for the losses, the final instances, and the new bank.
+        Returns per-layer (logits, anchor, quality) for the losses, the final instances, and the new bank.
         """
         b = ego2img.shape[0]
         n, nt = self.num_anchors, self.num_temporal
@@ -256,8 +270,8 @@ class SparseHead(nn.Module):
         for i, layer in enumerate(self.layers):
             embed = self.anchor_encoder(anchor)
             if i == 0:
-                feature, anchor, logits = layer(feature, anchor, embed, feature_maps, ego2img, image_wh)
-                outputs.append((logits, anchor))
+                feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh)
+                outputs.append((logits, anchor, quality))
                 # Merge: carried instances first (if any), then the best current ones.
                 conf = logits.sigmoid().amax(-1)
                 order = conf.topk(n, dim=1).indices
@@ -270,9 +284,9 @@ class SparseHead(nn.Module):
                 ar = torch.arange(n, device=anchor.device)[None].expand(b, -1)
                 slot = torch.where((ar < nt) & valid[:, None], ar, torch.full_like(ar, -1))
                 continue
-            feature, anchor, logits = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
-                                            temp_feature, temp_embed, valid)
-            outputs.append((logits, anchor))
+            feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
+                                                     temp_feature, temp_embed, valid)
+            outputs.append((logits, anchor, quality))
 
         if len(self.layers) == 1:  # no temporal layer: order is the first layer's
             slot = torch.full((b, n), -1, dtype=torch.long, device=anchor.device)

@@ -136,7 +136,8 @@ class PrismAD(nn.Module):
         per_expert = []
         rows_run = []
         for e, expert in enumerate(self.experts):
-            x = dict(expert_inputs, tokens=groups[EXPERT_NAMES[e]])
+            tokens, token_pos = groups[EXPERT_NAMES[e]]
+            x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
             if execution == "dense" or self.stage == 2:
                 rows = None
                 out = expert(x)
