@@ -168,3 +168,36 @@ def interface_metadata(cfg: ModelConfig) -> dict:
         "inputs": [row(s) for s in all_input_specs(cfg)],
         "outputs": [row(s) for s in all_output_specs(cfg)],
     }
+
+
+def validate_batch(cfg: ModelConfig, inputs: dict, state: dict) -> int:
+    """Check a batch against the interface and the routing rules; return its batch size.
+
+    Raises ``ValueError`` naming the offending tensor (the server maps it to HTTP 400).
+    Both backends call it, so the ONNX graph (which cannot raise) never sees bad routing.
+    """
+    specs = input_specs(cfg)
+    missing = [s.name for s in specs if s.name not in inputs]
+    if missing:
+        raise ValueError(f"missing input(s): {', '.join(missing)}")
+    batch = int(inputs["images"].shape[0]) if getattr(inputs["images"], "ndim", 0) else 0
+    if batch < 1:
+        raise ValueError("images: batch must hold at least one frame")
+    for s in specs:
+        s.check(inputs[s.name], batch)
+    for s in state_specs(cfg):
+        if s.name not in state:
+            raise ValueError(f"missing state tensor: {s.name}")
+        s.check(state[s.name], batch)
+    top_k = np.asarray(inputs["top_k"])
+    mask = np.asarray(inputs["expert_mask"])
+    if ((top_k < 1) | (top_k > 3)).any():
+        raise ValueError("top_k must be 1, 2 or 3")
+    if (~mask.any(1)).any():
+        raise ValueError("expert_mask allows no expert")
+    if (~mask[:, 0]).any():
+        raise ValueError("expert_mask must keep the interaction expert")
+    command = np.asarray(inputs["command"])
+    if ((command < 0) | (command > 2)).any():
+        raise ValueError("command must be 0 (right), 1 (left) or 2 (straight)")
+    return batch

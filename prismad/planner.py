@@ -1,0 +1,59 @@
+"""The planner interface shared by every backend (PyTorch here, ONNX Runtime in ``export/``).
+
+A planner maps a batch of DESIGN §4 inputs and temporal state (numpy arrays) to outputs and
+the new state. The server and the benchmarks only talk to this interface, so swapping the
+backend is one flag.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from prismad.config import EXPERT_NAMES, ModelConfig
+from prismad.interface import empty_state, validate_batch
+
+
+class TorchPlanner:
+    backend = "torch"
+
+    def __init__(self, model, execution: str = "sparse", device: str = "cpu", threads: int | None = None,
+                 model_id: str | None = None):
+        if execution not in ("sparse", "dense"):
+            raise ValueError("execution must be 'sparse' or 'dense'")
+        if threads:
+            torch.set_num_threads(threads)
+        self.model = model.to(device).eval()
+        self.cfg: ModelConfig = model.cfg
+        self.execution = execution
+        self.device = torch.device(device)
+        self.model_id = model_id or f"prismad-{self.cfg.name}"
+        self.expert_names = EXPERT_NAMES
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kwargs) -> "TorchPlanner":
+        from prismad.checkpoint import load_model, weights_hash
+
+        model = load_model(path)
+        kwargs.setdefault("model_id", f"prismad-{model.cfg.name}-{weights_hash(path)[:12]}")
+        return cls(model, **kwargs)
+
+    def initial_state(self, batch: int) -> dict[str, np.ndarray]:
+        return empty_state(self.cfg, batch)
+
+    @property
+    def expert_rows(self) -> list[int]:
+        """Rows each expert processed in the last call (sparse execution's evidence)."""
+        return list(self.model.expert_rows)
+
+    def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
+        validate_batch(self.cfg, inputs, state)
+        dev = self.device
+        t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
+        t_state = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
+        with torch.inference_mode():
+            out, new_state, _ = self.model(t_in, t_state, execution=self.execution)
+        return ({k: v.cpu().numpy() for k, v in out.items()},
+                {k: v.cpu().numpy() for k, v in new_state.items()})
