@@ -236,3 +236,21 @@ def test_paper_config_on_meta_device():
     assert sum(p.numel() for p in model.encoder.backbone.parameters()) == 23_508_032
     assert 60e6 < total < 130e6
     assert empty_state(cfg, 1)["det_feat"].shape == (1, 600, 256)
+
+
+def test_stage1_base_planner_then_experts_start_from_it(xs_cfg):
+    torch.manual_seed(4)
+    model = PrismAD(xs_cfg, with_base_planner=True).eval()
+    model.set_stage(1)
+    inputs = make_inputs(xs_cfg, 2)
+    out, _, aux = run(model, inputs)
+    assert len(aux["experts"]) == 1 and model.expert_rows == [0, 0, 0]
+    assert out["route_plan"].tolist() == [[1.0, 0.0, 0.0]] * 2
+    model.init_experts_from_base()
+    assert model.base_planner is None
+    base = aux["experts"][0]
+    model.set_stage(2)
+    _, _, aux2 = run(model, inputs)
+    # the three experts start as copies of the base planner but read different groups
+    assert not torch.allclose(aux2["experts"][0]["plan"], aux2["experts"][1]["plan"])
+    assert base["plan"].shape == aux2["experts"][0]["plan"].shape

@@ -124,40 +124,21 @@ class PrismAD(nn.Module):
             active_m = top_k_active(logits[:, :3], top_k, expert_mask)
             active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
             w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
-        else:
+        elif self.stage == 2:  # router off: every expert on every row, equal weights
             logits = None
             active_m = active_p = torch.ones_like(expert_mask)
             w_motion = w_plan = torch.full(expert_mask.shape, 1.0 / 3, device=valid.device)
+        else:  # stage 1: the single base planner stands in the interaction expert's place
+            logits = None
+            active_m = active_p = torch.zeros_like(expert_mask) | torch.tensor([True, False, False])
+            w_motion = w_plan = active_m.float()
         executed = active_m | active_p
 
         # 5. Experts: each runs only on the rows that activate it (sparse) or on all (dense).
-        b = valid.shape[0]
-        fused = None
-        per_expert = []
-        rows_run = []
-        for e, expert in enumerate(self.experts):
-            tokens, token_pos = groups[EXPERT_NAMES[e]]
-            x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
-            if execution == "dense" or self.stage == 2:
-                rows = None
-                out = expert(x)
-                contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
-                rows_run.append(torch.tensor(b))
-            else:
-                rows = executed[:, e].nonzero().squeeze(1)
-                rows_run.append(rows.numel() if not self.exporting else torch.zeros(()))
-                if not self.exporting and rows.numel() == 0:
-                    per_expert.append(None)
-                    continue
-                out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
-                contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
-            per_expert.append(out)
-            if fused is None:
-                fused = empty_fused(b, out)
-            for k in FUSED_KEYS:
-                fused[k] = fused[k] + contrib[k] if rows is None else fused[k].index_add(0, rows, contrib[k])
-        if not self.exporting:
-            self.expert_rows = [int(r) for r in rows_run]
+        if self.stage == 1:
+            fused, per_expert = self._run_base_planner(expert_inputs, groups)
+        else:
+            fused, per_expert = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan, execution)
 
         # 6. Decode the fused outputs to the interface.
         plan, plan_modes, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
@@ -187,8 +168,51 @@ class PrismAD(nn.Module):
             "active_motion": active_m,
             "active_plan": active_p,
             "ego_token": ego_token,
+            # int64 [3] rows each expert received, as tensors (the ONNX export's ``expert_rows``)
+            "expert_rows": (torch.stack([torch.as_tensor(r, dtype=torch.long) for r in rows_run])
+                            if self.exporting else torch.tensor(self.expert_rows, dtype=torch.long)),
         }
         return outputs, new_state, aux
+
+    def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution):
+        b = executed.shape[0]
+        fused = None
+        per_expert = []
+        rows_run = []
+        for e, expert in enumerate(self.experts):
+            tokens, token_pos = groups[EXPERT_NAMES[e]]
+            x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
+            if execution == "dense" or self.stage == 2:
+                rows = None
+                out = expert(x)
+                contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
+                rows_run.append(b)
+            else:
+                rows = executed[:, e].nonzero().squeeze(1)
+                rows_run.append(rows.numel() if not self.exporting else 0)
+                if not self.exporting and rows.numel() == 0:
+                    per_expert.append(None)
+                    continue
+                out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
+                contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
+            per_expert.append(out)
+            if fused is None:
+                fused = empty_fused(b, out)
+            for k in FUSED_KEYS:
+                fused[k] = fused[k] + contrib[k] if rows is None else fused[k].index_add(0, rows, contrib[k])
+        if not self.exporting:
+            self.expert_rows = [int(r) for r in rows_run]
+        return fused, per_expert
+
+    def _run_base_planner(self, expert_inputs, groups):
+        """Stage 1: one planner over every group (the ego token once, at the end)."""
+        inter, geo, intent = (groups[n] for n in EXPERT_NAMES)
+        tokens = torch.cat([geo[0][:, :-1], intent[0][:, :-1], inter[0]], 1)
+        token_pos = torch.cat([geo[1][:, :-1], intent[1][:, :-1], inter[1]], 1)
+        out = self.base_planner(dict(expert_inputs, tokens=tokens, token_pos=token_pos))
+        ones = torch.ones(out["plan"].shape[0], device=out["plan"].device)
+        self.expert_rows = [0, 0, 0]
+        return expert_contribution(out, ones, ones), [out]
 
     # -- pieces of forward -----------------------------------------------------------------
     def _select_agents(self, det: dict) -> dict:
