@@ -20,7 +20,9 @@ def expert_contribution(out: dict, w_motion: torch.Tensor, w_plan: torch.Tensor)
         "motion": out["motion"] * wm[..., None, None],  # [R, A, M, S, 2]
         "motion_prob": out["motion_score"].softmax(-1) * wm,  # [R, A, M]
         "plan": out["plan"] * wp[..., None, None],  # [R, C, M, S, 2]
-        "plan_prob": out["plan_score"].flatten(1).softmax(-1).view_as(out["plan_score"]) * wp,
+        # softmax within each command's modes, so choosing the command before or after the
+        # (linear) fusion gives the same probabilities
+        "plan_prob": out["plan_score"].softmax(-1) * wp,
     }
 
 
@@ -37,11 +39,10 @@ def empty_fused(batch: int, ref: dict) -> dict:
 
 
 def select_command(plan: torch.Tensor, plan_prob: torch.Tensor, command: torch.Tensor):
-    """Pick the command's modes, renormalise their scores, and the best mode's trajectory."""
+    """Pick the command's modes and scores, and the best mode's trajectory."""
     b = plan.shape[0]
     rows = torch.arange(b, device=plan.device)
     modes = plan[rows, command]  # [B, M, S, 2]
-    prob = plan_prob[rows, command]
-    prob = prob / prob.sum(-1, keepdim=True).clamp(min=1e-12)
+    prob = plan_prob[rows, command]  # sums to 1: softmax per command, weights sum to 1
     best = prob.argmax(-1)
     return modes[rows, best], modes, prob
