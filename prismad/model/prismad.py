@@ -168,9 +168,6 @@ class PrismAD(nn.Module):
             "active_motion": active_m,
             "active_plan": active_p,
             "ego_token": ego_token,
-            # int64 [3] rows each expert received, as tensors (the ONNX export's ``expert_rows``)
-            "expert_rows": (torch.stack([torch.as_tensor(r, dtype=torch.long) for r in rows_run])
-                            if self.exporting else torch.tensor(self.expert_rows, dtype=torch.long)),
         }
         return outputs, new_state, aux
 
