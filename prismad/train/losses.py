@@ -1,0 +1,194 @@
+"""Training losses (SparseDrive's recipe at our scale).
+
+- detection: Hungarian matching per decoder layer (focal class cost + weighted box L1), focal
+  classification over all anchors, L1 on matched boxes, BCE on box quality (centerness, yawness);
+- map: the same with polyline L1 (either direction of a polyline is accepted);
+- motion: winner-takes-all over modes on matched agents (displacements relative to the agent)
+  + mode classification towards the winner;
+- planning: the command's modes, winner-takes-all + classification;
+- ego status: L1 auxiliary regression.
+
+Every term is returned separately so training can log it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+# Box-L1 weights over the 11 anchor dims: position counts twice, vz not at all (SparseDrive).
+BOX_WEIGHTS = torch.tensor([2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
+
+WEIGHTS = {
+    "det_cls": 2.0, "det_box": 0.25, "det_quality": 0.5,
+    "map_cls": 1.0, "map_line": 0.5,
+    "motion_reg": 0.2, "motion_cls": 0.2,
+    "plan_reg": 1.0, "plan_cls": 0.5, "ego_status": 0.2,
+}
+
+
+def sigmoid_focal_loss(logits, targets, alpha: float = 0.25, gamma: float = 2.0):
+    """Summed focal loss; ``targets`` is a one-hot (or all-zero) float tensor like ``logits``."""
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    a_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return (a_t * (1 - p_t) ** gamma * ce).sum()
+
+
+def _focal_class_cost(logits, labels, alpha=0.25, gamma=2.0):
+    """[N, G] matching cost of predicting class ``labels[g]`` with anchor n (DETR-style)."""
+    p = logits.sigmoid()[:, labels]
+    neg = (1 - alpha) * p**gamma * -(1 - p + 1e-8).log()
+    pos = alpha * (1 - p) ** gamma * -(p + 1e-8).log()
+    return pos - neg
+
+
+def hungarian(cost: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = linear_sum_assignment(cost.detach().cpu().numpy())
+    return rows, cols
+
+
+def _line_l1(pred, gt):
+    """[N, G] mean per-point L1 between polylines, the better of gt's two directions."""
+    fwd = (pred[:, None] - gt[None]).abs().mean((-1, -2))
+    rev = (pred[:, None] - gt.flip(-2)[None]).abs().mean((-1, -2))
+    return torch.minimum(fwd, rev)
+
+
+def _oriented_gt(pred, gt):
+    """gt polylines [K, P, 2] flipped where the reverse direction fits ``pred`` better."""
+    fwd = (pred - gt).abs().mean((-1, -2))
+    rev = (pred - gt.flip(-2)).abs().mean((-1, -2))
+    return torch.where((rev < fwd)[:, None, None], gt.flip(-2), gt)
+
+
+def detection_loss(layers, gt_boxes, gt_labels) -> tuple[dict, torch.Tensor]:
+    """layers: [(logits [B,N,C], anchor [B,N,11], quality [B,N,2] or None)] per decoder layer.
+
+    Returns the loss terms and the final layer's assignment [B, N] (gt index or -1).
+    """
+    b, n = layers[-1][0].shape[:2]
+    w = BOX_WEIGHTS.to(gt_boxes.device)
+    total = {"det_cls": 0.0, "det_box": 0.0, "det_quality": 0.0}
+    num_gt = max(int((gt_labels >= 0).sum()), 1)
+    assign = torch.full((b, n), -1, dtype=torch.long, device=gt_boxes.device)
+    for li, (logits, anchor, quality) in enumerate(layers):
+        targets = torch.zeros_like(logits)
+        box_l, q_l = logits.new_zeros(()), logits.new_zeros(())
+        for i in range(b):
+            valid = gt_labels[i] >= 0
+            g_box, g_lab = gt_boxes[i][valid], gt_labels[i][valid]
+            if g_lab.numel() == 0:
+                continue
+            with torch.no_grad():
+                cost = 2.0 * _focal_class_cost(logits[i], g_lab) + \
+                    0.25 * ((anchor[i][:, None] - g_box[None]).abs() * w).sum(-1)
+            r, c = hungarian(cost)
+            r_t, c_t = torch.as_tensor(r, device=logits.device), torch.as_tensor(c, device=logits.device)
+            targets[i, r_t, g_lab[c_t]] = 1.0
+            diff = (anchor[i, r_t] - g_box[c_t]).abs() * w
+            box_l = box_l + diff.sum()
+            if quality is not None:
+                centre = torch.exp(-(anchor[i, r_t, :3] - g_box[c_t, :3]).norm(dim=-1))
+                yaw_ok = ((anchor[i, r_t, 6:8] * g_box[c_t, 6:8]).sum(-1) > 0).float()
+                q_l = q_l + F.binary_cross_entropy_with_logits(
+                    quality[i, r_t], torch.stack([centre.detach(), yaw_ok], -1), reduction="sum")
+            if li == len(layers) - 1:
+                assign[i, r_t] = torch.nonzero(valid).squeeze(1)[c_t]
+        total["det_cls"] = total["det_cls"] + sigmoid_focal_loss(logits, targets) / num_gt
+        total["det_box"] = total["det_box"] + box_l / num_gt
+        total["det_quality"] = total["det_quality"] + q_l / num_gt
+    return total, assign
+
+
+def map_loss(layers, gt_lines, gt_labels) -> dict:
+    """layers: [(logits [B,M,3], anchor [B,M,P*2], None)]; gt_lines [B,G,P,2], labels -1 pad."""
+    b, m = layers[-1][0].shape[:2]
+    total = {"map_cls": 0.0, "map_line": 0.0}
+    num_gt = max(int((gt_labels >= 0).sum()), 1)
+    for logits, anchor, _ in layers:
+        pts = anchor.view(b, m, -1, 2)
+        targets = torch.zeros_like(logits)
+        line_l = logits.new_zeros(())
+        for i in range(b):
+            valid = gt_labels[i] >= 0
+            g_line, g_lab = gt_lines[i][valid], gt_labels[i][valid]
+            if g_lab.numel() == 0:
+                continue
+            with torch.no_grad():
+                cost = _focal_class_cost(logits[i], g_lab) + 0.5 * _line_l1(pts[i], g_line)
+            r, c = hungarian(cost)
+            r_t, c_t = torch.as_tensor(r, device=logits.device), torch.as_tensor(c, device=logits.device)
+            targets[i, r_t, g_lab[c_t]] = 1.0
+            gt = _oriented_gt(pts[i, r_t].detach(), g_line[c_t])
+            line_l = line_l + (pts[i, r_t] - gt).abs().mean((-1, -2)).sum()
+        total["map_cls"] = total["map_cls"] + sigmoid_focal_loss(logits, targets) / num_gt
+        total["map_line"] = total["map_line"] + line_l / num_gt
+    return total
+
+
+def winner_takes_all(pred, gt, mask):
+    """pred [..., M, S, 2], gt [..., S, 2], mask [..., S] -> (best mode [...], L1 of it [...]).
+
+    The winner minimises the masked mean L2 distance over steps.
+    """
+    m = mask.float()
+    dist = (pred - gt[..., None, :, :]).norm(dim=-1)  # [..., M, S]
+    denom = m.sum(-1).clamp(min=1.0)[..., None]
+    ade = (dist * m[..., None, :]).sum(-1) / denom
+    best = ade.argmin(-1)
+    chosen = torch.gather(pred, -3, best[..., None, None, None].expand(*best.shape, 1, *pred.shape[-2:])).squeeze(-3)
+    l1 = ((chosen - gt).abs().sum(-1) * m).sum(-1) / m.sum(-1).clamp(min=1.0)
+    return best, l1
+
+
+def _mode_cls(scores, best, probs: bool):
+    if probs:  # fused outputs are probabilities already
+        return F.nll_loss(scores.clamp(min=1e-9).log().flatten(0, -2), best.flatten(), reduction="none")
+    return F.cross_entropy(scores.flatten(0, -2), best.flatten(), reduction="none")
+
+
+def motion_loss(motion, motion_score, agent_index, agent_center, det_assign, gt_future, gt_future_mask,
+                gt_boxes, probs: bool = False) -> dict:
+    """motion [B,A,M,S,2] (ego frame), agent_index [B,A] into the detection instances,
+    det_assign [B,N] (gt index or -1), gt_future [B,G,S,2] ego-frame positions."""
+    gidx = torch.gather(det_assign, 1, agent_index)  # [B, A]
+    matched = gidx >= 0
+    if not bool(matched.any()):
+        zero = motion.sum() * 0.0
+        return {"motion_reg": zero, "motion_cls": zero}
+    safe = gidx.clamp(min=0)
+    fut = torch.gather(gt_future, 1, safe[..., None, None].expand(*safe.shape, *gt_future.shape[-2:]))
+    fmask = torch.gather(gt_future_mask, 1, safe[..., None].expand(*safe.shape, gt_future_mask.shape[-1]))
+    gt_centre = torch.gather(gt_boxes[..., :2], 1, safe[..., None].expand(*safe.shape, 2))
+    rel_pred = motion - agent_center[:, :, None, None]
+    rel_gt = fut - gt_centre[:, :, None]
+    fmask = fmask.bool() & matched[..., None]
+    has = fmask.any(-1)
+    best, l1 = winner_takes_all(rel_pred, rel_gt, fmask)
+    cls = _mode_cls(motion_score, best, probs).view_as(best)
+    n = has.float().sum().clamp(min=1.0)
+    return {"motion_reg": (l1 * has).sum() / n, "motion_cls": (cls * has).sum() / n}
+
+
+def plan_loss(plan, plan_score, command, gt_future, gt_mask, probs: bool = False) -> dict:
+    """plan [B,C,M,S,2] for every command, scores [B,C,M]; only the given command's modes learn."""
+    rows = torch.arange(plan.shape[0], device=plan.device)
+    modes, scores = plan[rows, command], plan_score[rows, command]
+    mask = gt_mask.bool()
+    has = mask.any(-1)
+    best, l1 = winner_takes_all(modes, gt_future, mask)
+    cls = _mode_cls(scores, best, probs)
+    n = has.float().sum().clamp(min=1.0)
+    return {"plan_reg": (l1 * has).sum() / n, "plan_cls": (cls * has).sum() / n}
+
+
+def status_loss(pred, gt) -> dict:
+    return {"ego_status": (pred - gt).abs().mean()}
+
+
+def weighted_total(terms: dict) -> torch.Tensor:
+    return sum(WEIGHTS.get(k.split("/")[-1], 1.0) * v for k, v in terms.items())
