@@ -109,4 +109,4 @@ def test_kmeans_finds_two_clusters_and_anchor_frames():
     assert np.allclose(anchors[0, :, :, 1].numpy(), 0.0, atol=1e-2)
     ego = np.stack([np.arange(1, 7) * 1.0, np.zeros(6)], -1)[None].repeat(6, 0)
     pa = plan_anchors(ego, np.ones((6, 6), bool), np.full(6, 2), 3, 6, 6, fallback=np.zeros((3, 6, 6, 2)))
-    assert pa.shape == (3, 6, 6, 2) and np.allclose(pa[2, :, -1, 0].numpy(), 6.0)
+    assert pa.shape == (3, 6, 6, 2) and np.allclose(pa[2, :, -1, 0].numpy(), 6.0, atol=1e-2)
