@@ -171,7 +171,9 @@ def test_stage2_runs_every_expert_with_its_own_outputs(xs_cfg):
     assert model.expert_rows == [2, 2, 2]
     assert aux["router_logits"] is None
     assert all(o is not None and o["plan"].shape[0] == 2 for o in aux["experts"])
-    assert all(p.requires_grad for p in model.parameters())
+    assert all(p.requires_grad for p in model.experts.parameters())
+    assert all(p.requires_grad for p in model.det_head.parameters())
+    assert not any(p.requires_grad for p in model.router.parameters())  # unused in stage 2
 
 
 def test_invalid_state_is_ignored_even_if_nan(xs_model, xs_cfg):

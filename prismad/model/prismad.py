@@ -15,7 +15,7 @@ from prismad.interface import state_specs
 from prismad.model.backbone import build_image_encoder
 from prismad.model.experts import PlanningExpert
 from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
-from prismad.model.layers import gather_rows
+from prismad.model.layers import gather_rows, inverse_4x4
 from prismad.model.partition import EgoEncoder, SemanticPartition
 from prismad.model.perception import SparseHead
 from prismad.model.router import Router, check_routing_inputs, gate, top_k_active
@@ -42,6 +42,7 @@ class PrismAD(nn.Module):
         self.register_buffer("motion_anchors", default_motion_anchors(cfg))
         self.register_buffer("plan_anchors", default_plan_anchors(cfg))
         self.stage = 3
+        self.fusion = "router"  # or "uniform": equal weights over the top-K (ablation)
         self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
         self.expert_rows = [0, 0, 0]  # rows each expert processed in the last forward
 
@@ -50,20 +51,26 @@ class PrismAD(nn.Module):
         return [self.encoder, self.det_head, self.map_head, self.ego_encoder, self.partition]
 
     def set_stage(self, stage: int) -> None:
-        """1: perception + base planner; 2: experts on their own losses, router off;
-        3: perception and experts frozen (batch-norm statistics too), router trained."""
+        """1: perception + base planner; 2: perception + experts on their own losses, router off;
+        3: perception and experts frozen (batch-norm statistics too), router trained.
+
+        Modules a stage does not use are frozen too, so distributed training sees no unused
+        parameters."""
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}")
         if stage == 1 and self.base_planner is None:
             raise ValueError("stage 1 needs a model built with with_base_planner=True")
         self.stage = stage
-        frozen = self.perception_modules() + list(self.experts) if stage == 3 else []
-        for module in self.modules():
-            for param in module.parameters(recurse=False):
-                param.requires_grad_(True)
-        for module in frozen:
+        trained = {
+            1: self.perception_modules() + [self.base_planner],
+            2: self.perception_modules() + list(self.experts),
+            3: [self.router],
+        }[stage]
+        for param in self.parameters():
+            param.requires_grad_(False)
+        for module in trained:
             for param in module.parameters():
-                param.requires_grad_(False)
+                param.requires_grad_(True)
         self.train(self.training)
 
     def train(self, mode: bool = True):
@@ -93,7 +100,10 @@ class PrismAD(nn.Module):
         valid = state["valid"]
         st = sanitize_state(state, valid)
         ego2world = inputs["ego2world"]
-        prev2cur = torch.linalg.solve(ego2world, st["ego2world"])  # inv(cur) @ prev
+        if self.exporting:  # ONNX has no solve: the same product by an elementwise 4x4 inverse
+            prev2cur = inverse_4x4(ego2world) @ st["ego2world"]
+        else:
+            prev2cur = torch.linalg.solve(ego2world, st["ego2world"])  # inv(cur) @ prev
         prev2cur = torch.where(valid[:, None, None], prev2cur, torch.eye(4, device=valid.device).expand_as(prev2cur))
         dt = torch.where(valid, inputs["dt"], torch.zeros_like(inputs["dt"]))
         ego_status = inputs["ego_status"]
@@ -121,6 +131,8 @@ class PrismAD(nn.Module):
         # 4. Router -> per-head top-K -> weights (stage 2: router off, all experts equal).
         if self.stage >= 3:
             logits, _ = self.router(ego_token, groups["det_tokens"], groups["map_tokens"], command, ego_status)
+            if self.fusion == "uniform":  # all logits equal: fixed tie-break order, equal weights
+                logits = torch.zeros_like(logits)
             active_m = top_k_active(logits[:, :3], top_k, expert_mask)
             active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
             w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)

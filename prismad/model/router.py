@@ -25,6 +25,7 @@ class Router(nn.Module):
         self.feature_fc = nn.Linear(2 * d, d)
         self.logits = mlp(d, h, 6, num_hidden=1)
         self.noise = nn.Linear(d, 6) if cfg.router.noisy_gating else None
+        self.use_noise = cfg.router.noisy_gating  # stage-3 "gating" ablation trains without it
 
     def forward(self, ego_token, det_tokens, map_tokens, command, ego_status):
         x_cmd = self.command_embed(command)[:, None]
@@ -36,7 +37,7 @@ class Router(nn.Module):
             query = self.norm(query + attn(query, kv))
         r = self.feature_fc(query.flatten(1))
         z = self.logits(r)
-        if self.training and self.noise is not None:
+        if self.training and self.noise is not None and self.use_noise:
             # z~ = z + eps * softplus(W_noise r): exploration noise, training only (Eq. 8)
             z = z + torch.randn_like(z) * F.softplus(self.noise(r))
         return z, r
