@@ -1,0 +1,136 @@
+"""Open-loop evaluation: run a planner through a split in sequence order, then score plans.
+
+``collect`` runs the model (temporal state carried along each scene) and keeps, per frame,
+the plan, the routing and the ground truth needed by the metrics. ``score`` turns plans into
+DESIGN §3 figures on any subset of frames, so the model, the baselines and the ablations are
+measured on exactly the same frames.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from prismad.config import EXPERT_NAMES
+from prismad.eval.metrics import OpenLoopMetrics, trajectory_collisions, valid_sample_mask
+from prismad.train.lanes import lane_schedule
+from prismad.train.trainer import collate
+
+PLAN_STEPS = 6
+
+
+def _mask_from_names(names: list[str] | None) -> list[bool]:
+    if not names:
+        return [True, True, True]
+    unknown = set(names) - set(EXPERT_NAMES)
+    if unknown:
+        raise ValueError(f"unknown expert(s) {sorted(unknown)}: choose from {list(EXPERT_NAMES)}")
+    return [n in names for n in EXPERT_NAMES]
+
+
+@torch.no_grad()
+def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, lanes: int = 8,
+            execution: str = "sparse", progress: bool = True, max_scenes: int | None = None) -> dict:
+    """Run ``model`` over ``dataset`` scene by scene; returns per-frame numpy arrays."""
+    mask = _mask_from_names(experts)
+    model.eval()
+    scenes = dataset.scene_frames[:max_scenes] if max_scenes else dataset.scene_frames
+    schedule = lane_schedule(scenes, lanes, seed=0, epoch=0, shuffle=False)
+    state = model.initial_state(lanes)
+    rec: dict[str, list] = {k: [] for k in ("index", "plan", "route_motion", "route_plan", "expert_active")}
+    rows_total = np.zeros(3, dtype=np.int64)
+    for slots in tqdm(schedule, desc="eval", disable=not progress, dynamic_ncols=True, leave=False):
+        lane_idx = torch.tensor([s.lane for s in slots])
+        batch = collate([dataset[s.index] for s in slots])
+        st = {k: v[lane_idx] for k, v in state.items()}
+        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
+        b = len(slots)
+        inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
+        inputs["top_k"] = torch.full((b,), top_k, dtype=torch.long)
+        inputs["expert_mask"] = torch.tensor([mask] * b)
+        out, new_state, _ = model(inputs, st, execution=execution)
+        rows_total += np.array(model.expert_rows)
+        for k, v in new_state.items():
+            state[k][lane_idx] = v
+        rec["index"].append(np.array([s.index for s in slots]))
+        for k in ("plan", "route_motion", "route_plan", "expert_active"):
+            rec[k].append(out[k].numpy())
+    result = {k: np.concatenate(v) for k, v in rec.items()}
+    order = np.argsort(result["index"], kind="stable")
+    result = {k: v[order] for k, v in result.items()}
+    result["expert_rows"] = rows_total
+    return result
+
+
+def ground_truth(dataset, indices) -> dict:
+    """The per-frame GT the open-loop metrics need, stacked for ``indices``."""
+    keys = ("gt_ego_future", "gt_ego_future_mask", "gt_agent_future", "gt_agent_future_yaw",
+            "gt_agent_future_mask", "gt_boxes", "gt_labels", "command", "ego_status")
+    items = [dataset.targets(i) if hasattr(dataset, "targets") else dataset[i] for i in indices]
+    out = {k: np.stack([np.asarray(it[k]) for it in items]) for k in keys}
+    for flag in ("must_slow", "turning"):
+        out[flag] = np.array([bool(it.get(flag, False)) for it in items])
+    return out
+
+
+def score(plans: np.ndarray, gt: dict, subset: np.ndarray | None = None) -> dict:
+    """DESIGN §3 L2 and collision of ``plans`` [N, 6, 2] on the frames in ``subset``."""
+    sel = np.ones(len(plans), bool) if subset is None else np.asarray(subset, bool)
+    boxes = gt["gt_boxes"][sel]
+    valid_agent = gt["gt_labels"][sel] >= 0
+    fut_mask = gt["gt_agent_future_mask"][sel][:, :, :PLAN_STEPS] & valid_agent[..., None]
+    sizes = np.exp(boxes[..., 3:5])  # length, width
+    m = OpenLoopMetrics()
+    m.update(plans[sel], gt["gt_ego_future"][sel], gt["gt_ego_future_mask"][sel],
+             gt["gt_agent_future"][sel][:, :, :PLAN_STEPS], gt["gt_agent_future_yaw"][sel][:, :, :PLAN_STEPS],
+             sizes, fut_mask)
+    res = m.compute()
+    keep = ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "collision_1s", "collision_2s", "collision_3s",
+            "collision_avg", "num_samples")
+    out = {k: (round(float(res[k]), 4) if k != "num_samples" else int(res[k])) for k in keep}
+    # counts, not only rates: frames whose plan collides at some step where the GT does not
+    args = (gt["gt_agent_future"][sel][:, :, :PLAN_STEPS], gt["gt_agent_future_yaw"][sel][:, :, :PLAN_STEPS],
+            sizes, fut_mask)
+    counted = valid_sample_mask(gt["gt_ego_future_mask"][sel])
+    hit = trajectory_collisions(plans[sel], *args) & ~trajectory_collisions(gt["gt_ego_future"][sel], *args)
+    out["frames_with_collision"] = int((hit.any(1) & counted).sum())
+    return out
+
+
+def score_all_subsets(plans: np.ndarray, gt: dict) -> dict:
+    return {
+        "all": score(plans, gt),
+        "must_slow": score(plans, gt, gt["must_slow"]) if gt["must_slow"].any() else None,
+        "turning": score(plans, gt, gt["turning"]) if gt["turning"].any() else None,
+    }
+
+
+def constant_velocity_plans(gt: dict) -> np.ndarray:
+    """Extrapolate the ego's current velocity (ego status [6:8], ego frame) for 3 s."""
+    v = gt["ego_status"][:, 6:8]
+    t = np.arange(1, PLAN_STEPS + 1) * 0.5
+    return v[:, None, :] * t[None, :, None]
+
+
+def routing_summary(records: dict, gt: dict) -> dict:
+    """Mean motion/planning weight per expert, overall and per scenario type."""
+    def mean_w(sel):
+        if not sel.any():
+            return None
+        return {
+            "motion": dict(zip(EXPERT_NAMES, np.round(records["route_motion"][sel].mean(0), 4).tolist())),
+            "planning": dict(zip(EXPERT_NAMES, np.round(records["route_plan"][sel].mean(0), 4).tolist())),
+            "executed_per_frame": round(float(records["expert_active"][sel].sum(1).mean()), 3),
+        }
+
+    n = len(records["plan"])
+    cmd = gt["command"]
+    return {
+        "all": mean_w(np.ones(n, bool)),
+        "must_slow": mean_w(gt["must_slow"]),
+        "turning": mean_w(gt["turning"]),
+        "command_left": mean_w(cmd == 1),
+        "command_right": mean_w(cmd == 0),
+        "command_straight": mean_w(cmd == 2),
+    }

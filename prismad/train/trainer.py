@@ -1,0 +1,268 @@
+"""Three-stage training (paper §II-D) with resume and optional DistributedDataParallel.
+
+Stage 1: perception + one base planner (SparseDrive protocol).
+Stage 2: the base planner is replaced by the three experts (each starts as a copy of it), each
+         trained on its own motion and planning losses, router off; perception keeps training.
+Stage 3: perception and experts frozen (batch-norm statistics too); the router learns from the
+         fused outputs with noisy top-K gating.
+
+Every stage writes ``OUT/stageN/`` (``model.safetensors`` + ``config.json``, and
+``train_state.pt`` with optimiser, RNG, lane states and position for an exact resume).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from prismad.checkpoint import load_model, save_checkpoint
+from prismad.config import EXPERT_NAMES, ModelConfig
+from prismad.model.prismad import PrismAD
+from prismad.train.lanes import lane_schedule
+from prismad.train.losses import (
+    detection_loss,
+    map_loss,
+    motion_loss,
+    plan_loss,
+    status_loss,
+    weighted_total,
+)
+
+TRAIN_STATE = "train_state.pt"
+
+
+@dataclass
+class StageConfig:
+    stage: int
+    epochs: int = 4
+    lanes: int = 8  # batch size: scenes advanced in parallel
+    lr: float = 1e-4
+    weight_decay: float = 1e-3
+    warmup_steps: int = 50
+    grad_clip: float = 10.0
+    seed: int = 0
+    train_top_k: int = 2  # stage 3: sparse top-K, as the paper trains it
+    noisy_gating: bool = True  # stage 3: False gives the "gating" ablation
+    checkpoint_every: int = 200  # steps
+    max_steps: int | None = None  # stop early (tests, smoke runs)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> bool:
+    """Join a ``torchrun`` process group when launched by it (gloo on CPU, NCCL on GPU)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
+        return dist.is_initialized()
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend=backend)
+    return True
+
+
+def collate(items: list[dict]) -> dict:
+    out = {}
+    for k in items[0]:
+        v = items[0][k]
+        if isinstance(v, torch.Tensor):
+            out[k] = torch.stack([it[k] for it in items])
+        elif isinstance(v, (int, float, bool)):
+            out[k] = torch.tensor([it[k] for it in items])
+    return out
+
+
+def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int) -> dict:
+    """Named loss terms of one batch for the given stage."""
+    terms = {}
+    if stage in (1, 2):
+        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], batch["gt_labels"])
+        terms.update(det_terms)
+        terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
+    else:
+        with torch.no_grad():  # perception is frozen: only the assignment is needed
+            _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
+    centre = out["agent_boxes"][..., :2]
+    args = (aux["agent_index"], centre, assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
+            batch["gt_boxes"])
+    plan_args = (batch["command"], batch["gt_ego_future"], batch["gt_ego_future_mask"])
+    if stage in (1, 2):
+        names = ["base"] if stage == 1 else list(EXPERT_NAMES)
+        for name, e in zip(names, aux["experts"]):
+            parts = {**motion_loss(e["motion"], e["motion_score"], *args),
+                     **plan_loss(e["plan"], e["plan_score"], *plan_args),
+                     **status_loss(e["ego_status"], batch["gt_ego_status"])}
+            terms.update({f"{name}/{k}": v for k, v in parts.items()})
+    else:
+        f = aux["fused"]
+        terms.update({f"fused/{k}": v for k, v in motion_loss(f["motion"], f["motion_prob"], *args, probs=True).items()})
+        terms.update({f"fused/{k}": v for k, v in plan_loss(f["plan"], f["plan_prob"], *plan_args, probs=True).items()})
+    return terms
+
+
+class Trainer:
+    def __init__(self, model_cfg: ModelConfig, train_set, out_dir: str | Path, sc: StageConfig,
+                 init_from: str | Path | None = None, val_fn=None, progress: bool = True):
+        self.sc = sc
+        self.data = train_set
+        self.out = Path(out_dir) / f"stage{sc.stage}"
+        self.rank, self.world = _dist_info()
+        self.progress = progress and self.rank == 0
+        self.val_fn = val_fn
+        torch.manual_seed(sc.seed)
+        self.model = self._build_model(model_cfg, init_from)
+        self.model.set_stage(sc.stage)
+        if sc.stage == 3:
+            self.model.router.use_noise = sc.noisy_gating and self.model.router.noise is not None
+            if self.model.router.noise is not None and not self.model.router.use_noise:
+                self.model.router.noise.requires_grad_(False)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(self.params, lr=sc.lr, weight_decay=sc.weight_decay)
+        self.ddp = None
+        if self.world > 1:
+            self.ddp = torch.nn.parallel.DistributedDataParallel(self.model)
+        self.step = 0
+        self.epoch = 0
+        self.pos = 0  # step within the epoch
+        self.lane_state = self.model.initial_state(sc.lanes)
+        self.history: list[dict] = []
+
+    def _build_model(self, cfg: ModelConfig, init_from) -> PrismAD:
+        stage = self.sc.stage
+        if stage == 1:
+            model = PrismAD(cfg, with_base_planner=True)
+            if init_from:  # e.g. anchors computed beforehand
+                model.load_state_dict(_load_partial(init_from, model), strict=False)
+            return model
+        if init_from is None:
+            raise ValueError(f"stage {stage} starts from the previous stage's checkpoint (--init)")
+        if stage == 2:
+            from prismad.checkpoint import load_state_dict, read_config
+
+            model = PrismAD(read_config(init_from), with_base_planner=True)
+            sd = load_state_dict(init_from)
+            model.load_state_dict(sd, strict=False)
+            if not any(k.startswith("base_planner.") for k in sd):
+                raise ValueError(f"{init_from}: not a stage-1 checkpoint (no base planner)")
+            model.init_experts_from_base()
+            return model
+        return load_model(init_from)
+
+    # -- resume ------------------------------------------------------------------------------
+    def save(self) -> None:
+        if self.rank != 0:
+            return
+        meta = {"stage": self.sc.stage, "step": self.step, "epoch": self.epoch,
+                "stage_config": asdict(self.sc), "history": self.history[-50:]}
+        save_checkpoint(self.model, self.out, meta=meta)
+        state = {
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step, "epoch": self.epoch, "pos": self.pos,
+            "rng": torch.get_rng_state(),
+            "lane_state": self.lane_state,
+        }
+        tmp = self.out / (TRAIN_STATE + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.out / TRAIN_STATE)
+
+    def try_resume(self) -> bool:
+        path = self.out / TRAIN_STATE
+        if not path.is_file():
+            return False
+        from prismad.checkpoint import load_state_dict
+
+        self.model.load_state_dict(load_state_dict(self.out), strict=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
+        torch.set_rng_state(state["rng"])
+        self.lane_state = state["lane_state"]
+        return True
+
+    # -- loop ---------------------------------------------------------------------------------
+    def _lr(self) -> float:
+        sc = self.sc
+        total = max(self.total_steps, 1)
+        if self.step < sc.warmup_steps:
+            return sc.lr * (self.step + 1) / sc.warmup_steps
+        return sc.lr * 0.5 * (1 + math.cos(math.pi * min(self.step / total, 1.0)))
+
+    def _steps_per_epoch(self) -> int:
+        return len(lane_schedule(self.data.scene_frames, self.sc.lanes, self.sc.seed, 0, self.rank, self.world))
+
+    def train_step(self, slots) -> dict:
+        lanes = torch.tensor([s.lane for s in slots])
+        batch = collate([self.data[s.index] for s in slots])
+        state = {k: v[lanes] for k, v in self.lane_state.items()}
+        state["valid"] = state["valid"] & ~torch.tensor([s.first for s in slots])
+        b = len(slots)
+        inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
+        inputs["top_k"] = torch.full((b,), self.sc.train_top_k if self.sc.stage == 3 else 3, dtype=torch.long)
+        inputs["expert_mask"] = torch.ones(b, 3, dtype=torch.bool)
+        self.model.train()
+        fwd = self.ddp if self.ddp is not None else self.model
+        out, new_state, aux = fwd(inputs, state)
+        terms = stage_losses(self.model, out, aux, batch, self.sc.stage)
+        loss = weighted_total(terms)
+        for g in self.optimizer.param_groups:
+            g["lr"] = self._lr()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.sc.grad_clip)
+        self.optimizer.step()
+        for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
+            self.lane_state[k][lanes] = v.detach()
+        return {"loss": float(loss), "grad_norm": float(grad_norm),
+                **{k: float(v) for k, v in terms.items()}}
+
+    def fit(self) -> dict:
+        sc = self.sc
+        per_epoch = self._steps_per_epoch()
+        self.total_steps = per_epoch * sc.epochs if sc.max_steps is None else min(per_epoch * sc.epochs, sc.max_steps)
+        bar = tqdm(total=self.total_steps, initial=self.step, desc=f"stage {sc.stage}",
+                   disable=not self.progress, dynamic_ncols=True)
+        t0 = time.time()
+        running: dict = {}
+        while self.epoch < sc.epochs and self.step < self.total_steps:
+            schedule = lane_schedule(self.data.scene_frames, sc.lanes, sc.seed, self.epoch, self.rank, self.world)
+            while self.pos < len(schedule) and self.step < self.total_steps:
+                logs = self.train_step(schedule[self.pos])
+                self.pos += 1
+                self.step += 1
+                for k, v in logs.items():
+                    running[k] = 0.9 * running.get(k, v) + 0.1 * v
+                bar.update(1)
+                bar.set_postfix(loss=f"{running['loss']:.3f}", lr=f"{self._lr():.1e}")
+                if self.step % 25 == 0:
+                    self.history.append({"step": self.step, **{k: round(v, 5) for k, v in running.items()}})
+                if self.step % sc.checkpoint_every == 0:
+                    self.save()
+            if self.pos >= len(schedule):
+                self.epoch += 1
+                self.pos = 0
+                if self.val_fn is not None and self.rank == 0:
+                    val = self.val_fn(self.model)
+                    self.history.append({"step": self.step, "epoch": self.epoch, "val": val})
+                    tqdm.write(f"stage {sc.stage} epoch {self.epoch}: val {json.dumps(val)}")
+                self.save()
+        bar.close()
+        self.save()
+        return {"stage": sc.stage, "steps": self.step, "seconds": round(time.time() - t0, 1),
+                "final": {k: round(v, 5) for k, v in running.items()}}
+
+
+def _load_partial(path, model) -> dict:
+    from prismad.checkpoint import load_state_dict
+
+    sd = load_state_dict(path)
+    own = model.state_dict()
+    return {k: v for k, v in sd.items() if k in own and own[k].shape == v.shape}
