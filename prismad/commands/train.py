@@ -1,0 +1,112 @@
+"""``prismad train``: the three-stage protocol on the synthetic world (or nuScenes)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from prismad.config import get_config
+
+# The tiny preset's schedule (the values the shipped checkpoint was trained with).
+TINY_DEFAULTS = {"lr": 1e-3, "epochs": (6, 6, 2)}
+
+
+def compute_anchors(model, dataset) -> dict:
+    """k-means motion/plan anchors from the training split, written into ``model``'s buffers."""
+    from prismad.train.anchors import motion_anchors, plan_anchors
+
+    cfg = model.cfg
+    p = cfg.planner
+    t = dataset.all_targets()
+    valid = t["gt_labels"] >= 0
+    mot = motion_anchors(t["gt_agent_future"][valid], t["gt_agent_future_mask"][valid], t["gt_boxes"][valid],
+                         t["gt_labels"][valid], cfg.num_det_classes, p.motion_modes, p.motion_steps,
+                         fallback=model.motion_anchors.numpy())
+    plan = plan_anchors(t["gt_ego_future"], t["gt_ego_future_mask"], t["command"], p.num_commands,
+                        p.plan_modes, p.plan_steps, fallback=model.plan_anchors.numpy())
+    with torch.no_grad():
+        model.motion_anchors.copy_(mot)
+        model.plan_anchors.copy_(plan)
+    return {"motion_classes_from_data": int(sum(
+        int(((t["gt_labels"] == c) & t["gt_agent_future_mask"].all(-1)).sum() >= p.motion_modes)
+        for c in range(cfg.num_det_classes)))}
+
+
+def _run(args) -> int:
+    from prismad.cli import UserError, write_json
+    from prismad.commands.data_access import open_split, val_callback
+    from prismad.train.trainer import StageConfig, Trainer, init_distributed
+
+    cfg = get_config(args.config)
+    if args.stage not in ("1", "2", "3", "all"):
+        raise UserError("--stage must be 1, 2, 3 or all")
+    stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
+    defaults = TINY_DEFAULTS if cfg.name in ("tiny", "xs") else {"lr": 1e-4, "epochs": (24, 24, 5)}
+    lr = args.lr if args.lr is not None else defaults["lr"]
+    distributed = init_distributed()
+    out = Path(args.out)
+    train_set = open_split(args.data, "train", cfg, args.num_scenes)
+    val_fn = val_callback(args.data, cfg, args.val_scenes) if args.val_scenes else None
+    init = Path(args.init) if args.init else None
+    report = {"config": cfg.name, "data": args.data, "lr": lr, "weight_decay": args.weight_decay,
+              "lanes": args.lanes, "seed": args.seed, "stages": []}
+    for stage in stages:
+        epochs = args.epochs if args.epochs is not None else defaults["epochs"][stage - 1]
+        sc = StageConfig(stage=stage, epochs=epochs, lanes=args.lanes, lr=lr, weight_decay=args.weight_decay,
+                         seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
+                         max_steps=args.max_steps, checkpoint_every=args.checkpoint_every)
+        if stage > 1 and init is None:
+            init = out / f"stage{stage - 1}"
+        if stage > 1 and not (init / "model.safetensors").is_file() and not init.is_file():
+            raise UserError(f"stage {stage} needs the stage-{stage - 1} checkpoint: {init} not found")
+        trainer = Trainer(cfg, train_set, out, sc, init_from=init if stage > 1 else None, val_fn=val_fn)
+        resumed = args.resume and trainer.try_resume()
+        if stage == 1 and not resumed:
+            report["anchors"] = compute_anchors(trainer.model, train_set)
+        t0 = time.time()
+        result = trainer.fit()
+        result.update({"resumed": bool(resumed), "wall_seconds": round(time.time() - t0, 1),
+                       "checkpoint": str(trainer.out)})
+        report["stages"].append(result)
+        init = None
+    if distributed:
+        torch.distributed.destroy_process_group()
+    final = out / f"stage{stages[-1]}"
+    report["final_checkpoint"] = str(final)
+    print(json.dumps({"final_checkpoint": str(final),
+                      "stages": [{k: s[k] for k in ("stage", "steps", "wall_seconds")} for s in report["stages"]]}))
+    write_json(args.json, report)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "train", help="train PrismAD (three stages)",
+        description="Train PrismAD with the paper's three-stage protocol: 1) perception + one "
+        "planner, 2) three semantic experts with their own losses (router off), 3) router only, "
+        "on fused outputs with noisy top-K gating. Writes OUT/stageN/ (safetensors + JSON "
+        "config) and resumes from there with --resume.")
+    p.add_argument("--config", default="tiny", help="preset (tiny, paper, xs) or config .json")
+    p.add_argument("--data", default="synthetic", help="'synthetic' or 'synthetic:CACHE_DIR' or 'nuscenes:ROOT'")
+    p.add_argument("--stage", default="all", help="1, 2, 3 or all")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1})")
+    p.add_argument("--epochs", type=int, help="epochs per stage (default: the config's schedule)")
+    p.add_argument("--lanes", type=int, default=8, help="batch size: scenes advanced in parallel")
+    p.add_argument("--lr", type=float, help="AdamW learning rate (paper 1e-4; tiny default 1e-3)")
+    p.add_argument("--weight-decay", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-top-k", type=int, default=2, choices=(1, 2, 3), help="stage-3 top-K")
+    p.add_argument("--fusion", default="noisy", choices=("noisy", "gating"),
+                   help="stage-3 gating with or without the learned noise")
+    p.add_argument("--num-scenes", type=int, help="training scenes (default: the whole split)")
+    p.add_argument("--val-scenes", type=int, default=0, help="validate on this many val scenes per epoch")
+    p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")
+    p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/stageN/train_state.pt")
+    p.add_argument("--json", metavar="PATH", help="write the training report as JSON")
+    p.set_defaults(func=_run)
+
