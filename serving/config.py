@@ -1,0 +1,160 @@
+"""Every option of ``prismad serve`` in one table (Triton-style named options).
+
+Each option has a command-line flag (``--max-batch-size``) and an environment variable
+(``PRISMAD_MAX_BATCH_SIZE``); the flag wins over the environment, the environment over the
+default. :func:`options_table` renders the table for the README and ``--help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ENV_PREFIX = "PRISMAD_"
+
+
+def _opt(default, help: str, choices=None):
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+@dataclass
+class ServingConfig:
+    # -- model -------------------------------------------------------------------------
+    model: str = _opt("", "checkpoint directory (torch) or .onnx file (onnx)")
+    backend: str = _opt("auto", "onnx, torch, or auto (onnx for a .onnx file or a directory "
+                        "holding model.onnx, else torch)", ("auto", "onnx", "torch"))
+    instances: int = _opt(1, "model instances, each with its own batcher worker; sequences "
+                          "are pinned to an instance by id")
+    threads: int = _opt(0, "thread budget shared by the model instances and the decode pool "
+                        "(0: the machine's cores)")
+    decode_workers: int = _opt(0, "image decode threads (0: a quarter of the budget, 1..8)")
+    fast_decode: bool = _opt(True, "JPEG decoding at 1/2, 1/4 or 1/8 size when the image is "
+                             "at least that much wider than the model input")
+    # -- network -----------------------------------------------------------------------
+    host: str = _opt("127.0.0.1", "bind address (loopback by default)")
+    port: int = _opt(8000, "TCP port")
+    api_key_file: str = _opt("", "file of API keys, one per line (`name:key` or `key`); "
+                             "empty: no authentication")
+    # -- dynamic batching --------------------------------------------------------------
+    max_batch_size: int = _opt(8, "most frames in one model call")
+    max_queue_delay_ms: float = _opt(5.0, "longest wait for more frames after the first "
+                                     "frame of a batch was queued")
+    max_queue_size: int = _opt(64, "frames waiting for a batch; beyond it requests get 503 "
+                               "with Retry-After")
+    request_timeout_s: float = _opt(30.0, "deadline of a frame from arrival (504 after it; "
+                                    "a frame may ask for less with timeout_ms)")
+    # -- sequences ---------------------------------------------------------------------
+    sequence_idle_timeout_s: float = _opt(60.0, "a sequence without frames for this long "
+                                          "is evicted")
+    sequence_max_gap_s: float = _opt(5.0, "a frame further than this from its sequence's "
+                                     "previous frame restarts the sequence (state_reset)")
+    max_sequences_per_key: int = _opt(1024, "live sequences per API key (429 beyond)")
+    # -- limits ------------------------------------------------------------------------
+    max_frame_body_mb: float = _opt(32.0, "body limit of POST /v1/plan (413 beyond)")
+    max_batch_body_mb: float = _opt(256.0, "body limit of POST /v1/plan/batch")
+    max_frames_per_request: int = _opt(64, "frames in one POST /v1/plan/batch")
+    # -- operations --------------------------------------------------------------------
+    warmup: bool = _opt(True, "run the model at batch 1 and max-batch-size before /readyz "
+                        "turns ready")
+    graceful_shutdown_s: float = _opt(30.0, "on SIGTERM, time in-flight requests get to finish")
+    log_level: str = _opt("info", "debug, info, warning or error",
+                          ("debug", "info", "warning", "error"))
+
+    def validate(self) -> "ServingConfig":
+        positive = ["instances", "port", "max_batch_size", "max_queue_size",
+                    "max_sequences_per_key", "max_frames_per_request"]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
+        for name in ["max_queue_delay_ms", "threads", "decode_workers"]:
+            if getattr(self, name) < 0:
+                raise ValueError(f"{flag(name)} must not be negative")
+        for name in ["request_timeout_s", "sequence_idle_timeout_s", "sequence_max_gap_s",
+                     "max_frame_body_mb", "max_batch_body_mb"]:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{flag(name)} must be positive")
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            if choices and getattr(self, f.name) not in choices:
+                raise ValueError(f"{flag(f.name)} must be one of {', '.join(choices)}")
+        return self
+
+    # -- derived -----------------------------------------------------------------------
+    def resolved_backend(self) -> str:
+        if self.backend != "auto":
+            return self.backend
+        p = Path(self.model)
+        if p.suffix == ".onnx" or (p.is_dir() and (p / "model.onnx").is_file()):
+            return "onnx"
+        return "torch"
+
+    def thread_budget(self) -> dict:
+        """How the cores are split: decode pool + per-instance model threads."""
+        total = self.threads or os.cpu_count() or 1
+        decode = self.decode_workers or min(8, max(1, total // 4))
+        per_instance = max(1, (total - decode) // self.instances)
+        return {"total": total, "decode_workers": decode, "instances": self.instances,
+                "threads_per_instance": per_instance}
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def env_name(name: str) -> str:
+    return ENV_PREFIX + name.upper()
+
+
+def _parse(f: dataclasses.Field, text: str):
+    kind = type(f.default)
+    if kind is bool:
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{env_name(f.name)}: expected true/false, got {text!r}")
+    try:
+        return kind(text)
+    except ValueError:
+        raise ValueError(f"{env_name(f.name)}: expected {kind.__name__}, got {text!r}") from None
+
+
+def from_env(environ=None, **overrides) -> ServingConfig:
+    """Defaults, then ``PRISMAD_*`` variables, then ``overrides`` (not None)."""
+    environ = os.environ if environ is None else environ
+    values = {}
+    for f in dataclasses.fields(ServingConfig):
+        if env_name(f.name) in environ:
+            values[f.name] = _parse(f, environ[env_name(f.name)])
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return ServingConfig(**values).validate()
+
+
+def add_arguments(parser) -> None:
+    """One flag per option; defaults come from the environment at parse time (None here)."""
+    for f in dataclasses.fields(ServingConfig):
+        help_text = f"{f.metadata['help']} [env {env_name(f.name)}, default {f.default!r}]"
+        if isinstance(f.default, bool):
+            parser.add_argument(flag(f.name), dest=f.name, default=None,
+                                action=argparse.BooleanOptionalAction, help=help_text)
+        else:
+            parser.add_argument(flag(f.name), dest=f.name, default=None, type=type(f.default),
+                                choices=f.metadata.get("choices"), help=help_text)
+
+
+def from_args(args, environ=None) -> ServingConfig:
+    names = [f.name for f in dataclasses.fields(ServingConfig)]
+    return from_env(environ, **{n: getattr(args, n, None) for n in names})
+
+
+def options_table() -> str:
+    """Markdown table of every option (README)."""
+    rows = ["| flag | environment | default | meaning |", "|---|---|---|---|"]
+    for f in dataclasses.fields(ServingConfig):
+        rows.append(f"| `{flag(f.name)}` | `{env_name(f.name)}` | `{f.default!r}` | "
+                    f"{f.metadata['help']} |")
+    return "\n".join(rows)

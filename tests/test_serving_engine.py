@@ -1,0 +1,368 @@
+"""The batcher and sequence manager without HTTP: batching, backpressure, sequence rules."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from prismad.planner import TorchPlanner
+from serving.engine import FRAME_INPUTS, Engine, EngineOptions, FrameRequest
+from serving.errors import (DeadlineExceeded, InvalidFrame, Overloaded, StaleFrame,
+                            TooManySequences)
+from tests.conftest import make_inputs
+
+ATOL = 1e-4  # batched vs single-row float noise of the CPU kernels
+
+
+class RecordingPlanner:
+    """Wraps a planner: records batch sizes, can hold a call until released, can fail rows."""
+
+    def __init__(self, inner, gate: threading.Event | None = None, poison: float | None = None):
+        self.inner, self.gate, self.poison = inner, gate, poison
+        self.cfg, self.model_id, self.backend = inner.cfg, inner.model_id, inner.backend
+        self.expert_names = inner.expert_names
+        self.batch_sizes: list[int] = []
+        self.entered = threading.Event()
+
+    def initial_state(self, batch):
+        return self.inner.initial_state(batch)
+
+    def plan(self, inputs, state):
+        self.batch_sizes.append(int(inputs["images"].shape[0]))
+        self.entered.set()
+        if self.gate is not None:
+            assert self.gate.wait(10)
+        if self.poison is not None and (inputs["ego_status"][:, 0] == self.poison).any():
+            raise ValueError("poisoned row")
+        return self.inner.plan(inputs, state)
+
+
+@pytest.fixture(scope="module")
+def planner(xs_model):
+    return TorchPlanner(xs_model)
+
+
+def frames(cfg, n, seed=0):
+    batch = {k: v.numpy() for k, v in make_inputs(cfg, n, seed=seed).items()}
+    return [{k: batch[k][i] for k in FRAME_INPUTS} for i in range(n)]
+
+
+def direct(planner, row, state=None, dt=0.0):
+    """The planner called on one frame, as the engine should."""
+    inputs = {k: np.asarray(v)[None] for k, v in row.items()}
+    inputs["dt"] = np.array([dt], np.float32)
+    state = planner.initial_state(1) if state is None else dict(state)
+    return planner.plan(inputs, state)
+
+
+def run_alone(planner, rows, timestamps):
+    """A sequence run frame by frame with the state threaded by hand (the reference)."""
+    outs, state, prev = [], None, None
+    for row, ts in zip(rows, timestamps):
+        dt = 0.0 if prev is None else (ts - prev) / 1e6
+        out, state = direct(planner, row, state, dt)
+        outs.append(out)
+        prev = ts
+    return outs
+
+
+def assert_same(result_outputs, ref_outputs, row=0):
+    for name in ("plan", "plan_mode_scores", "route_motion", "route_plan", "agent_boxes"):
+        np.testing.assert_allclose(result_outputs[name], ref_outputs[name][row], atol=ATOL,
+                                   err_msg=name)
+    np.testing.assert_array_equal(result_outputs["expert_active"], ref_outputs["expert_active"][row])
+
+
+def make_engine(planners, **opts):
+    return Engine(planners, EngineOptions(**opts)).start()
+
+
+def test_concurrent_frames_form_one_batch_with_per_row_results(planner, xs_cfg):
+    rec = RecordingPlanner(planner)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=300)
+    try:
+        rows = frames(xs_cfg, 5)
+        futs = [engine.submit(FrameRequest(inputs=r)) for r in rows]
+        results = [f.result(10) for f in futs]
+    finally:
+        engine.stop()
+    assert rec.batch_sizes == [5]  # one planner call for the five frames
+    assert engine.calls == [1]
+    for row, res in zip(rows, results):
+        assert res.batch_size == 5 and not res.state_valid
+        assert_same(res.outputs, direct(planner, row)[0])
+    # different inputs, different answers: a mix-up between rows would show
+    assert not np.allclose(results[0].outputs["plan"], results[1].outputs["plan"])
+
+
+def test_max_batch_size_is_respected(planner, xs_cfg):
+    gate = threading.Event()
+    rec = RecordingPlanner(planner, gate=gate)
+    engine = make_engine(rec, max_batch_size=3, max_queue_delay_ms=50)
+    try:
+        rows = frames(xs_cfg, 8, seed=1)
+        first = engine.submit(FrameRequest(inputs=rows[0]))
+        assert rec.entered.wait(5)  # the worker holds a batch of one; the rest queue up
+        futs = [engine.submit(FrameRequest(inputs=r)) for r in rows[1:]]
+        gate.set()
+        results = [f.result(10) for f in [first] + futs]
+    finally:
+        engine.stop()
+    assert rec.batch_sizes[0] == 1 and max(rec.batch_sizes) == 3
+    assert sum(rec.batch_sizes) == 8 and rec.batch_sizes[1:] == [3, 3, 1]
+    for row, res in zip(rows, results):
+        assert_same(res.outputs, direct(planner, row)[0])
+
+
+def test_full_queue_rejects_at_once_and_accepted_frames_complete(planner, xs_cfg):
+    gate = threading.Event()
+    rec = RecordingPlanner(planner, gate=gate)
+    engine = make_engine(rec, max_batch_size=2, max_queue_delay_ms=0, max_queue_size=3)
+    try:
+        rows = frames(xs_cfg, 6, seed=2)
+        accepted = [engine.submit(FrameRequest(inputs=rows[0]))]
+        assert rec.entered.wait(5)
+        accepted += [engine.submit(FrameRequest(inputs=r)) for r in rows[1:4]]
+        assert engine.queue_depth == 3
+        t0 = time.perf_counter()
+        with pytest.raises(Overloaded) as err:
+            engine.submit(FrameRequest(inputs=rows[4]))
+        assert time.perf_counter() - t0 < 0.1
+        assert err.value.status == 503 and "Retry-After" in err.value.headers
+        gate.set()
+        results = [f.result(10) for f in accepted]
+    finally:
+        engine.stop()
+    for row, res in zip(rows, results):
+        assert_same(res.outputs, direct(planner, row)[0])
+
+
+def test_sequence_frames_run_in_order_one_per_batch(planner, xs_cfg):
+    gate = threading.Event()
+    rec = RecordingPlanner(planner, gate=gate)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=100)
+    rows = frames(xs_cfg, 3, seed=3)
+    ts = [1_000_000, 1_500_000, 2_000_000]
+    try:
+        busy = engine.submit(FrameRequest(inputs=rows[0]))  # holds the worker
+        assert rec.entered.wait(5)
+        # submitted out of order while they wait: the engine applies them by timestamp
+        order = [2, 0, 1]
+        futs = {i: engine.submit(FrameRequest(inputs=rows[i], sequence_id="a", timestamp_us=ts[i],
+                                              sequence_start=(i == 0))) for i in order}
+        gate.set()
+        busy.result(10)
+        results = [futs[i].result(10) for i in range(3)]
+    finally:
+        engine.stop()
+    assert rec.batch_sizes == [1, 1, 1, 1]  # never two frames of one sequence in a batch
+    ref = run_alone(planner, rows, ts)
+    for res, r in zip(results, ref):
+        assert_same(res.outputs, r)
+    assert [r.state_valid for r in results] == [False, True, True]
+    assert results[1].dt_s == pytest.approx(0.5)
+    # history matters: the second frame differs from the same frame planned without state
+    assert not np.allclose(results[1].outputs["plan"], direct(planner, rows[1])[0]["plan"][0],
+                           atol=1e-6)
+
+
+def test_interleaved_sequences_keep_their_own_state(planner, xs_cfg):
+    engine = make_engine(RecordingPlanner(planner), max_batch_size=4, max_queue_delay_ms=20)
+    rows = {"a": frames(xs_cfg, 4, seed=4), "b": frames(xs_cfg, 4, seed=5)}
+    ts = [0, 500_000, 1_000_000, 1_400_000]
+    try:
+        futs = {s: [] for s in rows}
+        threads = []
+
+        def client(s):
+            for i in range(4):
+                f = engine.submit(FrameRequest(inputs=rows[s][i], sequence_id=s, timestamp_us=ts[i],
+                                               sequence_start=(i == 0)))
+                futs[s].append(f)
+                f.result(10)  # a client waits for each answer before sending the next frame
+
+        for s in rows:
+            threads.append(threading.Thread(target=client, args=(s,)))
+            threads[-1].start()
+        for t in threads:
+            t.join(20)
+    finally:
+        engine.stop()
+    for s in rows:
+        ref = run_alone(planner, rows[s], ts)
+        for f, r in zip(futs[s], ref):
+            assert_same(f.result().outputs, r)
+
+
+def test_stale_frame_409_and_same_timestamp_replays(planner, xs_cfg):
+    engine = make_engine(planner, max_queue_delay_ms=0)
+    rows = frames(xs_cfg, 3, seed=6)
+    try:
+        first = engine.submit(FrameRequest(inputs=rows[0], sequence_id="s", timestamp_us=2_000_000,
+                                           sequence_start=True)).result(10)
+        with pytest.raises(StaleFrame) as err:
+            engine.submit(FrameRequest(inputs=rows[1], sequence_id="s",
+                                       timestamp_us=1_500_000)).result(10)
+        assert err.value.status == 409 and "timestamp_us" in str(err.value)
+        again = engine.submit(FrameRequest(inputs=rows[2], sequence_id="s",
+                                           timestamp_us=2_000_000)).result(10)
+        assert again.replayed
+        np.testing.assert_array_equal(again.outputs["plan"], first.outputs["plan"])
+        # neither the stale frame nor the replay advanced the state
+        nxt = engine.submit(FrameRequest(inputs=rows[1], sequence_id="s",
+                                         timestamp_us=2_500_000)).result(10)
+    finally:
+        engine.stop()
+    ref = run_alone(planner, [rows[0], rows[1]], [2_000_000, 2_500_000])
+    assert_same(nxt.outputs, ref[1])
+
+
+def test_eviction_gap_and_end_reset_the_sequence(planner, xs_cfg):
+    now = [100.0]
+    engine = Engine(planner, EngineOptions(max_queue_delay_ms=0, sequence_idle_timeout_s=10,
+                                           sequence_max_gap_s=2.0), clock=lambda: now[0]).start()
+    rows = frames(xs_cfg, 2, seed=7)
+
+    def send(ts, **kw):
+        return engine.submit(FrameRequest(inputs=rows[ts % 2], sequence_id="e", timestamp_us=ts,
+                                          **kw)).result(10)
+
+    try:
+        assert not send(0, sequence_start=True).state_reset
+        assert engine.active_sequences == 1
+        assert engine.evict_idle() == 0
+        now[0] += 11
+        assert engine.evict_idle() == 1 and engine.active_sequences == 0
+        res = send(500_000)
+        assert res.state_reset and res.reset_reason == "unknown_sequence" and not res.state_valid
+        res = send(3_000_000)  # 2.5 s after the previous frame: over the gap
+        assert res.state_reset and res.reset_reason == "gap"
+        res = send(3_500_000, sequence_end=True)
+        assert res.state_valid and not res.state_reset
+        assert engine.active_sequences == 0  # released on sequence_end
+        send(4_000_000, sequence_start=True)
+        assert engine.end_sequence("", "e") and engine.active_sequences == 0
+        assert not engine.end_sequence("", "e")
+    finally:
+        engine.stop()
+
+
+def test_bad_frames_are_refused_naming_the_field(planner, xs_cfg):
+    engine = make_engine(planner)
+    row = frames(xs_cfg, 1)[0]
+    cases = {
+        "top_k": dict(row, top_k=np.int64(4)),
+        "interaction": dict(row, expert_mask=np.array([False, True, True])),
+        "allows no expert": dict(row, expert_mask=np.zeros(3, bool)),
+        "ego2world": dict(row, ego2world=np.full((4, 4), np.nan, np.float32)),
+        "ego2img": dict(row, ego2img=np.zeros((5, 4, 4), np.float32)),
+        "command": dict(row, command=np.int64(7)),
+    }
+    try:
+        for needle, bad in cases.items():
+            with pytest.raises(InvalidFrame, match=needle):
+                engine.submit(FrameRequest(inputs=bad))
+        with pytest.raises(InvalidFrame, match="timestamp_us"):
+            engine.submit(FrameRequest(inputs=row, sequence_id="x"))
+        engine.submit(FrameRequest(inputs=row)).result(10)  # still serving
+    finally:
+        engine.stop()
+
+
+def test_a_row_that_breaks_the_batch_fails_alone(planner, xs_cfg):
+    rec = RecordingPlanner(planner, poison=999.0)
+    engine = make_engine(rec, max_batch_size=4, max_queue_delay_ms=200)
+    rows = frames(xs_cfg, 4, seed=8)
+    rows[2] = dict(rows[2], ego_status=np.full(10, 999.0, np.float32))
+    try:
+        futs = [engine.submit(FrameRequest(inputs=r)) for r in rows]
+        for i, f in enumerate(futs):
+            if i == 2:
+                with pytest.raises(InvalidFrame, match="poisoned"):
+                    f.result(10)
+            else:
+                assert_same(f.result(10).outputs, direct(planner, rows[i])[0])
+    finally:
+        engine.stop()
+    assert rec.batch_sizes[0] == 4
+
+
+def test_deadline_in_queue_and_late_frames_do_not_advance_state(planner, xs_cfg):
+    gate = threading.Event()
+    rec = RecordingPlanner(planner, gate=gate)
+    engine = make_engine(rec, max_queue_delay_ms=0)
+    rows = frames(xs_cfg, 3, seed=9)
+    try:
+        engine.submit(FrameRequest(inputs=rows[0], sequence_id="d", timestamp_us=0,
+                                   sequence_start=True))
+        assert rec.entered.wait(5)
+        gate.set()
+        time.sleep(0.2)
+        gate.clear()
+        rec.entered.clear()
+        late = engine.submit(FrameRequest(inputs=rows[1], sequence_id="d", timestamp_us=500_000,
+                                          timeout_s=0.2))
+        assert rec.entered.wait(5)
+        queued = engine.submit(FrameRequest(inputs=rows[2], timeout_s=0.1))
+        with pytest.raises(DeadlineExceeded):
+            queued.result(5)  # expired while waiting for the worker
+        time.sleep(0.2)
+        gate.set()
+        with pytest.raises(DeadlineExceeded):
+            late.result(5)  # finished after its deadline: no answer, no state change
+        res = engine.submit(FrameRequest(inputs=rows[1], sequence_id="d",
+                                         timestamp_us=500_000)).result(10)
+        assert not res.replayed
+    finally:
+        engine.stop()
+    assert_same(res.outputs, run_alone(planner, rows[:2], [0, 500_000])[1])
+
+
+def test_live_sequences_are_capped_per_key(planner, xs_cfg):
+    engine = make_engine(planner, max_sequences_per_key=2, max_queue_delay_ms=0)
+    row = frames(xs_cfg, 1)[0]
+    try:
+        for sid in ("1", "2"):
+            engine.submit(FrameRequest(inputs=row, sequence_id=sid, owner="k1", timestamp_us=0,
+                                       sequence_start=True)).result(10)
+        with pytest.raises(TooManySequences):
+            engine.submit(FrameRequest(inputs=row, sequence_id="3", owner="k1", timestamp_us=0))
+        # another key has its own budget and its own namespace
+        engine.submit(FrameRequest(inputs=row, sequence_id="1", owner="k2", timestamp_us=0,
+                                   sequence_start=True)).result(10)
+        assert engine.has_sequence("k2", "1") and engine.has_sequence("k1", "1")
+    finally:
+        engine.stop()
+
+
+def test_instances_pin_sequences_and_share_stateless_frames(planner, xs_cfg):
+    recs = [RecordingPlanner(planner), RecordingPlanner(planner)]
+    engine = make_engine(recs, max_batch_size=4, max_queue_delay_ms=5)
+    seqs = {f"s{i}": frames(xs_cfg, 2, seed=20 + i) for i in range(4)}
+    try:
+        futs = {s: [engine.submit(FrameRequest(inputs=r[0], sequence_id=s, timestamp_us=0,
+                                               sequence_start=True))] for s, r in seqs.items()}
+        for s, r in seqs.items():
+            futs[s].append(engine.submit(FrameRequest(inputs=r[1], sequence_id=s,
+                                                      timestamp_us=500_000)))
+        for s, r in seqs.items():
+            ref = run_alone(planner, r, [0, 500_000])
+            got = [f.result(10) for f in futs[s]]
+            assert len({g.instance for g in got}) == 1  # pinned
+            for g, o in zip(got, ref):
+                assert_same(g.outputs, o)
+    finally:
+        engine.stop()
+    assert sum(engine.calls) == sum(len(r.batch_sizes) for r in recs)
+
+
+def test_stop_drains_accepted_frames(planner, xs_cfg):
+    engine = make_engine(planner, max_queue_delay_ms=0)
+    futs = [engine.submit(FrameRequest(inputs=r)) for r in frames(xs_cfg, 6, seed=10)]
+    engine.stop(drain=True)
+    assert all(f.done() and f.exception() is None for f in futs)
+    with pytest.raises(Overloaded):
+        engine.submit(FrameRequest(inputs=frames(xs_cfg, 1)[0]))
