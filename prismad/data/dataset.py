@@ -1,0 +1,320 @@
+"""PyTorch datasets of the synthetic world, its on-disk cache, and sequence samplers.
+
+One sample is one frame: the model inputs of DESIGN §4 (without the batch dimension) plus
+targets. Inputs: ``images`` uint8 [6, H, W, 3], ``ego2img`` float32 [6, 4, 4], ``command``
+int64 [], ``ego_status`` float32 [10], ``ego2world`` float32 [4, 4], ``dt`` float32 []
+(0 on a sequence's first frame). Bookkeeping: ``scene_index``, ``frame_index`` int64 [],
+``is_first`` bool [], ``timestamp`` int64 [] (microseconds). Targets (padded, with masks):
+``gt_boxes`` [NMAX, 11] in the model's anchor encoding (x, y, z, log l, log w, log h, sin yaw,
+cos yaw, vx, vy, vz), ``gt_labels`` [NMAX] (-1 pad), ``gt_instance_ids`` [NMAX] (-1 pad),
+``gt_agent_future`` [NMAX, 12, 2] (absolute positions in the current ego frame),
+``gt_agent_future_yaw`` [NMAX, 12], ``gt_agent_future_mask`` [NMAX, 12], ``gt_map_polylines``
+[MMAX, 20, 2], ``gt_map_labels`` [MMAX] (-1 pad), ``gt_ego_future`` [6, 2],
+``gt_ego_future_yaw`` [6], ``gt_ego_future_mask`` [6], ``gt_ego_status`` [10].
+Future collision boxes of agent n at step t are (gt_agent_future[n, t], exp(gt_boxes[n, 3:5]),
+gt_agent_future_yaw[n, t]).
+
+Temporal training: :class:`SceneBatchSampler` runs B scenes in parallel lanes (batch row r is
+always lane r, advancing one frame per batch). A consumer carries the model state per row and
+treats a row whose ``is_first`` is True as a new sequence (``state_valid = ~is_first``). All
+scenes have the same length, so lanes switch scenes together; the last group of an epoch can
+be smaller (rows 0..b-1 keep their lanes; slice the carried state to the batch size).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from prismad.config import BOX_DIM, ModelConfig
+from prismad.data.groundtruth import frame_ground_truth
+from prismad.data.render import SceneCamera
+from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, load_split_scene
+
+NMAX = 96  # boxes per frame kept (nearest first)
+MMAX = 64  # map polylines per frame kept (nearest first)
+CACHE_VERSION = 1
+
+INPUT_KEYS = ("images", "ego2img", "command", "ego_status", "ego2world", "dt")
+
+
+def encode_boxes(boxes: np.ndarray) -> np.ndarray:
+    """(N, 9) x, y, z, l, w, h, yaw, vx, vy -> (N, 11) anchor encoding of DESIGN §1."""
+    out = np.zeros((len(boxes), BOX_DIM), np.float32)
+    out[:, 0:3] = boxes[:, 0:3]
+    out[:, 3:6] = np.log(np.maximum(boxes[:, 3:6], 1e-3))
+    out[:, 6] = np.sin(boxes[:, 6])
+    out[:, 7] = np.cos(boxes[:, 6])
+    out[:, 8:10] = boxes[:, 7:9]
+    return out
+
+
+def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.ndarray]:
+    """Padded fixed-size targets from :func:`frame_ground_truth` output."""
+    n = len(gt["boxes"])
+    order = np.argsort(np.hypot(gt["boxes"][:, 0], gt["boxes"][:, 1]))[:nmax] if n else np.zeros(0, int)
+    k = len(order)
+    t = {
+        "gt_boxes": np.zeros((nmax, BOX_DIM), np.float32),
+        "gt_labels": np.full(nmax, -1, np.int64),
+        "gt_instance_ids": np.full(nmax, -1, np.int64),
+        "gt_agent_future": np.zeros((nmax, 12, 2), np.float32),
+        "gt_agent_future_yaw": np.zeros((nmax, 12), np.float32),
+        "gt_agent_future_mask": np.zeros((nmax, 12), bool),
+        "gt_map_polylines": np.zeros((mmax, 20, 2), np.float32),
+        "gt_map_labels": np.full(mmax, -1, np.int64),
+    }
+    if k:
+        t["gt_boxes"][:k] = encode_boxes(gt["boxes"][order])
+        t["gt_labels"][:k] = gt["labels"][order]
+        t["gt_instance_ids"][:k] = gt["instance_ids"][order]
+        t["gt_agent_future"][:k] = gt["agent_future"][order]
+        t["gt_agent_future_yaw"][:k] = gt["agent_future_yaw"][order]
+        t["gt_agent_future_mask"][:k] = gt["agent_future_mask"][order]
+    m = len(gt["map_polylines"])
+    if m:
+        dist = np.abs(gt["map_polylines"]).max(-1).min(-1)
+        morder = np.argsort(dist, kind="stable")[:mmax]
+        t["gt_map_polylines"][:len(morder)] = gt["map_polylines"][morder]
+        t["gt_map_labels"][:len(morder)] = gt["map_labels"][morder]
+    t["gt_ego_future"] = gt["ego_future"].astype(np.float32)
+    t["gt_ego_future_yaw"] = gt["ego_future_yaw"].astype(np.float32)
+    t["gt_ego_future_mask"] = gt["ego_future_mask"].astype(bool)
+    t["gt_ego_status"] = gt["ego_status"].astype(np.float32)
+    return t
+
+
+def frame_inputs(gt: dict, images: np.ndarray, ego2img: np.ndarray, scene_index: int,
+                 frame_index: int, prev_timestamp: int | None) -> dict[str, np.ndarray]:
+    dt = 0.0 if prev_timestamp is None else (int(gt["timestamp"]) - int(prev_timestamp)) / 1e6
+    return {
+        "images": images,
+        "ego2img": ego2img.astype(np.float32),
+        "command": np.int64(gt["command"]),
+        "ego_status": gt["ego_status"].astype(np.float32),
+        "ego2world": gt["ego2world"].astype(np.float32),
+        "dt": np.float32(dt),
+        "scene_index": np.int64(scene_index),
+        "frame_index": np.int64(frame_index),
+        "is_first": np.bool_(frame_index == 0),
+        "timestamp": np.int64(gt["timestamp"]),
+    }
+
+
+def _to_torch(sample: dict) -> dict:
+    return {k: torch.from_numpy(np.asarray(v)) if not isinstance(v, torch.Tensor) else v
+            for k, v in sample.items()}
+
+
+def split_size(split: str, num_scenes: int | None) -> int:
+    if split == "turning":
+        return TURNING_SCENES if num_scenes is None else int(num_scenes)
+    if num_scenes is None or num_scenes <= 0:
+        raise ValueError("num_scenes must be a positive integer")
+    return int(num_scenes)
+
+
+class _SequenceDataset(Dataset):
+    frames_per_scene = SCENE_SAMPLES
+    num_scenes: int
+
+    def __len__(self) -> int:
+        return self.num_scenes * self.frames_per_scene
+
+    def index(self, scene: int, frame: int) -> int:
+        return scene * self.frames_per_scene + frame
+
+    def locate(self, idx: int) -> tuple[int, int]:
+        if not 0 <= idx < len(self):
+            raise IndexError(idx)
+        return divmod(int(idx), self.frames_per_scene)
+
+
+class WorldDataset(_SequenceDataset):
+    """Renders frames on demand (no cache): simple, slower; tests and small experiments.
+
+    Scenes are simulated lazily and the last ``keep_scenes`` are kept in memory.
+    """
+
+    def __init__(self, split: str, num_scenes: int | None, height: int, width: int,
+                 keep_scenes: int = 4, scene_offset: int = 0):
+        self.split = split
+        self.num_scenes = split_size(split, num_scenes)
+        self.height, self.width = int(height), int(width)
+        self.scene_offset = int(scene_offset)
+        self._cache: OrderedDict = OrderedDict()
+        self.keep = keep_scenes
+
+    @classmethod
+    def for_config(cls, split: str, num_scenes: int | None, cfg: ModelConfig, **kw):
+        return cls(split, num_scenes, cfg.image_height, cfg.image_width, **kw)
+
+    def scene(self, i: int):
+        """(Scene, SceneCamera) of scene ``i`` of this dataset."""
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        scene = load_split_scene(self.split, i + self.scene_offset)
+        cam = SceneCamera(scene, self.height, self.width)
+        self._cache[i] = (scene, cam)
+        while len(self._cache) > self.keep:
+            self._cache.popitem(last=False)
+        return scene, cam
+
+    def numpy_item(self, idx: int) -> dict:
+        s, f = self.locate(idx)
+        scene, cam = self.scene(s)
+        gt = frame_ground_truth(scene, f)
+        prev = scene.timestamp(f - 1) if f > 0 else None
+        out = frame_inputs(gt, cam.render(f), cam.ego2img, s, f, prev)
+        out.update(frame_targets(gt))
+        return out
+
+    def __getitem__(self, idx: int) -> dict:
+        return _to_torch(self.numpy_item(idx))
+
+
+# ------------------------------------------------------------------------------------
+# on-disk cache
+
+def generate_split(split: str, num_scenes: int | None, out_dir, height: int, width: int,
+                   seed_base: int | None = None, progress: bool = True) -> dict:
+    """Render a split once into ``out_dir``: ``images.npy`` (a uint8 .npy memmap
+    [S, 40, 6, H, W, 3]), ``targets.npz`` (every other array, leading dim S * 40) and
+    ``meta.json``. ``seed_base`` offsets the scene indices (default 0: scenes 0..S-1 of the
+    split's seed range). Returns the metadata (sizes in bytes included)."""
+    num = split_size(split, num_scenes)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = WorldDataset(split, num, height, width, keep_scenes=1, scene_offset=seed_base or 0)
+    f = SCENE_SAMPLES
+    images = np.lib.format.open_memmap(out / "images.npy", mode="w+", dtype=np.uint8,
+                                       shape=(num, f, 6, height, width, 3))
+    arrays: dict[str, list] = {}
+    turns = []
+    it = range(num)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"data generate {split}", unit="scene")
+    for s in it:
+        scene, cam = ds.scene(s)
+        turns.append(bool(scene.ego_turns))
+        for fr in range(f):
+            item = ds.numpy_item(ds.index(s, fr))
+            images[s, fr] = item.pop("images")
+            for k, v in item.items():
+                arrays.setdefault(k, []).append(np.asarray(v))
+    images.flush()
+    del images
+    np.savez(out / "targets.npz", **{k: np.stack(v) for k, v in arrays.items()})
+    meta = {
+        "version": CACHE_VERSION,
+        "split": split,
+        "num_scenes": num,
+        "frames_per_scene": f,
+        "height": height,
+        "width": width,
+        "scene_offset": int(seed_base or 0),
+        "nmax": NMAX,
+        "mmax": MMAX,
+        "turning_scenes": int(sum(turns)),
+        "images_bytes": int((out / "images.npy").stat().st_size),
+        "targets_bytes": int((out / "targets.npz").stat().st_size),
+    }
+    meta["bytes_per_scene"] = int((meta["images_bytes"] + meta["targets_bytes"]) / max(num, 1))
+    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+class CachedWorldDataset(_SequenceDataset):
+    """Frames from a :func:`generate_split` cache; images are memory-mapped, not loaded."""
+
+    def __init__(self, cache_dir):
+        d = Path(cache_dir)
+        meta_path = d / "meta.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(meta_path)
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("version") != CACHE_VERSION:
+            raise ValueError(f"{d}: cache version {self.meta.get('version')}, expected {CACHE_VERSION}")
+        self.num_scenes = int(self.meta["num_scenes"])
+        self.frames_per_scene = int(self.meta["frames_per_scene"])
+        self.height, self.width = int(self.meta["height"]), int(self.meta["width"])
+        self.images = np.load(d / "images.npy", mmap_mode="r")
+        with np.load(d / "targets.npz") as z:
+            self.arrays = {k: z[k] for k in z.files}
+
+    def numpy_item(self, idx: int) -> dict:
+        s, f = self.locate(idx)
+        out = {k: v[idx] for k, v in self.arrays.items()}
+        out["images"] = np.ascontiguousarray(self.images[s, f])
+        return out
+
+    def __getitem__(self, idx: int) -> dict:
+        return _to_torch(self.numpy_item(idx))
+
+
+# ------------------------------------------------------------------------------------
+# samplers
+
+class SequenceSampler(Sampler):
+    """Yields every scene's frames in order; the scene order is shuffled per epoch
+    (seeded: ``seed + epoch``; call :meth:`set_epoch`)."""
+
+    def __init__(self, dataset: _SequenceDataset, shuffle: bool = True, seed: int = 0):
+        self.ds = dataset
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def scene_order(self) -> np.ndarray:
+        n = self.ds.num_scenes
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng(self.seed + self.epoch).permutation(n)
+
+    def __iter__(self):
+        for s in self.scene_order():
+            for f in range(self.ds.frames_per_scene):
+                yield self.ds.index(int(s), f)
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+
+class SceneBatchSampler(SequenceSampler):
+    """Batches of ``batch_size`` parallel lanes, each lane one scene advancing a frame per
+    batch (row r of every batch is lane r). See the module docstring for state handling."""
+
+    def __init__(self, dataset: _SequenceDataset, batch_size: int, shuffle: bool = True,
+                 seed: int = 0, drop_last: bool = False):
+        super().__init__(dataset, shuffle, seed)
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        self.batch_size = int(batch_size)
+        self.drop_last = drop_last
+
+    def __iter__(self):
+        order = list(self.scene_order())
+        b = self.batch_size
+        for g in range(0, len(order), b):
+            group = order[g:g + b]
+            if len(group) < b and self.drop_last:
+                return
+            for f in range(self.ds.frames_per_scene):
+                yield [self.ds.index(int(s), f) for s in group]
+
+    def __len__(self) -> int:
+        groups = self.ds.num_scenes // self.batch_size if self.drop_last else math.ceil(
+            self.ds.num_scenes / self.batch_size)
+        return groups * self.ds.frames_per_scene
