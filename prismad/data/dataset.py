@@ -254,7 +254,7 @@ class CachedWorldDataset(_SequenceDataset):
     def numpy_item(self, idx: int) -> dict:
         s, f = self.locate(idx)
         out = {k: v[idx] for k, v in self.arrays.items()}
-        out["images"] = np.ascontiguousarray(self.images[s, f])
+        out["images"] = np.array(self.images[s, f])  # a writable copy of the memmap slice
         return out
 
     def __getitem__(self, idx: int) -> dict:

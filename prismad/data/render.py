@@ -154,8 +154,9 @@ class StaticWorld:
     def _build_static_boxes(self, net: Network, rng) -> None:
         """Buildings along the roads and signal poles/heads at the junction."""
         xy, lwh, yaw, z0, color = [], [], [], [], []
-        refs = np.concatenate([r.ref.xy[::4] for r in net.roads])
-        half = np.concatenate([np.full(len(r.ref.xy[::4]), max(r.half_left, r.half_right)) for r in net.roads])
+        refs = np.concatenate([r.ref.xy[::4] for r in net.roads] + [np.zeros((0, 2))])
+        half = np.concatenate([np.full(len(r.ref.xy[::4]), max(r.half_left, r.half_right))
+                               for r in net.roads] + [np.zeros(0)])
         for road in net.roads:
             for side in (-1.0, 1.0):
                 s = float(rng.uniform(20.0, 40.0))

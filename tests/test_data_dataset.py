@@ -1,0 +1,69 @@
+"""Dataset tensors against the interface specs, the cache, and the sequence samplers."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from prismad.config import get_config
+from prismad.data.dataset import (CachedWorldDataset, SceneBatchSampler, SequenceSampler,
+                                  WorldDataset, generate_split)
+from prismad.interface import input_specs
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return get_config("xs")
+
+
+@pytest.fixture(scope="module")
+def ds(cfg):
+    return WorldDataset.for_config("val", 2, cfg)
+
+
+def test_items_match_interface(ds, cfg):
+    batch = next(iter(DataLoader(ds, batch_size=2)))
+    specs = {s.name: s for s in input_specs(cfg)}
+    for name in ("images", "ego2img", "command", "ego_status", "ego2world", "dt"):
+        specs[name].check(batch[name], batch=2)
+    assert batch["is_first"].dtype == torch.bool and batch["is_first"][0]
+    assert batch["dt"][0] == 0 and batch["dt"][1] == pytest.approx(0.5)
+    assert batch["gt_boxes"].shape[-1] == 11 and batch["gt_labels"].dtype == torch.int64
+    n = batch["gt_labels"].shape[1]
+    assert batch["gt_agent_future"].shape == (2, n, 12, 2)
+    assert batch["gt_agent_future_yaw"].shape == (2, n, 12)
+    assert batch["gt_map_polylines"].shape[2:] == (20, 2)
+    assert batch["gt_ego_future"].shape == (2, 6, 2) and batch["gt_ego_future_mask"].all()
+    valid = batch["gt_labels"] >= 0
+    sincos = batch["gt_boxes"][..., 6] ** 2 + batch["gt_boxes"][..., 7] ** 2
+    assert torch.allclose(sincos[valid], torch.ones(int(valid.sum())), atol=1e-5)
+
+
+def test_cache_roundtrip(ds, cfg, tmp_path):
+    meta = generate_split("val", 1, tmp_path, cfg.image_height, cfg.image_width, progress=False)
+    assert meta["bytes_per_scene"] > 40 * 6 * cfg.image_height * cfg.image_width * 3
+    cached = CachedWorldDataset(tmp_path)
+    assert len(cached) == 40
+    assert isinstance(cached.images, np.memmap)
+    a, b = cached[7], ds[7]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_sequence_sampler_order(ds):
+    idx = list(SequenceSampler(ds, shuffle=True, seed=3))
+    assert sorted(idx) == list(range(len(ds)))
+    for start in range(0, len(idx), 40):
+        chunk = idx[start:start + 40]
+        scene = chunk[0] // 40
+        assert chunk == [scene * 40 + f for f in range(40)]
+
+
+def test_scene_batch_sampler_lanes(ds):
+    batches = list(SceneBatchSampler(ds, batch_size=2, shuffle=True, seed=1))
+    assert len(batches) == 40
+    for f, b in enumerate(batches):
+        assert [i % 40 for i in b] == [f, f]
+        assert b[0] // 40 != b[1] // 40
+    lanes = {tuple(i // 40 for i in b) for b in batches}
+    assert len(lanes) == 1

@@ -1,0 +1,177 @@
+"""Synthetic world: determinism, camera geometry, near-plane clipping, commands, futures."""
+
+import math
+
+import numpy as np
+import pytest
+
+from prismad.data.cameras import default_rig
+from prismad.data.groundtruth import command_from_future, frame_ground_truth, to_ego
+from prismad.data.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
+from prismad.data.render import Renderer, SceneCamera, StaticWorld
+from prismad.data.roads import Network
+from prismad.data.world import (RECORD_STEPS, SAMPLE_EVERY, load_split_scene, scene_seed,
+                                simulate_scene)
+
+H, W = 48, 128
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return simulate_scene(scene_seed("val", 3))
+
+
+def test_same_seed_same_bytes(scene):
+    again = simulate_scene(scene.seed)
+    a, b = SceneCamera(scene, H, W), SceneCamera(again, H, W)
+    for f in (0, 17):
+        assert a.render(f).tobytes() == b.render(f).tobytes()
+        ga, gb = frame_ground_truth(scene, f), frame_ground_truth(again, f)
+        for k in ga:
+            assert np.array_equal(np.asarray(ga[k]), np.asarray(gb[k])), k
+    other = simulate_scene(scene.seed + 1)
+    assert not np.array_equal(other.ego, scene.ego)
+
+
+def test_splits_disjoint():
+    assert scene_seed("train", 9_999_999) < scene_seed("val", 0) < scene_seed("test", 0)
+    with pytest.raises(ValueError):
+        scene_seed("nope", 0)
+
+
+def test_point_projects_to_hand_computed_pixel():
+    # CAM_FRONT: at (1.70, 0.016, 1.51) in the ego frame, yaw 0, 70 deg HFOV at 1600x900:
+    # f = 800 / tan(35 deg) = 1142.518, cx = 800, cy = 450.
+    # A box corner at ego (11.70, -1.984, 0.51) is, in the camera frame,
+    #   x_cam = -(y - 0.016) = 2.0, y_cam = -(z - 1.51) = 1.0, z_cam = x - 1.70 = 10.0
+    # so u = 800 + 1142.518 * 0.2 = 1028.50, v = 450 + 1142.518 * 0.1 = 564.25.
+    # After preprocessing to 704x256: s = 0.44, scaled height 396, crop 140 from the top:
+    #   u' = 0.44 * 1028.50 = 452.54, v' = 0.44 * 564.25 - 140 = 108.27.
+    k, t = default_rig()
+    p = np.array([11.70, -1.984, 0.51, 1.0])
+    e2i = ego2img_from_calib(k, t, (900, 1600), (256, 704)).astype(np.float64)
+    q = e2i[0] @ p
+    assert q[0] / q[2] == pytest.approx(452.54, abs=0.02)
+    assert q[1] / q[2] == pytest.approx(108.27, abs=0.02)
+    # and the point is behind every other camera or outside its image
+    for c in range(1, 6):
+        q = e2i[c] @ p
+        inside = q[2] > 0 and 0 <= q[0] / q[2] < 704 and 0 <= q[1] / q[2] < 256
+        assert not inside or c in (1,), c
+
+
+def test_box_pixel_rendered_in_expected_camera():
+    """A red box whose front face contains the point above is drawn there in CAM_FRONT."""
+    static, k, t, r = _empty_renderer(256, 704)
+    # box front face at x = 11.70 (centre 12.70, length 2), spanning y -3..-1, z 0..2
+    boxes = {"xy": np.array([[12.70, -2.0]]), "lwh": np.array([[2.0, 2.0, 2.0]]),
+             "yaw": np.array([0.0]), "color": [(255, 0, 0)]}
+    img = r.render(np.eye(4), boxes)
+    px = img[0, 108, 452]
+    assert px[0] > 150 and px[1] < 60 and px[2] < 60
+    empty = r.render(np.eye(4), {**boxes, "xy": np.zeros((0, 2)), "lwh": np.zeros((0, 3)),
+                                 "yaw": np.zeros(0), "color": []})
+    assert empty[0, 108, 452, 0] < 150
+
+
+def _empty_renderer(h, w):
+    net = Network(roads=[], junction=None)
+    net.map_lines = {}
+    app = {"sky_top": (90, 140, 205), "sky_horizon": (190, 205, 220), "ground": (95, 120, 70),
+           "road": (80, 80, 80), "sidewalk": (150, 150, 140), "marking": (230, 230, 230),
+           "centre": (230, 190, 40), "sun": (0.3, 0.3, 0.9), "ambient": 1.0, "brightness": 1.0,
+           "tint": (1.0, 1.0, 1.0), "noise": 0.0, "noise_seed": 0}
+    static = StaticWorld(net, app, np.random.default_rng(0))
+    k, t = default_rig()
+    kk = np.stack([adjust_intrinsics(x, (900, 1600), (h, w)) for x in k])
+    return static, kk, t, Renderer(static, kk, t, h, w)
+
+
+def test_box_behind_camera_not_drawn():
+    static, k, t, r = _empty_renderer(H, W)
+    none = {"xy": np.zeros((0, 2)), "lwh": np.zeros((0, 3)), "yaw": np.zeros(0), "color": []}
+    base = r.render(np.eye(4), none)
+    # a big box 8 m behind the rear axle: seen by CAM_BACK (index 3), never by CAM_FRONT
+    box = {"xy": np.array([[-8.0, 0.0]]), "lwh": np.array([[3.0, 3.0, 3.0]]),
+           "yaw": np.array([0.0]), "color": [(255, 0, 255)]}
+    img = r.render(np.eye(4), box)
+    assert np.array_equal(img[0], base[0])
+    assert (img[3] != base[3]).any()
+    # a box straddling the near plane of CAM_FRONT (from 1 m behind it to 5 m ahead) is
+    # clipped, not dropped: it fills the lower middle of the front view
+    near = {"xy": np.array([[3.7, 0.0]]), "lwh": np.array([[6.0, 2.0, 1.0]]),
+            "yaw": np.array([0.0]), "color": [(255, 0, 255)]}
+    img = r.render(np.eye(4), near)
+    assert (img[0, -3, W // 2] == (255, 0, 255)).all()
+
+
+def test_command_rule_and_sign():
+    # y is to the left: a future ending 5 m to the left is LEFT (1), to the right RIGHT (0)
+    fut = np.stack([np.linspace(2, 12, 6), np.linspace(0, 5, 6)], -1)
+    assert command_from_future(fut) == 1
+    assert command_from_future(fut * [1, -1]) == 0
+    assert command_from_future(fut * [1, 0.3]) == 2
+
+
+@pytest.mark.parametrize("turn,expected", [("left", 1), ("right", 0)])
+def test_turning_scene_commands(turn, expected):
+    for seed in range(30_000_000, 30_000_020):  # the first seed whose ego completes the turn
+        scene = simulate_scene(seed, force_turn=turn)
+        if scene.ego_turns:
+            break
+    assert scene.spec.ego_turn == turn and scene.ego_turns
+    cmds = [int(frame_ground_truth(scene, f)["command"]) for f in range(40)]
+    assert expected in cmds
+    assert (1 - expected) not in cmds  # a right turn never asks for LEFT and vice versa
+    # world-frame sign check: turning left increases the heading (counter-clockwise)
+    dyaw = np.unwrap(scene.ego[:, 2])[-1] - scene.ego[0, 2]
+    assert (dyaw > 0) == (turn == "left")
+
+
+def test_ego_future_consistent_with_poses(scene):
+    for f in (0, 11, 39):
+        gt = frame_ground_truth(scene, f)
+        inv = np.linalg.inv(gt["ego2world"].astype(np.float64))
+        for k in range(6):
+            j = (f + k + 1) * SAMPLE_EVERY
+            assert j <= RECORD_STEPS
+            world = np.array([scene.ego[j, 0], scene.ego[j, 1], 0.0, 1.0])
+            local = inv @ world
+            assert np.allclose(local[:2], gt["ego_future"][k], atol=2e-3)
+        assert gt["ego_future_mask"].all()
+        # agent futures use the same frame
+        if len(gt["boxes"]):
+            i = gt["instance_ids"][0]
+            tr = scene.tracks[f + 1, i, :2]
+            assert np.allclose(to_ego(tr, scene.ego_pose(f)), gt["agent_future"][0, 0], atol=1e-3)
+
+
+def test_map_in_range(scene):
+    gt = frame_ground_truth(scene, 5)
+    p = gt["map_polylines"]
+    assert p.shape[1:] == (20, 2) and len(p) > 0
+    assert (np.abs(p[..., 0]) <= 30.0 + 1e-4).all() and (np.abs(p[..., 1]) <= 15.0 + 1e-4).all()
+
+
+def test_preprocess_frame_intrinsics_and_pixels():
+    k, t = default_rig()
+    imgs = np.zeros((6, 900, 1600, 3), np.uint8)
+    imgs[:, 880:, :, 0] = 255  # a red band at the bottom must survive (bottom is kept)
+    out, e2i = preprocess_frame(imgs, k, t, 256, 704)
+    assert out.shape == (6, 256, 704, 3) and out.dtype == np.uint8 and e2i.dtype == np.float32
+    assert out[0, -2, 300, 0] > 200 and out[0, 0, 300, 0] == 0
+    k2 = adjust_intrinsics(k[0], (900, 1600), (256, 704))
+    assert k2[0, 0] == pytest.approx(k[0, 0, 0] * 0.44)
+    assert k2[1, 2] == pytest.approx(450 * 0.44 - 140)
+    assert np.allclose(e2i[:, :3, :3] @ t[:, :3, :3], k.astype(np.float32) * [[.44], [.44], [1]]
+                       - np.array([[0, 0, 0], [0, 0, 140], [0, 0, 0]]), atol=1e-3)
+    # images of other sizes: a 800x450 camera gives the same geometry
+    small = [np.zeros((450, 800, 3), np.uint8)] * 6
+    ks = k.copy()
+    ks[:, :2] *= 0.5
+    _, e2 = preprocess_frame(small, ks, t, 256, 704)
+    assert np.allclose(e2, e2i, atol=1e-3)
+    # too short: padded at the top
+    wide = [np.full((100, 1600, 3), 9, np.uint8)] * 6
+    o, _ = preprocess_frame(wide, k, t, 256, 704)
+    assert (o[:, :200] == 0).all() and (o[:, -5:] == 9).all()
