@@ -17,6 +17,7 @@ _SUBCOMMANDS = [
     ("prismad.commands.params", "register"),
     ("prismad.data.cli", "register"),
     ("prismad.commands.demo", "register"),
+    ("export.cli", "register"),
 ]
 
 

@@ -1,0 +1,77 @@
+"""``prismad export``: a checkpoint to one ONNX file, checked against PyTorch after export."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
+    """Run PyTorch and ONNX Runtime on the same random mixed-K batch; return max abs diffs."""
+    import numpy as np
+
+    from export.onnx_export import numpy_example
+    from export.ort_planner import OrtPlanner
+    from prismad.planner import TorchPlanner
+
+    ort_planner = OrtPlanner(onnx_path, cache=False)
+    if isinstance(checkpoint_or_model, (str, bytes)) or hasattr(checkpoint_or_model, "__fspath__"):
+        torch_planner = TorchPlanner.from_checkpoint(checkpoint_or_model, execution=ort_planner.execution)
+    else:
+        torch_planner = TorchPlanner(checkpoint_or_model, execution=ort_planner.execution)
+    inputs, _ = numpy_example(ort_planner.cfg, batch)
+    state = ort_planner.initial_state(batch)
+    a, _ = torch_planner.plan(inputs, state)
+    b, _ = ort_planner.plan(inputs, state)
+    diffs = {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max()) for k in a}
+    return {
+        "max_abs_diff": diffs,
+        "expert_active_equal": bool((a["expert_active"] == b["expert_active"]).all()),
+        "expert_rows_torch": torch_planner.expert_rows,
+        "expert_rows_onnx": ort_planner.expert_rows,
+    }
+
+
+def _run(args) -> int:
+    from export.onnx_export import export_checkpoint
+    from prismad.cli import UserError, write_json
+
+    if args.opset is not None and not 17 <= args.opset <= 23:
+        raise UserError("--opset must be between 17 and 23")
+    t0 = time.perf_counter()
+    report = export_checkpoint(args.checkpoint, args.out, execution=args.execution,
+                               opset=args.opset or 20, exporter=args.exporter)
+    report["export_seconds"] = round(time.perf_counter() - t0, 2)
+    print(f"wrote {report['path']} ({report['bytes'] / 1e6:.2f} MB, {report['execution']} experts, "
+          f"{report['exporter']} exporter, opset {report['opset']}, {report['export_seconds']} s)")
+    for err in report["fallback_errors"]:
+        print(f"  (fell back: {err})", file=sys.stderr)
+    if args.verify:
+        check = parity_check(args.checkpoint, args.out)
+        report["parity"] = check
+        worst = max(check["max_abs_diff"].values())
+        print(f"ONNX Runtime vs PyTorch: max abs diff {worst:.2e}, expert_active equal: "
+              f"{check['expert_active_equal']}, expert rows {check['expert_rows_onnx']}")
+    write_json(args.json, report)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "export", help="export a checkpoint to ONNX (sparse or dense experts)",
+        description="Export the whole model (uint8 normalisation to DESIGN §4 outputs) to one ONNX "
+                    "file with a dynamic batch, the temporal state as state_*/next_state_* tensors, "
+                    "per-row top_k and expert_mask inputs, and metadata (config, interface version, "
+                    "input conventions, weights and graph hashes). Sparse execution runs each "
+                    "expert on the rows that activate it only; dense runs all and masks.")
+    p.add_argument("--checkpoint", required=True, metavar="PATH",
+                   help="checkpoint directory or model.safetensors")
+    p.add_argument("--out", required=True, metavar="PATH", help="ONNX file to write")
+    p.add_argument("--execution", choices=("sparse", "dense"), default="sparse")
+    p.add_argument("--opset", type=int, default=None, help="ONNX opset (17-23, default 20)")
+    p.add_argument("--exporter", choices=("auto", "dynamo", "legacy"), default="auto",
+                   help="auto: torch.export (dynamo), falling back to the TorchScript exporter")
+    p.add_argument("--no-verify", dest="verify", action="store_false",
+                   help="skip the ONNX Runtime vs PyTorch check on a random batch")
+    p.add_argument("--json", metavar="PATH", help="write the export report as JSON")
+    p.set_defaults(func=_run)

@@ -1,0 +1,382 @@
+"""Export a PrismAD model to one self-describing ONNX file (DESIGN §4).
+
+The graph holds the whole model: uint8 normalisation, backbone, perception, partition, router
+(top-K by comparisons), the three experts, fusion and decoding. The batch dimension ``B`` is
+dynamic; the temporal state enters as ``state_*`` inputs and leaves as ``next_state_*`` outputs
+(names from :mod:`prismad.interface`); ``top_k`` and ``expert_mask`` are per-sample inputs.
+
+Execution modes:
+
+- ``sparse`` (default): each expert runs on the rows that activate it only
+  (``NonZero -> Gather -> expert -> ScatterND/index_add``). An expert no row activates runs on
+  a 0-row tensor, which costs (almost) nothing; every op of the expert is checked to work with
+  0 rows under ONNX Runtime with all graph optimisations on (tests).
+- ``dense``: every expert on every row, then weighted by the (exactly 0 for inactive) gates.
+
+Besides the interface outputs the graph has one extra output, ``expert_rows`` (int64 [3]): the
+rows each expert's sub-graph actually received in this call (counted from the expert's own
+output, so it shows skipping inside the graph). It is *not* part of
+``prismad.interface.output_specs`` (servers and KServe metadata ignore it); its name is listed
+in the metadata key ``prismad.extra_outputs``.
+
+Metadata (``metadata_props``), all strings:
+
+======================== ====================================================================
+``prismad.config``        the model config JSON (``ModelConfig.to_json``)
+``prismad.interface_version`` / ``prismad.interface``  ``INTERFACE_VERSION`` and
+                          ``interface_metadata(cfg)`` JSON
+``prismad.input_conventions`` JSON: RGB uint8 0..255 (normalised inside), camera order,
+                          command vocabulary, ego-status layout, units
+``prismad.execution``     ``sparse`` or ``dense``
+``prismad.weights_sha256`` sha256 of the checkpoint's weights file (the model id uses it)
+``prismad.graph_sha256``  sha256 over the file's serialised content except the metadata
+                          (graph with every weight, opsets, functions): tamper evidence
+``prismad.model_id``      ``prismad-<config>-<weights_sha256[:12]>`` (as ``TorchPlanner``)
+======================== ====================================================================
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from prismad.config import CAMERA_NAMES, COMMANDS, DET_CLASSES, EXPERT_NAMES, MAP_CLASSES, ModelConfig
+from prismad.interface import (INTERFACE_VERSION, input_names, input_specs, interface_metadata,
+                               output_names, output_specs, state_specs)
+
+EXTRA_OUTPUTS = ("expert_rows",)
+META_PREFIX = "prismad."
+# ModelProto field numbers (onnx.proto): metadata_props is excluded from the graph hash.
+_METADATA_FIELD = 14
+DEFAULT_OPSET = 20
+
+
+# -- hashing the file without the onnx package (ONNX Runtime hosts need only this module) ------
+def _varint(buf, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(buf):
+            raise ValueError("truncated")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift > 63:
+            raise ValueError("bad varint")
+
+
+def _top_level_fields(buf):
+    """Yield (field number, start, end, payload start) of each top-level field of a protobuf."""
+    pos, n = 0, len(buf)
+    while pos < n:
+        start = pos
+        key, pos = _varint(buf, pos)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            _, pos = _varint(buf, pos)
+            payload = pos
+        elif wire == 2:
+            length, pos = _varint(buf, pos)
+            payload = pos
+            pos += length
+        elif wire == 1:
+            payload, pos = pos, pos + 8
+        elif wire == 5:
+            payload, pos = pos, pos + 4
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+        if pos > n or field == 0:
+            raise ValueError("truncated")
+        yield field, start, pos, payload
+
+
+def graph_digest(data: bytes | memoryview) -> str:
+    """sha256 over every top-level field of a serialised ModelProto except ``metadata_props``.
+
+    Covers the graph (every node and initializer), opsets, functions and IR version; the
+    metadata (which stores this digest) is left out. One pass over the bytes, no parsing of
+    the graph itself, no onnx package needed. Raises ``ValueError`` on a truncated file.
+    """
+    buf = memoryview(data)
+    h = hashlib.sha256()
+    for field, start, end, _ in _top_level_fields(buf):
+        if field != _METADATA_FIELD:
+            h.update(buf[start:end])
+    return h.hexdigest()
+
+
+def read_metadata(data: bytes | memoryview) -> dict[str, str]:
+    """``metadata_props`` of a serialised ModelProto, read straight from its bytes."""
+    buf = memoryview(data)
+    meta = {}
+    for field, _, end, payload in _top_level_fields(buf):
+        if field != _METADATA_FIELD:
+            continue
+        entry = {}
+        for f, _, e, p in _top_level_fields(buf[payload:end]):
+            entry[f] = bytes(buf[payload + p: payload + e]).decode("utf-8")
+        meta[entry.get(1, "")] = entry.get(2, "")
+    return meta
+
+
+def state_dict_sha256(model) -> str:
+    """sha256 of a model's state dict (names, dtypes, shapes, bytes) when no file exists."""
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}|{t.dtype}|{list(t.shape)}\n".encode())
+        h.update(t.reshape(-1).view(__import__("torch").uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def input_conventions(cfg: ModelConfig) -> dict:
+    return {
+        "images": f"RGB uint8 0..255 [B, {cfg.num_cameras}, {cfg.image_height}, {cfg.image_width}, 3], "
+                  "scaled to the input width and cropped from the top (prismad.data.preprocess); "
+                  "normalised (ImageNet mean/std) inside the graph",
+        "camera_order": list(CAMERA_NAMES),
+        "commands": {str(i): c for i, c in enumerate(COMMANDS)},
+        "ego_status": ["accel_x", "accel_y", "accel_z", "rot_rate_x", "rot_rate_y", "rot_rate_z",
+                       "vel_x", "vel_y", "vel_z", "steering"],
+        "ego_status_used": bool(cfg.use_ego_status),
+        "experts": list(EXPERT_NAMES),
+        "detection_classes": list(DET_CLASSES),
+        "map_classes": list(MAP_CLASSES),
+        "frame": "ego: rear-axle centre, x forward, y left, z up; metres, radians, seconds",
+        "dt": "float32 seconds since the sequence's previous frame (0 on a first frame)",
+        "state": "feed next_state_* back as state_*; state_valid False ignores the state",
+        "top_k": "int64 1..3 per row; expert_mask keeps interaction; checked by "
+                 "prismad.interface.validate_batch (the graph cannot raise)",
+    }
+
+
+# -- the exported module -------------------------------------------------------------------------
+def _export_module(model, execution: str):
+    import torch
+
+    cfg = model.cfg
+    in_names = [s.name for s in input_specs(cfg)]
+    st_names = [s.name for s in state_specs(cfg)]
+    out_names = [s.name for s in output_specs(cfg)]
+
+    class PrismADGraph(torch.nn.Module):
+        """Flat tensors in (interface order), flat tensors out (+ ``expert_rows``)."""
+
+        def __init__(self):
+            super().__init__()
+            self.model = model
+            self._rows: dict[int, torch.Tensor] = {}
+
+        def forward(self, *args):
+            self._rows.clear()
+            inputs = dict(zip(in_names, args[: len(in_names)]))
+            state = dict(zip(st_names, args[len(in_names):]))
+            out, new_state, _ = self.model(inputs, state, execution=execution)
+            rows = torch.stack([self._rows[e] for e in range(len(self.model.experts))])
+            return tuple(out[k] for k in out_names) + tuple(new_state[k] for k in st_names) + (rows,)
+
+    wrapper = PrismADGraph()
+
+    def hook(e):
+        def count(_module, _args, out):
+            # rows the expert produced = rows it received (a graph tensor: B and the row count
+            # are dynamic), so ONNX reports what each expert sub-graph really processed
+            wrapper._rows[e] = torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
+        return count
+
+    handles = [ex.register_forward_hook(hook(e)) for e, ex in enumerate(model.experts)]
+    return wrapper, handles
+
+
+def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
+    """Example inputs that exercise every routing case (K = 1, 2, 3; a mask): random images,
+    the default camera rig, a zero state marked ``valid``."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    specs = input_specs(cfg)
+    ex = {}
+    for s in specs:
+        shape = s.concrete_shape(batch)
+        if s.dtype == "uint8":
+            ex[s.name] = torch.randint(0, 256, shape, dtype=torch.uint8, generator=g)
+        elif s.dtype == "float32":
+            ex[s.name] = torch.randn(shape, generator=g) * 0.1
+    from prismad.data.cameras import default_rig, native_hw
+    from prismad.data.preprocess import ego2img_from_calib
+
+    ks, cam2ego = default_rig()
+    rig = ego2img_from_calib(ks, cam2ego, native_hw(), (cfg.image_height, cfg.image_width))
+    ex["ego2img"] = torch.from_numpy(rig[: cfg.num_cameras]).expand(batch, -1, -1, -1).clone()
+    ex["ego2world"] = torch.eye(4).expand(batch, 4, 4).clone()
+    ex["dt"] = torch.full((batch,), 0.5)
+    ex["command"] = torch.arange(batch) % 3
+    ex["top_k"] = torch.arange(batch) % 3 + 1
+    ex["expert_mask"] = torch.ones(batch, 3, dtype=torch.bool)
+    ex["expert_mask"][0, 2] = False
+    st = {}
+    for s in state_specs(cfg):
+        shape = s.concrete_shape(batch)
+        st[s.name] = (torch.full(shape, valid) if s.dtype == "bool" else torch.zeros(shape))
+    st["ego2world"] = torch.eye(4).expand(batch, 4, 4).clone()
+    return tuple(ex[s.name] for s in specs) + tuple(st[s.name] for s in state_specs(cfg))
+
+
+@contextmanager
+def _exporting(model):
+    was_exporting, was_training = model.exporting, model.training
+    model.exporting = True
+    model.eval()
+    try:
+        yield
+    finally:
+        model.exporting = was_exporting
+        model.train(was_training)
+
+
+def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):
+    """Trace with the dynamo exporter (or the legacy TorchScript one); return (ModelProto, name)."""
+    import io
+
+    import onnx
+    import torch
+
+    cfg = model.cfg
+    args = example_args(cfg)
+    names_in, names_out = input_names(cfg), output_names(cfg) + list(EXTRA_OUTPUTS)
+    errors = []
+    order = {"auto": ("dynamo", "legacy"), "dynamo": ("dynamo",), "legacy": ("legacy",)}[exporter]
+    for kind in order:
+        wrapper, handles = _export_module(model, execution)
+        try:
+            with _exporting(model), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                if kind == "dynamo":
+                    batch = torch.export.Dim("B", min=1, max=1 << 16)
+                    program = torch.onnx.export(
+                        wrapper, args, dynamo=True, dynamic_shapes=(tuple({0: batch} for _ in args),),
+                        input_names=names_in, output_names=names_out, opset_version=opset,
+                        optimize=optimize, verbose=False)
+                    proto = program.model_proto
+                else:
+                    buf = io.BytesIO()
+                    axes = {n: {0: "B"} for n in names_in + names_out[:-1]}
+                    torch.onnx.export(wrapper, args, buf, dynamo=False, input_names=names_in,
+                                      output_names=names_out, dynamic_axes=axes, opset_version=opset,
+                                      do_constant_folding=True)
+                    proto = onnx.load_from_string(buf.getvalue())
+            return proto, kind, errors
+        except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
+            errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
+        finally:
+            for h in handles:
+                h.remove()
+    raise RuntimeError("ONNX export failed: " + " | ".join(errors))
+
+
+def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = DEFAULT_OPSET,
+                weights_sha256: str | None = None, exporter: str = "auto", optimize: bool = True) -> dict:
+    """Export ``model`` (a stage-3 :class:`PrismAD`) to ``out``; return a summary dict.
+
+    ``weights_sha256``: hash of the checkpoint's weights file (``prismad.checkpoint.weights_hash``);
+    from an in-memory model it defaults to a hash of the state dict. ``exporter``: ``auto``
+    (dynamo, falling back to the legacy TorchScript exporter), ``dynamo`` or ``legacy``.
+    """
+    import onnx
+
+    if execution not in ("sparse", "dense"):
+        raise ValueError("execution must be 'sparse' or 'dense'")
+    if exporter not in ("auto", "dynamo", "legacy"):
+        raise ValueError("exporter must be 'auto', 'dynamo' or 'legacy'")
+    if getattr(model, "stage", 3) != 3:
+        raise ValueError("export needs the stage-3 model (router on)")
+    if not 17 <= int(opset) <= 23:
+        raise ValueError("opset must be between 17 and 23")
+    cfg = model.cfg
+    proto, kind, fallback_errors = _to_onnx_proto(model, execution, int(opset), exporter, optimize)
+    weights_sha256 = weights_sha256 or state_dict_sha256(model)
+    _check_names(proto, cfg)
+
+    import torch
+
+    meta = {
+        "config": cfg.to_json(),
+        "config_name": cfg.name,
+        "interface_version": INTERFACE_VERSION,
+        "interface": json.dumps(interface_metadata(cfg)),
+        "input_conventions": json.dumps(input_conventions(cfg)),
+        "execution": execution,
+        "extra_outputs": json.dumps(list(EXTRA_OUTPUTS)),
+        "weights_sha256": weights_sha256,
+        "model_id": f"prismad-{cfg.name}-{weights_sha256[:12]}",
+        "exporter": kind,
+        "torch_version": torch.__version__,
+    }
+    del proto.metadata_props[:]
+    proto.producer_name = "prismad"
+    proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = META_PREFIX + k, v
+    data = proto.SerializeToString()
+    digest = graph_digest(data)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = META_PREFIX + "graph_sha256", digest
+    data = proto.SerializeToString()
+    if graph_digest(data) != digest:  # the metadata sits outside the hashed fields
+        raise RuntimeError("graph digest changed when the metadata was added")
+    onnx.checker.check_model(proto, full_check=True)
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(out)  # atomic: a reader never sees half a model
+    return {
+        "path": str(out),
+        "bytes": len(data),
+        "exporter": kind,
+        "fallback_errors": fallback_errors,
+        "execution": execution,
+        "opset": int(opset),
+        "config": cfg.name,
+        "model_id": meta["model_id"],
+        "weights_sha256": weights_sha256,
+        "graph_sha256": digest,
+        "interface_version": INTERFACE_VERSION,
+        "nodes": len(proto.graph.node),
+    }
+
+
+def _check_names(proto, cfg: ModelConfig) -> None:
+    got_in = [i.name for i in proto.graph.input]
+    got_out = [o.name for o in proto.graph.output]
+    want_in, want_out = input_names(cfg), output_names(cfg) + list(EXTRA_OUTPUTS)
+    if got_in != want_in or got_out != want_out:
+        raise RuntimeError(f"exported names differ from the interface: inputs {got_in}, outputs {got_out}")
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path, **kwargs) -> dict:
+    """Load a checkpoint (safetensors + JSON config) and export it; see :func:`export_onnx`."""
+    from prismad.checkpoint import load_model, weights_hash, weights_path
+
+    if not weights_path(checkpoint).is_file():
+        raise FileNotFoundError(2, "no checkpoint", str(weights_path(checkpoint)))
+    model = load_model(checkpoint)
+    return export_onnx(model, out, weights_sha256=weights_hash(checkpoint), **kwargs)
+
+
+def numpy_example(cfg: ModelConfig, batch: int, valid: bool = False) -> tuple[dict, dict]:
+    """Inputs and state as numpy (for checks after export)."""
+    args = example_args(cfg, batch, valid)
+    n = len(input_specs(cfg))
+    inputs = {s.name: a.numpy() for s, a in zip(input_specs(cfg), args[:n])}
+    state = {s.name: a.numpy() for s, a in zip(state_specs(cfg), args[n:])}
+    return inputs, {k: np.ascontiguousarray(v) for k, v in state.items()}

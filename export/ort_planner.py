@@ -1,0 +1,258 @@
+"""``OrtPlanner``: the PyTorch planner's interface over an exported ONNX file (ONNX Runtime).
+
+It needs numpy, onnxruntime and the torch-free parts of ``prismad`` (config, interface) only.
+Swapping backends is one flag::
+
+    planner = TorchPlanner.from_checkpoint(ckpt)          # backend "torch"
+    planner = OrtPlanner("model.onnx", config="tiny")      # backend "onnx"
+    state = planner.initial_state(batch)
+    outputs, state = planner.plan(inputs, state)           # numpy dicts, DESIGN §4 names
+
+On load the file is checked before a session is built: its metadata must name this interface
+version and (if given) the expected config, execution mode and weights hash, and a sha256 over
+its serialised graph (every weight included, metadata excluded) must equal the one stored at
+export; a truncated or edited file is refused with a ``ValueError``.
+
+Session options: ``intra_op_num_threads`` = ``threads`` (default: the CPUs this process may
+use), one inter-op thread, sequential execution, graph optimisation level ALL. Spin-waiting
+keeps worker threads hot between ops and pays when the session owns its cores; it burns CPU
+that others need when threads are shared, so it is on only when the thread budget fits the
+available CPUs (override with ``spin_wait``). The optimised graph is cached beside the model
+as ``<model>.opt-<ort version>-<cpu key>-<graph hash>.onnx`` (or in ``cache_dir``) and loaded
+on the next start without re-optimising; a sidecar JSON holds its sha256 so a damaged cache is
+rebuilt, never trusted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from prismad.config import EXPERT_NAMES, ModelConfig, get_config
+from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_specs, empty_state,
+                               output_specs, state_specs, validate_batch)
+
+from export.onnx_export import EXTRA_OUTPUTS, META_PREFIX, graph_digest, read_metadata
+
+
+def available_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def cpu_key() -> str:
+    """A short key of the CPU (model name and ISA flags): optimised graphs may use its features."""
+    parts = [platform.machine(), platform.system()]
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        for line in text.splitlines():
+            if line.startswith(("model name", "flags", "Features", "CPU part")):
+                parts.append(line.split(":", 1)[-1].strip())
+                if len(parts) >= 4:
+                    break
+    except OSError:
+        parts.append(platform.processor())
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:10]
+
+
+class OrtPlanner:
+    backend = "onnx"
+
+    def __init__(self, path: str | Path, config: ModelConfig | str | None = None,
+                 execution: str | None = None, weights_sha256: str | None = None,
+                 threads: int | None = None, spin_wait: bool | None = None,
+                 cache: bool = True, cache_dir: str | Path | None = None,
+                 model_id: str | None = None, providers: list[str] | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(2, "no ONNX model", str(self.path))
+        data = self.path.read_bytes()
+        self.metadata, self.cfg, self.graph_sha256 = verify_model_bytes(
+            data, str(self.path), config=config, execution=execution, weights_sha256=weights_sha256)
+        meta = self.metadata
+        self.execution = meta["execution"]
+        self.weights_sha256 = meta["weights_sha256"]
+        self.model_id = model_id or meta.get("model_id") or f"prismad-{self.cfg.name}-{self.weights_sha256[:12]}"
+        self.expert_names = EXPERT_NAMES
+        self._expert_rows = [0, 0, 0]
+
+        self.threads = int(threads) if threads else available_cpus()
+        if self.threads < 1:
+            raise ValueError("threads must be >= 1")
+        self.spin_wait = (self.threads <= available_cpus()) if spin_wait is None else bool(spin_wait)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin_wait else "0")
+        so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+        self.providers = providers or ["CPUExecutionProvider"]
+
+        self.cache_path = None
+        self.cache_hit = False
+        source: bytes | str = data
+        if cache:
+            folder = Path(cache_dir) if cache_dir else self.path.parent
+            self.cache_path = folder / (f"{self.path.stem}.opt-ort{ort.__version__}-{cpu_key()}-"
+                                        f"{self.graph_sha256[:12]}.onnx")
+            if _cache_ok(self.cache_path):
+                so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+                source = str(self.cache_path)
+                self.cache_hit = True
+        if not self.cache_hit:
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            tmp = None
+            if self.cache_path is not None:
+                try:
+                    self.cache_path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = self.cache_path.with_name(f"{self.cache_path.name}.{os.getpid()}.tmp")
+                    so.optimized_model_filepath = str(tmp)
+                except OSError:  # read-only folder: run without a cache
+                    tmp = None
+        try:
+            self.session = ort.InferenceSession(source, so, providers=self.providers)
+        except Exception as exc:  # noqa: BLE001 - ORT raises its own types
+            raise ValueError(f"{self.path}: ONNX Runtime cannot load the model: {exc}") from exc
+        if not self.cache_hit and self.cache_path is not None and tmp is not None and tmp.is_file():
+            _publish_cache(tmp, self.cache_path)
+        self._check_session()
+        self._state_names = [s.name for s in state_specs(self.cfg)]
+        self._output_names = [o.name for o in self.session.get_outputs()]
+
+    # -- the planner interface (as prismad.planner.TorchPlanner) ------------------------------
+    def initial_state(self, batch: int) -> dict[str, np.ndarray]:
+        return empty_state(self.cfg, batch)
+
+    @property
+    def expert_rows(self) -> list[int]:
+        """Rows each expert's sub-graph received in the last call (from the graph itself)."""
+        return list(self._expert_rows)
+
+    def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
+        validate_batch(self.cfg, inputs, state)
+        feeds = {k: np.ascontiguousarray(inputs[k]) for k in self._input_names}
+        for name in self._state_names:
+            feeds["state_" + name] = np.ascontiguousarray(state[name])
+        values = self.session.run(self._output_names, feeds)
+        outputs, new_state = {}, {}
+        for name, value in zip(self._output_names, values):
+            if name.startswith("next_state_"):
+                new_state[name[len("next_state_"):]] = value
+            elif name == "expert_rows":
+                self._expert_rows = [int(v) for v in value]
+            else:
+                outputs[name] = value
+        return outputs, new_state
+
+    # -- checks --------------------------------------------------------------------------------
+    def _check_session(self) -> None:
+        """The session's inputs/outputs must be the interface's, names and element types."""
+        types = {"uint8": "tensor(uint8)", "float32": "tensor(float)", "int64": "tensor(int64)",
+                 "bool": "tensor(bool)"}
+        got_in = [(i.name, i.type) for i in self.session.get_inputs()]
+        want_in = [(s.name, types[s.dtype]) for s in all_input_specs(self.cfg)]
+        got_out = [(o.name, o.type) for o in self.session.get_outputs() if o.name not in EXTRA_OUTPUTS]
+        want_out = [(s.name, types[s.dtype]) for s in all_output_specs(self.cfg)]
+        if got_in != want_in or got_out != want_out:
+            raise ValueError(f"{self.path}: the graph's inputs/outputs do not match interface "
+                             f"{INTERFACE_VERSION} for config {self.cfg.name!r}")
+        self._input_names = [s.name for s in all_input_specs(self.cfg) if not s.name.startswith("state_")]
+        if "expert_rows" not in [o.name for o in self.session.get_outputs()]:
+            raise ValueError(f"{self.path}: no expert_rows output")
+
+    @property
+    def output_names(self) -> list[str]:
+        return [s.name for s in output_specs(self.cfg)]
+
+
+def verify_model_bytes(data: bytes, where: str = "model", config: ModelConfig | str | None = None,
+                       execution: str | None = None, weights_sha256: str | None = None):
+    """Check an exported file's bytes; return (metadata without prefix, config, graph digest).
+
+    Raises ``ValueError`` with a one-line reason: not a PrismAD export, truncated or edited
+    (graph digest), another interface version, another config / execution / weights.
+    """
+    try:
+        raw = read_metadata(data)
+        digest = graph_digest(data)
+    except ValueError as exc:
+        raise ValueError(f"{where}: not a readable ONNX file ({exc}; truncated?)") from None
+    meta = {k[len(META_PREFIX):]: v for k, v in raw.items() if k.startswith(META_PREFIX)}
+    for key in ("config", "interface_version", "graph_sha256", "execution", "weights_sha256"):
+        if key not in meta:
+            raise ValueError(f"{where}: not a PrismAD export (metadata {META_PREFIX}{key} missing)")
+    if meta["graph_sha256"] != digest:
+        raise ValueError(f"{where}: the graph or its weights do not match the hash stored at export "
+                         "(file truncated or edited); re-export it")
+    if meta["interface_version"] != INTERFACE_VERSION:
+        raise ValueError(f"{where}: exported for interface version {meta['interface_version']}, "
+                         f"this code speaks {INTERFACE_VERSION}; re-export it")
+    try:
+        cfg = ModelConfig.from_json(meta["config"])
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"{where}: its config metadata is invalid ({exc})") from None
+    if config is not None:
+        want = get_config(config) if isinstance(config, (str, Path)) else config
+        if want.to_dict() != cfg.to_dict():
+            a, b = _flat(want.to_dict()), _flat(cfg.to_dict())
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"{where}: exported from config {cfg.name!r}, expected {want.name!r} "
+                             f"(differs in {', '.join(diff[:6])})")
+    if execution is not None and execution != meta["execution"]:
+        raise ValueError(f"{where}: exported with {meta['execution']} execution, expected {execution}")
+    if weights_sha256 is not None and weights_sha256 != meta["weights_sha256"]:
+        raise ValueError(f"{where}: exported from weights {meta['weights_sha256'][:12]}, "
+                         f"expected {weights_sha256[:12]}")
+    return meta, cfg, digest
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def _cache_ok(path: Path) -> bool:
+    side = _sidecar(path)
+    if not (path.is_file() and side.is_file()):
+        return False
+    try:
+        want = json.loads(side.read_text())["sha256"]
+        return hashlib.sha256(path.read_bytes()).hexdigest() == want
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _publish_cache(tmp: Path, final: Path) -> None:
+    import onnxruntime as ort
+
+    try:
+        digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
+        side_tmp = tmp.with_name(tmp.name + ".json")
+        side_tmp.write_text(json.dumps({"sha256": digest, "onnxruntime": ort.__version__,
+                                        "cpu": cpu_key()}) + "\n")
+        tmp.replace(final)
+        side_tmp.replace(_sidecar(final))
+    except OSError:
+        for p in (tmp, tmp.with_name(tmp.name + ".json")):
+            try:
+                p.unlink()
+            except OSError:
+                pass
