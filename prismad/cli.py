@@ -18,6 +18,7 @@ _SUBCOMMANDS = [
     ("prismad.data.cli", "register"),
     ("prismad.commands.demo", "register"),
     ("export.cli", "register"),
+    ("serving.cli", "register"),
 ]
 
 

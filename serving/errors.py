@@ -40,6 +40,10 @@ class PayloadTooLarge(ServingError):
     status = 413
 
 
+class UnsupportedMediaType(ServingError):
+    status = 415
+
+
 class InvalidFrame(ServingError):
     """A frame that fails the schema or the tensor interface (names the field)."""
 

@@ -1,0 +1,197 @@
+"""The native API under ``/v1``: one frame, a batch of frames, sequences, model metadata.
+
+The router only translates: body -> (camera bytes, :class:`FrameMeta`) -> the engine's
+:class:`FrameRequest` (through the service) -> :class:`PlanResponse`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request, Response
+
+from prismad.config import CAMERA_NAMES, COMMANDS, DET_CLASSES, MAP_CLASSES
+from prismad.interface import INTERFACE_VERSION
+from serving.deps import authenticate, get_service, log_field, read_body, request_id
+from serving.engine import Engine, FrameResult
+from serving.errors import BadRequest, NotFound, ServingError, UnsupportedMediaType
+from serving.frames import (group_batch_parts, loads_json, parse_json_frame, parse_multipart,
+                            split_multipart_frame)
+from serving.schemas import (Agent, BatchEntry, BatchResponse, Box, ErrorResponse, FrameMeta,
+                             MapElement, ModelInfo, ModelMetadata, MotionMode, PlanResponse,
+                             Routing, SequenceInfo, Timing)
+
+router = APIRouter(prefix="/v1", tags=["native"])
+
+_ERRORS = {code: {"model": ErrorResponse, "description": text} for code, text in {
+    400: "malformed body or image", 401: "missing or invalid API key",
+    409: "frame older than its sequence's last applied frame", 413: "body over the limit",
+    415: "unsupported content type", 422: "invalid field (named in detail)",
+    429: "too many live sequences for this key", 503: "queue full or model not ready "
+    "(Retry-After)", 504: "deadline exceeded"}.items()}
+
+_MULTIPART_SCHEMA = {
+    "type": "object",
+    "required": ["meta", *CAMERA_NAMES],
+    "properties": {
+        "meta": {"type": "string", "description": "FrameMeta as JSON"},
+        **{name: {"type": "string", "format": "binary", "description": "JPEG or PNG"}
+           for name in CAMERA_NAMES},
+    },
+}
+
+
+def _body_doc(json_ref: str, multipart_schema: dict) -> dict:
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": f"#/components/schemas/{json_ref}"}},
+        "multipart/form-data": {"schema": multipart_schema}}}}
+
+
+def _content_type(request: Request) -> str:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype not in ("multipart/form-data", "application/json"):
+        raise UnsupportedMediaType("content-type must be multipart/form-data or application/json")
+    return ctype
+
+
+# -- response ------------------------------------------------------------------------------
+def _points(a: np.ndarray) -> list:
+    return np.asarray(a, np.float64).round(4).tolist()
+
+
+def plan_response(result: FrameResult, engine: Engine, meta: FrameMeta, rid: str,
+                  decode_ms: float, t_start: float) -> PlanResponse:
+    o, names = result.outputs, engine.expert_names
+    agents = maps = None
+    if "agents" in meta.include:
+        agents = []
+        for box, label, score, motion, mscores in zip(
+                o["agent_boxes"], o["agent_labels"], o["agent_scores"], o["agent_motion"],
+                o["agent_motion_scores"]):
+            x, y, z, length, width, height, s, c, vx, vy = (float(v) for v in box)
+            agents.append(Agent(
+                box=Box(x=x, y=y, z=z, length=length, width=width, height=height,
+                        yaw=math.atan2(s, c), vx=vx, vy=vy),
+                label=int(label), class_name=DET_CLASSES[int(label)], score=float(score),
+                motion=[MotionMode(trajectory=_points(m), score=float(p))
+                        for m, p in zip(motion, mscores)]))
+    if "map" in meta.include:
+        maps = [MapElement(points=_points(p), label=int(lab), class_name=MAP_CLASSES[int(lab)],
+                           score=float(sc))
+                for p, lab, sc in zip(o["map_polylines"], o["map_labels"], o["map_scores"])]
+    seq = None
+    if meta.sequence_id is not None:
+        seq = SequenceInfo(id=meta.sequence_id, state_valid=result.state_valid,
+                           state_reset=result.state_reset, reset_reason=result.reset_reason,
+                           replayed=result.replayed, dt_s=result.dt_s)
+    return PlanResponse(
+        request_id=rid,
+        model=ModelInfo(id=result.model_id, version=INTERFACE_VERSION, backend=engine.backend),
+        command=COMMANDS[meta.command],
+        trajectory=_points(o["plan"]),
+        plan_mode_scores=[float(v) for v in o["plan_mode_scores"]],
+        plan_modes=_points(o["plan_modes"]) if "plan_modes" in meta.include else None,
+        routing=Routing(motion={n: float(w) for n, w in zip(names, o["route_motion"])},
+                        planning={n: float(w) for n, w in zip(names, o["route_plan"])}),
+        active_experts=[n for n, a in zip(names, o["expert_active"]) if a],
+        sequence=seq, agents=agents, map=maps, batch_size=result.batch_size,
+        timing_ms=Timing(decode=round(decode_ms, 3), queue=round(result.queue_ms, 3),
+                         inference=round(result.inference_ms, 3),
+                         total=round((time.perf_counter() - t_start) * 1e3, 3)))
+
+
+# -- routes --------------------------------------------------------------------------------
+@router.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
+             responses=_ERRORS, openapi_extra=_body_doc("JsonFrame", _MULTIPART_SCHEMA),
+             summary="Plan one frame (multipart JPEG/PNG per camera + meta, or JSON base64)")
+async def plan(request: Request, owner: str = Depends(authenticate)) -> PlanResponse:
+    t_start = time.perf_counter()
+    service = get_service(request)
+    engine = service.require_engine()
+    ctype = _content_type(request)
+    body = await read_body(request, int(service.config.max_frame_body_mb * 2**20))
+    if ctype == "multipart/form-data":
+        parts = await service.run_blocking(parse_multipart, body,
+                                           request.headers["content-type"])
+        images, meta = split_multipart_frame(parts)
+    else:
+        images, meta = await service.run_blocking(parse_json_frame, body)
+    if meta.sequence_id is not None:
+        log_field(request, "seq", meta.sequence_id)
+    req, decode_ms = await service.prepare(images, meta, owner, request_id(request))
+    result = await service.infer(req)
+    log_field(request, "batch", result.batch_size)
+    return plan_response(result, engine, meta, request_id(request), decode_ms, t_start)
+
+
+_BATCH_MULTIPART = {"type": "object", "description": "parts named <index>.meta and "
+                    "<index>.<CAMERA> for frames 0..N-1", "additionalProperties":
+                    {"type": "string", "format": "binary"}}
+
+
+@router.post("/plan/batch", response_model=BatchResponse, response_model_exclude_none=True,
+             responses=_ERRORS, openapi_extra=_body_doc("BatchRequest", _BATCH_MULTIPART),
+             summary="Plan many frames; each frame gets its own result or error")
+async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> BatchResponse:
+    t_start = time.perf_counter()
+    service = get_service(request)
+    engine = service.require_engine()
+    ctype = _content_type(request)
+    body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
+    if ctype == "multipart/form-data":
+        parts = await service.run_blocking(parse_multipart, body,
+                                           request.headers["content-type"])
+        raw = group_batch_parts(parts)
+        split = lambda i, f: split_multipart_frame(f, f"{i}.")  # noqa: E731
+    else:
+        doc = await service.run_blocking(loads_json, body)
+        if not isinstance(doc, dict) or not isinstance(doc.get("frames"), list):
+            raise BadRequest("frames: expected {\"frames\": [frame, ...]}")
+        raw = doc["frames"]
+        split = lambda i, f: parse_json_frame(f, f"frames[{i}].")  # noqa: E731
+    limit = service.config.max_frames_per_request
+    if not raw or len(raw) > limit:
+        raise BadRequest(f"frames: expected 1 to {limit} frames, got {len(raw)}")
+    rid = request_id(request)
+    log_field(request, "frames", len(raw))
+
+    async def one(i: int, frame) -> BatchEntry:
+        try:
+            images, meta = split(i, frame)
+            req, decode_ms = await service.prepare(images, meta, owner, f"{rid}/{i}",
+                                                   prefix=f"frames[{i}].")
+            result = await service.infer(req)
+            return BatchEntry(index=i, status=200, result=plan_response(
+                result, engine, meta, f"{rid}/{i}", decode_ms, t_start))
+        except ServingError as exc:
+            return BatchEntry(index=i, status=exc.status, error=exc.message)
+
+    # all frames enter the engine together (same-sequence frames are ordered there)
+    entries = await asyncio.gather(*(one(i, f) for i, f in enumerate(raw)))
+    return BatchResponse(results=list(entries))
+
+
+@router.delete("/sequences/{sequence_id}", status_code=204, responses=_ERRORS,
+               summary="Drop a sequence's state")
+async def delete_sequence(sequence_id: str, request: Request,
+                          owner: str = Depends(authenticate)) -> Response:
+    engine = get_service(request).require_engine()
+    if not engine.end_sequence(owner, sequence_id):
+        raise NotFound(f"sequence_id: no live sequence {sequence_id!r}")
+    return Response(status_code=204)
+
+
+@router.get("/model", response_model=ModelMetadata, summary="What the served model expects")
+async def model_metadata(request: Request, _: str = Depends(authenticate)) -> ModelMetadata:
+    service = get_service(request)
+    engine = service.require_engine()
+    cfg = engine.cfg
+    return ModelMetadata(id=engine.model_id, backend=engine.backend,
+                         interface_version=INTERFACE_VERSION, config=cfg.name,
+                         cameras=list(CAMERA_NAMES), image_height=cfg.image_height,
+                         image_width=cfg.image_width, experts=list(engine.expert_names),
+                         default_top_k=cfg.default_top_k, use_ego_status=cfg.use_ego_status,
+                         commands=list(COMMANDS), max_batch_size=service.config.max_batch_size)

@@ -1,0 +1,45 @@
+"""``prismad serve``: the planner as an HTTP service (FastAPI on uvicorn)."""
+
+from __future__ import annotations
+
+import logging
+
+from serving import config as serving_config
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="serve the planner over HTTP (dynamic batching, sequences)",
+        description="Serve a PrismAD model. Every option also reads PRISMAD_<OPTION> from the "
+                    "environment (e.g. PRISMAD_MAX_BATCH_SIZE); a flag wins over the variable.")
+    serving_config.add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from prismad.cli import UserError
+
+    try:
+        cfg = serving_config.from_args(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    logging.basicConfig(level=cfg.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import uvicorn
+
+    from serving.app import create_app
+    from serving.service import PlanService, load_planners
+
+    planners = load_planners(cfg)  # a bad path or backend fails here: one line, exit 2
+    service = PlanService(cfg, planners)  # api key file errors also before binding
+    app = create_app(cfg, service=service)
+    logging.getLogger("prismad.serving").info(
+        "listening on http://%s:%d (max_batch_size %d, max_queue_delay_ms %g, "
+        "max_queue_size %d, instances %d, api keys %s)", cfg.host, cfg.port, cfg.max_batch_size,
+        cfg.max_queue_delay_ms, cfg.max_queue_size, cfg.instances,
+        "on" if service.api_keys else "off")
+    # uvicorn handles SIGTERM: it stops accepting, lets in-flight requests finish, then the
+    # app's lifespan drains the engine.
+    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level=cfg.log_level,
+                timeout_graceful_shutdown=cfg.graceful_shutdown_s, access_log=False)
+    return 0

@@ -1,0 +1,166 @@
+"""What every protocol adapter shares: the loaded model instances, the engine, the decode pool,
+the API keys and the metrics. The routers (native ``/v1`` here; KServe ``/v2`` and NeuroNCAP
+on top) reach it as ``request.app.state.service``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import hashlib
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from serving.config import ServingConfig
+from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
+from serving.errors import Overloaded, Unauthorized
+from serving.frames import decode_frame
+from serving.metrics import Metrics
+from serving.schemas import FrameMeta
+
+log = logging.getLogger("prismad.serving")
+
+
+def load_planners(config: ServingConfig) -> list:
+    """``config.instances`` planners of the configured backend (errors: ValueError)."""
+    path = Path(config.model)
+    if not config.model:
+        raise ValueError("--model is required (a checkpoint directory or a .onnx file)")
+    if not path.exists():
+        raise FileNotFoundError(2, "no such model", str(path))
+    threads = config.thread_budget()["threads_per_instance"]
+    backend = config.resolved_backend()
+    if backend == "onnx":
+        try:
+            from export.ort_planner import OrtPlanner
+        except ImportError as exc:
+            raise ValueError(f"the onnx backend is not available ({exc}); "
+                             "use --backend torch with a checkpoint directory") from None
+        onnx = path / "model.onnx" if path.is_dir() else path
+        return [OrtPlanner(str(onnx), threads=threads) for _ in range(config.instances)]
+    if path.suffix == ".onnx":
+        raise ValueError(f"{path}: an .onnx file needs --backend onnx")
+    from prismad.planner import TorchPlanner
+
+    return [TorchPlanner.from_checkpoint(path, threads=threads) for _ in range(config.instances)]
+
+
+def load_api_keys(path: str | Path) -> dict[str, str]:
+    """sha256(key) -> key name. Lines: ``name:key`` or ``key``; ``#`` comments."""
+    keys = {}
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        name, sep, key = line.partition(":")
+        if not sep:
+            name, key = "", name
+        key = key.strip()
+        digest = hashlib.sha256(key.encode()).hexdigest()
+        keys[digest] = name.strip() or f"key-{digest[:8]}"
+    if not keys:
+        raise ValueError(f"{path}: no API keys in the file")
+    return keys
+
+
+class PlanService:
+    def __init__(self, config: ServingConfig, planners: list | None = None,
+                 metrics: Metrics | None = None):
+        self.config = config
+        self.metrics = metrics or Metrics()
+        self.budget = config.thread_budget()
+        self.decode_pool = ThreadPoolExecutor(self.budget["decode_workers"],
+                                              thread_name_prefix="prismad-decode")
+        self.api_keys = load_api_keys(config.api_key_file) if config.api_key_file else {}
+        self.engine: Engine | None = None
+        self.ready = False
+        self.error: str | None = None
+        self._planners = planners
+        self._loader: threading.Thread | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def start(self, background: bool = True) -> None:
+        """Load (unless given), warm up, then accept frames; /readyz follows ``ready``."""
+        if background:
+            self._loader = threading.Thread(target=self._load, name="prismad-loader", daemon=True)
+            self._loader.start()
+        else:
+            self._load()
+
+    def _load(self) -> None:
+        try:
+            t0 = time.perf_counter()
+            planners = self._planners if self._planners is not None else load_planners(self.config)
+            engine = Engine(planners, EngineOptions.from_config(self.config), self.metrics)
+            b = self.budget
+            log.info("model %s (%s backend, config %s); thread budget %d: %d instance(s) x %d "
+                     "model threads + %d decode threads", engine.model_id, engine.backend,
+                     engine.cfg.name, b["total"], b["instances"], b["threads_per_instance"],
+                     b["decode_workers"])
+            if self.config.warmup:
+                engine.warmup()
+            self.engine = engine.start()
+            self.ready = True
+            self.metrics.ready.set(1)
+            log.info("ready in %.1f s", time.perf_counter() - t0)
+        except Exception as exc:  # /readyz reports it; the process keeps answering /healthz
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.exception("model loading failed")
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        if self._loader is not None:
+            self._loader.join(timeout)
+        return self.ready
+
+    def stop(self) -> None:
+        self.ready = False
+        self.metrics.ready.set(0)
+        if self.engine is not None:
+            self.engine.stop(drain=True, timeout=self.config.graceful_shutdown_s)
+        self.decode_pool.shutdown(wait=False, cancel_futures=True)
+
+    # -- shared by the adapters --------------------------------------------------------
+    def require_engine(self) -> Engine:
+        if not self.ready or self.engine is None:
+            raise Overloaded("the model is not ready yet" if self.error is None
+                             else f"the model failed to load: {self.error}", retry_after_s=5)
+        return self.engine
+
+    def owner_of(self, authorization: str | None) -> str:
+        """The key name a request acts as ('' without keys); raises :class:`Unauthorized`."""
+        if not self.api_keys:
+            return ""
+        scheme, _, token = (authorization or "").partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise Unauthorized("missing API key: send 'Authorization: Bearer <key>'",
+                               headers={"WWW-Authenticate": "Bearer"})
+        name = self.api_keys.get(hashlib.sha256(token.strip().encode()).hexdigest())
+        if name is None:
+            raise Unauthorized("invalid API key", headers={"WWW-Authenticate": "Bearer"})
+        return name
+
+    async def run_blocking(self, fn, *args, **kwargs):
+        """Run CPU work (decoding, large-body parsing) in the decode pool, off the event loop."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.decode_pool, functools.partial(fn, *args, **kwargs))
+
+    async def prepare(self, parts: dict[str, bytes], meta: FrameMeta, owner: str,
+                      request_id: str = "", prefix: str = "") -> tuple[FrameRequest, float]:
+        """Decoded, preprocessed frame -> the engine's request, and the decode time (ms)."""
+        engine = self.require_engine()
+        t0 = time.perf_counter()
+        inputs = await self.run_blocking(decode_frame, engine.cfg, parts, meta, prefix,
+                                         self.config.fast_decode)
+        seconds = time.perf_counter() - t0
+        self.metrics.decode_seconds.observe(seconds)
+        req = FrameRequest(inputs=inputs, sequence_id=meta.sequence_id, owner=owner,
+                           sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
+                           timestamp_us=meta.timestamp_us, request_id=request_id,
+                           timeout_s=None if meta.timeout_ms is None else meta.timeout_ms / 1e3)
+        return req, seconds * 1e3
+
+    async def infer(self, req: FrameRequest) -> FrameResult:
+        return await self.require_engine().infer(req)
