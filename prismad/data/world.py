@@ -525,7 +525,7 @@ def _random_rigid(rng) -> np.ndarray:
 def build_world(seed: int, force_turn: str | None = None) -> tuple[World, SceneSpec]:
     """Lay out a scene from ``seed`` and return its world at the start of the burn-in."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
-    layout = "junction" if (force_turn is not None or rng.random() < 0.72) else "corridor"
+    layout = "junction" if (force_turn is not None or rng.random() < 0.85) else "corridor"
     ego_speed = float(rng.uniform(7.5, 13.5))
     density = float(rng.uniform(0.5, 1.4))
     b = _Builder(rng)
@@ -538,7 +538,7 @@ def build_world(seed: int, force_turn: str | None = None) -> tuple[World, SceneS
             d_stop = float(rng.uniform(5.0, 35.0))
         else:
             turn = str(rng.choice(["left", "right", "straight"], p=[0.33, 0.33, 0.34]))
-            d_stop = float(rng.uniform(5.0, 60.0))
+            d_stop = float(rng.uniform(5.0, 45.0))
         start_back = d_stop + BURN_IN * ego_speed
         shoulders = [float(rng.choice([0.0, 2.5])) for _ in range(4)]
         arm_len = [280.0, 170.0, start_back + 90.0, 170.0]
@@ -549,10 +549,10 @@ def build_world(seed: int, force_turn: str | None = None) -> tuple[World, SceneS
                    float(rng.uniform(6.0, 9.0)), float(rng.uniform(3.5, 5.0)))
         j.clearance = 2.0
         j.walk = float(rng.uniform(5.0, 7.0))
-        # phase the lights so the ego meets its green about three times in five
+        # phase the lights so the ego meets its green about seven times in ten
         t_arrive = d_stop / ego_speed
         g0, g1 = j.slot(j.phase_of(2, turn))
-        if rng.random() < 0.6:
+        if rng.random() < 0.7:
             u = float(rng.uniform(g0 - 2.0, g1 - 1.0))
         else:
             u = float(rng.uniform(g1, g0 + j.cycle - 2.0))
