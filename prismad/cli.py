@@ -16,6 +16,8 @@ from pathlib import Path
 _SUBCOMMANDS = [
     ("prismad.commands.params", "register"),
     ("prismad.data.cli", "register"),
+    ("prismad.commands.train", "register"),
+    ("prismad.commands.eval", "register"),
     ("prismad.commands.demo", "register"),
     ("export.cli", "register"),
     ("serving.cli", "register"),

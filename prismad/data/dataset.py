@@ -10,7 +10,8 @@ cos yaw, vx, vy, vz), ``gt_labels`` [NMAX] (-1 pad), ``gt_instance_ids`` [NMAX] 
 ``gt_agent_future`` [NMAX, 12, 2] (absolute positions in the current ego frame),
 ``gt_agent_future_yaw`` [NMAX, 12], ``gt_agent_future_mask`` [NMAX, 12], ``gt_map_polylines``
 [MMAX, 20, 2], ``gt_map_labels`` [MMAX] (-1 pad), ``gt_ego_future`` [6, 2],
-``gt_ego_future_yaw`` [6], ``gt_ego_future_mask`` [6], ``gt_ego_status`` [10].
+``gt_ego_future_yaw`` [6], ``gt_ego_future_mask`` [6], ``gt_ego_status`` [10]; evaluation
+subset flags ``must_slow`` and ``turning`` (bool []).
 Future collision boxes of agent n at step t are (gt_agent_future[n, t], exp(gt_boxes[n, 3:5]),
 gt_agent_future_yaw[n, t]).
 
@@ -39,7 +40,7 @@ from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, load_split_scene
 
 NMAX = 96  # boxes per frame kept (nearest first)
 MMAX = 64  # map polylines per frame kept (nearest first)
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 INPUT_KEYS = ("images", "ego2img", "command", "ego_status", "ego2world", "dt")
 
@@ -87,6 +88,9 @@ def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.
     t["gt_ego_future_yaw"] = gt["ego_future_yaw"].astype(np.float32)
     t["gt_ego_future_mask"] = gt["ego_future_mask"].astype(bool)
     t["gt_ego_status"] = gt["ego_status"].astype(np.float32)
+    # evaluation subsets (DESIGN §3 figures are also reported on these frames)
+    t["must_slow"] = np.bool_(gt["must_slow"])
+    t["turning"] = np.bool_(gt["turning"])
     return t
 
 
@@ -134,6 +138,22 @@ class _SequenceDataset(Dataset):
         if not 0 <= idx < len(self):
             raise IndexError(idx)
         return divmod(int(idx), self.frames_per_scene)
+
+    @property
+    def scene_frames(self) -> list[list[int]]:
+        """Dataset indices of every scene's frames, in order (for sequence lanes)."""
+        return [[self.index(s, f) for f in range(self.frames_per_scene)] for s in range(self.num_scenes)]
+
+    def targets(self, idx: int) -> dict:
+        """Everything of one frame but the images (numpy)."""
+        item = self.numpy_item(idx)
+        item.pop("images", None)
+        return item
+
+    def all_targets(self) -> dict:
+        """Every non-image array of the dataset stacked over frames (numpy)."""
+        rows = [self.targets(i) for i in range(len(self))]
+        return {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
 
 
 class WorldDataset(_SequenceDataset):
@@ -250,6 +270,13 @@ class CachedWorldDataset(_SequenceDataset):
         self.images = np.load(d / "images.npy", mmap_mode="r")
         with np.load(d / "targets.npz") as z:
             self.arrays = {k: z[k] for k in z.files}
+
+    def targets(self, idx: int) -> dict:
+        self.locate(idx)
+        return {k: v[idx] for k, v in self.arrays.items()}
+
+    def all_targets(self) -> dict:
+        return dict(self.arrays)
 
     def numpy_item(self, idx: int) -> dict:
         s, f = self.locate(idx)

@@ -162,6 +162,20 @@ def ego_future(scene: Scene, sample: int, steps: int = EGO_FUTURE):
     return xy.astype(np.float32), yaw.astype(np.float32), mask
 
 
+SLOW_DECEL = 0.5  # m/s^2
+
+
+def must_slow_for_agent(scene: Scene, sample: int) -> bool:
+    """The evaluation subset "ego must slow for an agent": within the planning horizon (3 s)
+    the ego brakes harder than 0.5 m/s^2 while an agent (not a rule: curve, red light) is what
+    limits its IDM acceleration by at least 0.5 m/s^2."""
+    i = sample * SAMPLE_EVERY
+    j = i + EGO_FUTURE * SAMPLE_EVERY + 1
+    bound = (scene.ego_interaction[i:j] > SLOW_DECEL) & (scene.ego_lead[i:j] >= 0)
+    braking = scene.ego[i:j, 4] < -SLOW_DECEL
+    return bool((bound & braking).any())
+
+
 def frame_ground_truth(scene: Scene, sample: int) -> dict:
     """Everything known about one frame (numpy arrays; see the module docstring)."""
     pose = scene.ego_pose(sample)
@@ -204,6 +218,8 @@ def frame_ground_truth(scene: Scene, sample: int) -> dict:
     return {
         "scene_seed": scene.seed,
         "sample": sample,
+        "must_slow": must_slow_for_agent(scene, sample),
+        "turning": bool(scene.ego_turns),
         "timestamp": np.int64(scene.timestamp(sample)),
         "ego2world": scene.ego2world(sample).astype(np.float32),
         "boxes": boxes,

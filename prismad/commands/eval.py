@@ -1,0 +1,208 @@
+"""``prismad eval``: open-loop L2 / collision (DESIGN §3), baselines, routing, ablations, plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from prismad.config import EXPERT_NAMES
+
+
+def _markdown_table(title: str, header: list[str], rows: list[list]) -> str:
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        lines.append("| " + " | ".join(str(v) for v in r) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _row(name: str, s: dict) -> list:
+    return [name, s["l2_1s"], s["l2_2s"], s["l2_3s"], s["l2_avg"], s["collision_1s"], s["collision_2s"],
+            s["collision_3s"], s["collision_avg"], s["frames_with_collision"], s["num_samples"]]
+
+
+HEADER = ["planner", "L2 1s", "L2 2s", "L2 3s", "L2 avg", "Col 1s %", "Col 2s %", "Col 3s %", "Col avg %",
+          "frames colliding", "frames"]
+
+
+def evaluate(args) -> dict:
+    from prismad.checkpoint import load_model
+    from prismad.commands.data_access import open_split
+    from prismad.commands.params import parameter_report
+    from prismad.eval.baselines import blind_plans, train_blind_planner
+    from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, routing_summary,
+                                       score_all_subsets)
+
+    model = load_model(args.checkpoint)
+    cfg = model.cfg
+    model.fusion = args.fusion
+    data = open_split(args.data, args.split, cfg, args.num_scenes)
+    experts = args.experts.split(",") if args.experts else None
+    rec = collect(model, data, top_k=args.top_k, experts=experts, max_scenes=args.max_scenes)
+    gt = ground_truth(data, rec["index"])
+    result = {
+        "checkpoint": str(args.checkpoint), "config": cfg.name, "split": args.split,
+        "top_k": args.top_k, "experts": experts or list(EXPERT_NAMES), "fusion": args.fusion,
+        "frames": int(len(rec["plan"])),
+        "must_slow_frames": int(gt["must_slow"].sum()), "turning_frames": int(gt["turning"].sum()),
+        "prismad": score_all_subsets(rec["plan"], gt),
+        "routing": routing_summary(rec, gt),
+        "expert_rows": rec["expert_rows"].tolist(),
+    }
+    if args.baselines:
+        result["constant_velocity"] = score_all_subsets(constant_velocity_plans(gt), gt)
+        train = open_split(args.data, "train", cfg, None)
+        t = train.all_targets()
+        blind = train_blind_planner(t["command"], t["ego_status"], t["gt_ego_future"], t["gt_ego_future_mask"])
+        result["blind"] = score_all_subsets(blind_plans(blind, gt["command"], gt["ego_status"]), gt)
+        stage1 = Path(args.stage1) if args.stage1 else Path(args.checkpoint).parent / "stage1"
+        if (stage1 / "model.safetensors").is_file():
+            from prismad.checkpoint import load_state_dict, read_config
+            from prismad.model.prismad import PrismAD
+
+            base = PrismAD(read_config(stage1), with_base_planner=True)
+            base.load_state_dict(load_state_dict(stage1))
+            base.set_stage(1)
+            rec1 = collect(base, data, max_scenes=args.max_scenes)
+            result["stage1_single_planner"] = score_all_subsets(rec1["plan"], gt)
+    if args.ablations:
+        result["ablations"] = ablations(model, data, gt, args, parameter_report(cfg))
+    if args.plot:
+        result["plots"] = plots(model, data, rec, gt, args)
+    return result
+
+
+def ablations(model, data, gt, args, params) -> dict:
+    """The paper's ablation tables on the same frames: experts, fusion, top-K."""
+    from prismad.eval.evaluate import collect, score
+
+    out = {"experts": [], "fusion": [], "top_k": []}
+    for names in (["interaction"], ["interaction", "geometry"], ["interaction", "intent"], list(EXPERT_NAMES)):
+        rec = collect(model, data, top_k=3, experts=names, max_scenes=args.max_scenes, progress=False)
+        out["experts"].append({"experts": names, **score(rec["plan"], gt)})
+    for fusion in ("uniform", "router"):
+        model.fusion = fusion
+        rec = collect(model, data, top_k=3, max_scenes=args.max_scenes, progress=False)
+        out["fusion"].append({"fusion": fusion if fusion == "uniform" else "router (as trained)",
+                              **score(rec["plan"], gt)})
+    model.fusion = args.fusion
+    if args.gating_checkpoint:  # a separate stage-3 training without router noise
+        from prismad.checkpoint import load_model
+
+        gating = load_model(args.gating_checkpoint)
+        rec = collect(gating, data, top_k=3, max_scenes=args.max_scenes, progress=False)
+        out["fusion"].append({"fusion": "gating (trained without noise)", **score(rec["plan"], gt)})
+    for k in (1, 2, 3):
+        rec = collect(model, data, top_k=k, max_scenes=args.max_scenes, progress=False)
+        executed = float(rec["expert_active"].sum(1).mean())
+        active = params["shared"] + executed * params["per_expert"]
+        out["top_k"].append({"top_k": k, **score(rec["plan"], gt), "experts_executed_per_frame": round(executed, 3),
+                             "active_params_m": round(active / 1e6, 3)})
+    return out
+
+
+def plots(model, data, rec, gt, args) -> list[str]:
+    import torch
+
+    from prismad.eval.plots import bev_figure
+    from prismad.train.trainer import collate
+
+    out_dir = Path(args.plot)
+    paths = []
+    # pick a turning frame, a must-slow frame and a plain one, as available
+    picks = []
+    for flag in ("turning", "must_slow"):
+        idx = np.flatnonzero(gt[flag])
+        if len(idx):
+            picks.append((flag, int(idx[len(idx) // 2])))
+    picks.append(("sample", len(rec["index"]) // 3))
+    fps = data.frames_per_scene
+    for name, pos in picks:
+        frame_idx = int(rec["index"][pos])
+        scene, frame = divmod(frame_idx, fps)
+        # replay the scene up to the frame so the temporal state is as in evaluation
+        state = model.initial_state(1)
+        with torch.no_grad():
+            for f in range(frame + 1):
+                item = data[scene * fps + f]
+                batch = collate([item])
+                inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
+                inputs["top_k"] = torch.tensor([args.top_k])
+                inputs["expert_mask"] = torch.ones(1, 3, dtype=torch.bool)
+                state["valid"] = torch.tensor([f > 0])
+                out, state, _ = model(inputs, state)
+        frame_np = data.targets(frame_idx)
+        outputs = {k: v[0].numpy() for k, v in out.items()}
+        cmd = ["right", "left", "straight"][int(frame_np["command"])]
+        title = f"{name}: scene {scene} frame {frame}, command {cmd}"
+        paths.append(str(bev_figure(frame_np, outputs, out_dir / f"bev_{name}_{scene}_{frame}.png", title)))
+    return paths
+
+
+def markdown(result: dict) -> str:
+    parts = []
+    rows = []
+    for key, name in (("prismad", "PrismAD"), ("stage1_single_planner", "stage-1 single planner"),
+                      ("blind", "blind (command + ego status)"), ("constant_velocity", "constant velocity")):
+        if key in result:
+            rows.append(_row(name, result[key]["all"]))
+    parts.append(_markdown_table(f"Open loop, synthetic {result['split']} (top-{result['top_k']})", HEADER, rows))
+    for subset in ("must_slow", "turning"):
+        srows = [_row(name, result[key][subset]) for key, name in (
+            ("prismad", "PrismAD"), ("stage1_single_planner", "stage-1 single planner"),
+            ("blind", "blind"), ("constant_velocity", "constant velocity"))
+            if key in result and result[key].get(subset)]
+        if srows:
+            parts.append(_markdown_table(f"Subset: {subset}", HEADER, srows))
+    ab = result.get("ablations")
+    if ab:
+        parts.append(_markdown_table("Ablation: semantic experts", ["experts", "L2 avg", "Col avg %", "frames colliding"],
+                                     [["+".join(r["experts"]), r["l2_avg"], r["collision_avg"], r["frames_with_collision"]]
+                                      for r in ab["experts"]]))
+        parts.append(_markdown_table("Ablation: fusion", ["fusion", "L2 avg", "Col avg %"],
+                                     [[r["fusion"], r["l2_avg"], r["collision_avg"]] for r in ab["fusion"]]))
+        parts.append(_markdown_table("Ablation: top-K", ["top-K", "L2 avg", "Col avg %", "experts executed", "active params (M)"],
+                                     [[r["top_k"], r["l2_avg"], r["collision_avg"], r["experts_executed_per_frame"],
+                                       r["active_params_m"]] for r in ab["top_k"]]))
+    return "\n".join(parts)
+
+
+def _run(args) -> int:
+    from prismad.cli import write_json
+
+    if args.top_k not in (1, 2, 3):
+        raise ValueError("--top-k must be 1, 2 or 3")
+    result = evaluate(args)
+    md = markdown(result)
+    print(md)
+    write_json(args.json, result)
+    if args.json and (args.ablations or args.baselines):
+        Path(args.json).with_suffix(".md").write_text(md)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "eval", help="open-loop evaluation (L2, collision), baselines and ablations",
+        description="Run a checkpoint through a split in sequence order and report DESIGN §3 "
+        "L2 @1/2/3 s and collision rate @1/2/3 s (+ averages), also on the must-slow and turning "
+        "subsets, with the routing weights per expert. --baselines adds constant velocity, a "
+        "blind planner (command + ego status MLP) and the stage-1 single planner; --ablations "
+        "the paper's expert / fusion / top-K tables.")
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory (stage 3)")
+    p.add_argument("--data", default="synthetic")
+    p.add_argument("--split", default="val", choices=("val", "test", "turning", "train"))
+    p.add_argument("--num-scenes", type=int, help="scenes in the split's cache (default: the split's size)")
+    p.add_argument("--max-scenes", type=int, help="evaluate only the first N scenes")
+    p.add_argument("--top-k", type=int, default=3)
+    p.add_argument("--experts", help="comma-separated allowed experts (must include interaction)")
+    p.add_argument("--fusion", default="router", choices=("router", "uniform"),
+                   help="router weights (as trained) or uniform weights over the top-K")
+    p.add_argument("--baselines", action="store_true", help="add constant velocity, blind and stage-1 planners")
+    p.add_argument("--stage1", help="stage-1 checkpoint for the single-planner baseline (default: ../stage1)")
+    p.add_argument("--ablations", action="store_true", help="the expert / fusion / top-K ablation tables")
+    p.add_argument("--gating-checkpoint", help="stage-3 checkpoint trained with --fusion gating, for the fusion table")
+    p.add_argument("--plot", metavar="DIR", help="write BEV pictures of a few samples")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON (and .md beside it)")
+    p.set_defaults(func=_run)
+
