@@ -386,7 +386,6 @@ class Engine:
                 self._unpend(item)
                 if item.key is not None:
                     self._busy.add(item.key)
-                self.metrics.observe_queue(now - item.enqueued)
                 batch.append(item)
 
     def _decide_sequence(self, item: _Item, now: float) -> bool:
@@ -474,6 +473,10 @@ class Engine:
 
     def _plan(self, instance: int, planner, batch: list[_Item]):
         inputs, state = self._stack(batch)
+        dispatched = self.clock()
+        for item in batch:  # queue time = arrival to model call (includes the batching wait)
+            item.taken = dispatched
+            self.metrics.observe_queue(dispatched - item.enqueued)
         t0 = time.perf_counter()
         self.calls[instance] += 1
         out, new_state = planner.plan(inputs, state)

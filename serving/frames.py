@@ -56,8 +56,8 @@ def image_size(data: bytes) -> tuple[str, int, int]:
 
 
 def decode_image(data: bytes, field: str, target_width: int | None = None,
-                 fast: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
-    """RGB uint8 HxWx3 and the *sent* image's (H, W).
+                 fast: bool = True) -> tuple[np.ndarray, tuple[int, int], int]:
+    """RGB uint8 HxWx3, the *sent* image's (H, W) and the decoding reduction (1, 2, 4, 8).
 
     With ``fast``, a JPEG at least 2x/4x/8x wider than ``target_width`` is decoded at that
     reduction by libjpeg (DCT scaling): the image still gets downscaled afterwards, so the
@@ -70,11 +70,11 @@ def decode_image(data: bytes, field: str, target_width: int | None = None,
         raise BadRequest(f"{field}: not a JPEG or PNG image")
     if h * w > MAX_PIXELS:
         raise BadRequest(f"{field}: image of {w}x{h} pixels is over the limit of {MAX_PIXELS}")
-    flag = cv2.IMREAD_COLOR
+    flag, reduction = cv2.IMREAD_COLOR, 1
     if fast and fmt == "jpeg" and target_width and w:
         for r in (8, 4, 2):
             if w // r >= target_width:
-                flag = _REDUCED[r]
+                flag, reduction = _REDUCED[r], r
                 break
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None or img.ndim != 3 or img.shape[2] != 3:
@@ -83,7 +83,7 @@ def decode_image(data: bytes, field: str, target_width: int | None = None,
         h, w = img.shape[:2]
     elif not (h and w):
         raise BadRequest(f"{field}: JPEG without a frame header")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (h, w)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (h, w), reduction
 
 
 def decode_base64(text: str, field: str) -> bytes:
@@ -129,21 +129,20 @@ def camera_matrices(meta: FrameMeta, sent_hw: list[tuple[int, int]]):
 
 
 def build_inputs(cfg: ModelConfig, images: list[np.ndarray], meta: FrameMeta,
-                 sent_hw: list[tuple[int, int]] | None = None) -> dict[str, np.ndarray]:
+                 sent_hw: list[tuple[int, int]] | None = None,
+                 reductions: list[int] | None = None) -> dict[str, np.ndarray]:
     """DESIGN §4 inputs of one frame (no batch dimension) from decoded RGB images.
 
-    ``images`` in CAMERA_NAMES order; ``sent_hw`` the sizes the calibration refers to when the
-    decoded images are smaller (reduced JPEG decoding).
+    ``images`` in CAMERA_NAMES order. With reduced JPEG decoding, ``sent_hw`` are the sizes
+    the calibration refers to and ``reductions`` the factors the pixels were decoded at.
     """
     if len(images) != cfg.num_cameras:
         raise InvalidFrame(f"images: expected {cfg.num_cameras} cameras, got {len(images)}")
-    decoded_hw = [tuple(int(s) for s in np.asarray(im).shape[:2]) for im in images]
-    sent_hw = sent_hw or decoded_hw
+    sent_hw = sent_hw or [tuple(int(s) for s in np.asarray(im).shape[:2]) for im in images]
     ks, ts = camera_matrices(meta, sent_hw)
-    for i, ((dh, dw), (sh, sw)) in enumerate(zip(decoded_hw, sent_hw)):
-        if (dh, dw) != (sh, sw):  # reduced decoding: the calibration follows the pixels
-            ks[i, 0] *= dw / sw
-            ks[i, 1] *= dh / sh
+    for i, r in enumerate(reductions or []):
+        if r != 1:  # libjpeg's DCT scaling is exactly 1/r (the last block row may be partial)
+            ks[i, :2] /= r
     try:
         pix, ego2img = preprocess_frame(images, ks, ts, cfg.image_height, cfg.image_width)
     except ValueError as exc:
@@ -169,12 +168,13 @@ def decode_frame(cfg: ModelConfig, parts: dict[str, bytes], meta: FrameMeta, pre
                  fast: bool = True) -> dict[str, np.ndarray]:
     """Encoded camera images (name -> bytes) + metadata -> model inputs."""
     check_camera_names(parts, prefix)
-    decoded, sent = [], []
+    decoded, sent, reductions = [], [], []
     for name in CAMERA_NAMES:
-        img, hw = decode_image(parts[name], f"{prefix}{name}", cfg.image_width, fast)
+        img, hw, r = decode_image(parts[name], f"{prefix}{name}", cfg.image_width, fast)
         decoded.append(img)
         sent.append(hw)
-    return build_inputs(cfg, decoded, meta, sent)
+        reductions.append(r)
+    return build_inputs(cfg, decoded, meta, sent, reductions)
 
 
 def check_camera_names(names, prefix: str = "") -> None:

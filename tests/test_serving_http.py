@@ -378,3 +378,12 @@ def test_loopback_full_queue_503_and_accepted_requests_complete(ckpt, planner, x
     for res, im in zip(results, images):
         assert res.status_code == 200
         assert_plan(res.json(), plan_direct(planner, [reference_inputs(xs_cfg, im)])[0])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _restore_torch_threads():
+    import torch
+
+    n = torch.get_num_threads()  # TorchPlanner(threads=...) sets the process-wide pool
+    yield
+    torch.set_num_threads(n)
