@@ -333,6 +333,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if graph_digest(data) != digest:  # the metadata sits outside the hashed fields
         raise RuntimeError("graph digest changed when the metadata was added")
     onnx.checker.check_model(proto, full_check=True)
+    zero_row_check(data, cfg, execution)
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -353,6 +354,28 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "interface_version": INTERFACE_VERSION,
         "nodes": len(proto.graph.node),
     }
+
+
+def zero_row_check(data: bytes, cfg: ModelConfig, execution: str) -> None:
+    """Run the file under ONNX Runtime (all graph optimisations on) on a top-1 batch, where
+    geometry and intent receive 0 rows in sparse mode; every op must accept that."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 4
+    sess = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+    inputs, state = numpy_example(cfg, 2)
+    inputs["top_k"][:] = 1
+    feeds = dict(inputs, **{"state_" + k: v for k, v in state.items()})
+    try:
+        rows = sess.run(["expert_rows"], feeds)[0].tolist()
+    except Exception as exc:  # noqa: BLE001
+        raise RuntimeError(f"the exported graph fails when an expert gets 0 rows: "
+                           f"{str(exc).splitlines()[0][:300]} (try --execution dense)") from None
+    want = [2, 0, 0] if execution == "sparse" else [2, 2, 2]
+    if rows != want:
+        raise RuntimeError(f"expert_rows {rows} on a top-1 batch, expected {want}")
 
 
 def _check_names(proto, cfg: ModelConfig) -> None:

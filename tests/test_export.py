@@ -1,0 +1,317 @@
+"""ONNX export and the ONNX Runtime planner: parity with PyTorch, sparse skipping inside the
+graph, metadata and tamper checks, the optimised-graph cache (xs config, exported once)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime")
+
+import onnx  # noqa: E402
+
+from export.onnx_export import export_checkpoint, graph_digest, read_metadata  # noqa: E402
+from export.ort_planner import OrtPlanner  # noqa: E402
+from prismad.checkpoint import save_checkpoint, weights_hash  # noqa: E402
+from prismad.config import ModelConfig, get_config  # noqa: E402
+from prismad.interface import INTERFACE_VERSION, input_names, output_names  # noqa: E402
+from prismad.planner import TorchPlanner  # noqa: E402
+from tests.conftest import make_inputs  # noqa: E402
+
+FLOAT_TOL = {"agent_boxes": 1e-3, "agent_motion": 1e-3, "map_polylines": 1e-3}
+DEFAULT_TOL = 1e-4
+
+
+@pytest.fixture(scope="session")
+def xs_checkpoint(xs_model, tmp_path_factory):
+    return save_checkpoint(xs_model, tmp_path_factory.mktemp("ckpt") / "xs")
+
+
+@pytest.fixture(scope="session")
+def exported(xs_checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx")
+    sparse = export_checkpoint(xs_checkpoint, out / "xs_sparse.onnx", execution="sparse")
+    dense = export_checkpoint(xs_checkpoint, out / "xs_dense.onnx", execution="dense")
+    return {"sparse": sparse, "dense": dense}
+
+
+@pytest.fixture(scope="session")
+def ort_sparse(exported):
+    return OrtPlanner(exported["sparse"]["path"], config="xs", cache=False, threads=1)
+
+
+@pytest.fixture(scope="session")
+def torch_sparse(xs_checkpoint):
+    return TorchPlanner.from_checkpoint(xs_checkpoint, execution="sparse")
+
+
+def np_batch(cfg, batch, seed=0, top_k=None, expert_mask=None):
+    t = make_inputs(cfg, batch, seed=seed, top_k=top_k, expert_mask=expert_mask)
+    return {k: v.numpy() for k, v in t.items()}
+
+
+def assert_close(ref: dict, got: dict, what: str = ""):
+    assert set(ref) == set(got)
+    np.testing.assert_array_equal(got["expert_active"], ref["expert_active"], err_msg=what)
+    for k in ref:
+        if ref[k].dtype in (np.bool_, np.int64):
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{what}{k}")
+        else:
+            tol = FLOAT_TOL.get(k, DEFAULT_TOL)
+            diff = float(np.abs(got[k] - ref[k]).max()) if ref[k].size else 0.0
+            assert diff <= tol, f"{what}{k}: max abs diff {diff:.3g} > {tol}"
+
+
+MIXED_K = [1, 2, 3, 3, 2, 1, 3]
+MIXED_MASK = [[1, 1, 1], [1, 1, 0], [1, 0, 1], [1, 1, 1], [1, 0, 1], [1, 1, 1], [1, 0, 0]]
+
+
+def test_checker_names_and_metadata(exported, xs_cfg, xs_checkpoint):
+    info = exported["sparse"]
+    model = onnx.load(info["path"])
+    onnx.checker.check_model(model, full_check=True)
+    assert [i.name for i in model.graph.input] == input_names(xs_cfg)
+    assert [o.name for o in model.graph.output] == output_names(xs_cfg) + ["expert_rows"]
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert ModelConfig.from_json(meta["prismad.config"]).to_dict() == xs_cfg.to_dict()
+    assert meta["prismad.interface_version"] == INTERFACE_VERSION
+    assert json.loads(meta["prismad.interface"])["interface_version"] == INTERFACE_VERSION
+    conv = json.loads(meta["prismad.input_conventions"])
+    assert conv["camera_order"][0] == "CAM_FRONT" and conv["commands"] == {"0": "right", "1": "left",
+                                                                          "2": "straight"}
+    assert "RGB uint8" in conv["images"]
+    assert meta["prismad.weights_sha256"] == weights_hash(xs_checkpoint)
+    assert meta["prismad.execution"] == "sparse"
+    assert exported["dense"]["execution"] == "dense"
+    # the byte-level readers (no onnx package needed at serving time) agree with onnx
+    data = open(info["path"], "rb").read()
+    assert read_metadata(data) == meta
+    assert graph_digest(data) == meta["prismad.graph_sha256"]
+    # batch is dynamic on every input and output
+    for v in list(model.graph.input) + list(model.graph.output)[:-1]:
+        assert not v.type.tensor_type.shape.dim[0].HasField("dim_value"), v.name
+
+
+def test_planner_interface_matches_torch(ort_sparse, torch_sparse):
+    assert ort_sparse.backend == "onnx"
+    assert ort_sparse.model_id == torch_sparse.model_id
+    assert ort_sparse.cfg.to_dict() == torch_sparse.cfg.to_dict()
+    assert tuple(ort_sparse.expert_names) == tuple(torch_sparse.expert_names)
+    a, b = ort_sparse.initial_state(2), torch_sparse.initial_state(2)
+    assert a.keys() == b.keys() and all(a[k].shape == b[k].shape and a[k].dtype == b[k].dtype for k in a)
+
+
+def test_parity_mixed_k_and_masks(ort_sparse, torch_sparse, xs_cfg):
+    inputs = np_batch(xs_cfg, 7, seed=1, top_k=MIXED_K, expert_mask=MIXED_MASK)
+    state = ort_sparse.initial_state(7)
+    ref, ref_state = torch_sparse.plan(inputs, state)
+    got, got_state = ort_sparse.plan(inputs, state)
+    assert_close(ref, got, "mixed: ")
+    assert_close({"expert_active": ref["expert_active"], **ref_state},
+                 {"expert_active": got["expert_active"], **got_state}, "state: ")
+    assert ort_sparse.expert_rows == torch_sparse.expert_rows
+    assert 0 < ort_sparse.expert_rows[1] < 7  # some rows skipped geometry
+
+
+def test_parity_two_frames_with_state(ort_sparse, torch_sparse, xs_cfg):
+    b = 3
+    state_t = ort_sparse.initial_state(b)
+    state_o = {k: v.copy() for k, v in state_t.items()}
+    # a first frame must ignore its state entirely, even NaN
+    for k, v in state_o.items():
+        if v.dtype == np.float32:
+            v[:] = np.nan
+    for frame in range(2):
+        inputs = np_batch(xs_cfg, b, seed=10 + frame, top_k=[1, 2, 3])
+        yaw = 0.1 * frame
+        pose = np.eye(4, dtype=np.float32)
+        pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        pose[:2, 3] = [3.0 * frame, 0.4 * frame]
+        inputs["ego2world"] = np.broadcast_to(pose, (b, 4, 4)).copy()
+        ref, state_t = torch_sparse.plan(inputs, state_t)
+        got, state_o = ort_sparse.plan(inputs, state_o)
+        assert_close(ref, got, f"frame {frame}: ")
+        for k in state_t:
+            tol = 1e-3 if state_t[k].dtype == np.float32 else 0
+            if tol:
+                assert np.abs(state_t[k] - state_o[k]).max() <= tol, k
+            else:
+                np.testing.assert_array_equal(state_t[k], state_o[k], err_msg=k)
+    assert state_o["valid"].all()
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+def test_dynamic_batch(ort_sparse, torch_sparse, xs_cfg, batch):
+    inputs = np_batch(xs_cfg, batch, seed=20 + batch, top_k=[(i % 3) + 1 for i in range(batch)])
+    state = ort_sparse.initial_state(batch)
+    ref, _ = torch_sparse.plan(inputs, state)
+    got, _ = ort_sparse.plan(inputs, state)
+    assert got["plan"].shape == (batch, 6, 2)
+    assert_close(ref, got, f"batch {batch}: ")
+    assert ort_sparse.expert_rows == torch_sparse.expert_rows
+
+
+def test_top1_skips_geometry_and_intent_in_graph(ort_sparse, torch_sparse, xs_cfg):
+    """Zero rows reach geometry and intent inside ONNX Runtime (all optimisations on)."""
+    inputs = np_batch(xs_cfg, 4, seed=3, top_k=[1, 1, 1, 1])
+    state = ort_sparse.initial_state(4)
+    ref, _ = torch_sparse.plan(inputs, state)
+    got, _ = ort_sparse.plan(inputs, state)
+    assert ort_sparse.expert_rows == [4, 0, 0] == torch_sparse.expert_rows
+    assert_close(ref, got, "top-1: ")
+    np.testing.assert_array_equal(got["route_plan"][:, 1:], 0.0)
+
+
+def test_dense_export_equals_sparse(exported, ort_sparse, xs_cfg):
+    dense = OrtPlanner(exported["dense"]["path"], config="xs", execution="dense", cache=False, threads=1)
+    inputs = np_batch(xs_cfg, 7, seed=4, top_k=MIXED_K, expert_mask=MIXED_MASK)
+    state = dense.initial_state(7)
+    a, _ = ort_sparse.plan(inputs, state)
+    b, _ = dense.plan(inputs, state)
+    assert_close(a, b, "dense vs sparse: ")
+    assert dense.expert_rows == [7, 7, 7]
+    assert sum(ort_sparse.expert_rows) < 21
+
+
+def test_rejects_bad_inputs_naming_the_field(ort_sparse, xs_cfg):
+    inputs = np_batch(xs_cfg, 2)
+    state = ort_sparse.initial_state(2)
+    bad = dict(inputs, images=inputs["images"].astype(np.float32))
+    with pytest.raises(ValueError, match="images"):
+        ort_sparse.plan(bad, state)
+    with pytest.raises(ValueError, match="top_k"):
+        ort_sparse.plan(dict(inputs, top_k=np.array([0, 4])), state)
+    with pytest.raises(ValueError, match="interaction"):
+        ort_sparse.plan(dict(inputs, expert_mask=np.array([[0, 1, 1], [1, 1, 1]], bool)), state)
+    with pytest.raises(ValueError, match="ego2world"):
+        ort_sparse.plan(inputs, dict(state, ego2world=state["ego2world"][:1]))
+    with pytest.raises(ValueError, match="command"):
+        ort_sparse.plan({k: v for k, v in inputs.items() if k != "command"}, state)
+
+
+def test_metadata_mismatch_errors(exported, xs_cfg):
+    path = exported["sparse"]["path"]
+    with pytest.raises(ValueError, match="expected 'tiny'"):
+        OrtPlanner(path, config="tiny", cache=False)
+    with pytest.raises(ValueError, match="dense"):
+        OrtPlanner(path, execution="dense", cache=False)
+    with pytest.raises(ValueError, match="weights"):
+        OrtPlanner(path, weights_sha256="0" * 64, cache=False)
+    other = get_config("xs")
+    other.planner.k_geometry = 3
+    with pytest.raises(ValueError, match="k_geometry"):
+        OrtPlanner(path, config=other, cache=False)
+
+
+def _rewrite(src, dst, edit):
+    model = onnx.load(src)
+    edit(model)
+    onnx.save(model, dst)
+    return dst
+
+
+def test_tampered_truncated_and_foreign_files(exported, tmp_path):
+    src = exported["sparse"]["path"]
+
+    def edit_weight(model):
+        init = max(model.graph.initializer, key=lambda t: len(t.raw_data))
+        arr = onnx.numpy_helper.to_array(init).copy()
+        arr.flat[0] += 1.0
+        init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+
+    with pytest.raises(ValueError, match="edited"):
+        OrtPlanner(_rewrite(src, tmp_path / "w.onnx", edit_weight), cache=False)
+
+    def edit_version(model):
+        for p in model.metadata_props:
+            if p.key == "prismad.interface_version":
+                p.value = "0.9"
+
+    with pytest.raises(ValueError, match="interface version 0.9"):
+        OrtPlanner(_rewrite(src, tmp_path / "v.onnx", edit_version), cache=False)
+
+    def strip(model):
+        del model.metadata_props[:]
+
+    with pytest.raises(ValueError, match="not a PrismAD export"):
+        OrtPlanner(_rewrite(src, tmp_path / "m.onnx", strip), cache=False)
+
+    data = open(src, "rb").read()
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        OrtPlanner(cut, cache=False)
+    with pytest.raises(FileNotFoundError):
+        OrtPlanner(tmp_path / "missing.onnx")
+
+
+def test_optimised_graph_cache_created_and_reused(exported, tmp_path, xs_cfg):
+    cache_dir = tmp_path / "cache"
+    first = OrtPlanner(exported["sparse"]["path"], cache_dir=cache_dir, threads=1)
+    assert not first.cache_hit and first.cache_path.is_file()
+    assert first.cache_path.parent == cache_dir
+    import onnxruntime
+
+    assert onnxruntime.__version__ in first.cache_path.name
+    stamp = first.cache_path.stat().st_mtime_ns
+    second = OrtPlanner(exported["sparse"]["path"], cache_dir=cache_dir, threads=1)
+    assert second.cache_hit and second.cache_path == first.cache_path
+    assert second.cache_path.stat().st_mtime_ns == stamp  # reused, not rewritten
+    inputs = np_batch(xs_cfg, 3, seed=5, top_k=[1, 2, 3])
+    state = first.initial_state(3)
+    a, _ = first.plan(inputs, state)
+    b, _ = second.plan(inputs, state)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], atol=1e-5, err_msg=k)
+    # a damaged cache is rebuilt, never trusted
+    first.cache_path.write_bytes(b"garbage")
+    third = OrtPlanner(exported["sparse"]["path"], cache_dir=cache_dir, threads=1)
+    assert not third.cache_hit and third.cache_path.stat().st_size > 100
+
+
+def test_memory_stable_over_varying_batches(ort_sparse, xs_cfg):
+    """Repeated runs with varying batch sizes do not grow memory without bound."""
+    import resource
+
+    def run(n):
+        for i in range(n):
+            b = 1 + (i % 6)
+            ort_sparse.plan(np_batch(xs_cfg, b, seed=i, top_k=[(j % 3) + 1 for j in range(b)]),
+                            ort_sparse.initial_state(b))
+
+    run(24)  # warm every arena size once
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    run(48)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    assert after - before < 64 * 1024, f"peak RSS grew by {(after - before) / 1024:.1f} MiB"
+
+
+def test_cli_export(xs_checkpoint, tmp_path):
+    import argparse
+
+    from export.cli import register
+
+    parser = argparse.ArgumentParser(prog="prismad")
+    register(parser.add_subparsers(dest="command"))
+    out, report = tmp_path / "m.onnx", tmp_path / "r.json"
+    # the legacy exporter is quick; its sparse graph cannot run 0-row experts, dense can
+    args = parser.parse_args(["export", "--checkpoint", str(xs_checkpoint), "--out", str(out),
+                              "--json", str(report), "--exporter", "legacy", "--execution", "dense"])
+    assert args.func(args) == 0 and out.is_file()
+    r = json.loads(report.read_text())
+    assert r["execution"] == "dense" and r["exporter"] == "legacy"
+    assert r["parity"]["expert_active_equal"] and max(r["parity"]["max_abs_diff"].values()) < 1e-3
+    args = parser.parse_args(["export", "--checkpoint", str(tmp_path / "nope"), "--out", str(out)])
+    with pytest.raises(FileNotFoundError):
+        args.func(args)
+    args = parser.parse_args(["export", "--checkpoint", str(xs_checkpoint), "--out", str(out),
+                              "--opset", "9"])
+    from prismad.cli import UserError
+
+    with pytest.raises(UserError, match="opset"):
+        args.func(args)
