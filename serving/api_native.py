@@ -158,20 +158,44 @@ async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> Ba
     rid = request_id(request)
     log_field(request, "frames", len(raw))
 
-    async def one(i: int, frame) -> BatchEntry:
+    async def prepare(i: int, frame):
         try:
             images, meta = split(i, frame)
             req, decode_ms = await service.prepare(images, meta, owner, f"{rid}/{i}",
                                                    prefix=f"frames[{i}].")
-            result = await service.infer(req)
-            return BatchEntry(index=i, status=200, result=plan_response(
+            return meta, req, decode_ms
+        except ServingError as exc:
+            return exc
+
+    prepared = await asyncio.gather(*(prepare(i, f) for i, f in enumerate(raw)))
+    entries: list[BatchEntry | None] = [None] * len(raw)
+    futures = {}
+    # Frames of one sequence enter the engine in timestamp order, so a later frame never
+    # overtakes an earlier one of the same request; the engine then runs them one by one.
+    order = sorted(range(len(raw)), key=lambda i: (
+        isinstance(prepared[i], ServingError) or prepared[i][0].timestamp_us is None,
+        0 if isinstance(prepared[i], ServingError) else (prepared[i][0].timestamp_us or 0)))
+    for i in order:
+        item = prepared[i]
+        if isinstance(item, ServingError):
+            entries[i] = BatchEntry(index=i, status=item.status, error=item.message)
+            continue
+        try:
+            futures[i] = engine.submit(item[1])
+        except ServingError as exc:
+            entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
+
+    async def answer(i: int) -> None:
+        meta, req, decode_ms = prepared[i]
+        try:
+            result = await engine.wait(futures[i], req)
+            entries[i] = BatchEntry(index=i, status=200, result=plan_response(
                 result, engine, meta, f"{rid}/{i}", decode_ms, t_start))
         except ServingError as exc:
-            return BatchEntry(index=i, status=exc.status, error=exc.message)
+            entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
 
-    # all frames enter the engine together (same-sequence frames are ordered there)
-    entries = await asyncio.gather(*(one(i, f) for i, f in enumerate(raw)))
-    return BatchResponse(results=list(entries))
+    await asyncio.gather(*(answer(i) for i in futures))
+    return BatchResponse(results=entries)
 
 
 @router.delete("/sequences/{sequence_id}", status_code=204, responses=_ERRORS,

@@ -261,7 +261,9 @@ class Engine:
 
     async def infer(self, req: FrameRequest) -> FrameResult:
         """``submit`` and wait; the engine answers by the deadline (or when its batch ends)."""
-        fut = self.submit(req)
+        return await self.wait(self.submit(req), req)
+
+    async def wait(self, fut: Future, req: FrameRequest) -> FrameResult:
         timeout = self.options.request_timeout_s if req.timeout_s is None else req.timeout_s
         try:
             # The engine itself resolves every frame; this wait only guards a hung model.

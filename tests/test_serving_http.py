@@ -387,3 +387,19 @@ def _restore_torch_threads():
     n = torch.get_num_threads()  # TorchPlanner(threads=...) sets the process-wide pool
     yield
     torch.set_num_threads(n)
+
+
+def test_batch_with_frames_of_one_sequence_applies_them_in_order(client, planner, xs_cfg):
+    imgs = [encoded_frame(60 + i) for i in range(2)]
+    metas = [{"command": 2, "sequence_id": "batch-seq", "timestamp_us": 0, "sequence_start": True},
+             {"command": 2, "sequence_id": "batch-seq", "timestamp_us": 500_000,
+              "sequence_end": True}]
+    # listed out of order: the engine still applies them by timestamp, one per model call
+    frames = [json_frame(imgs[1], metas[1]), json_frame(imgs[0], metas[0])]
+    res = client.post("/v1/plan/batch", json={"frames": frames}).json()["results"]
+    assert [e["status"] for e in res] == [200, 200]
+    ref = plan_direct(planner, [reference_inputs(xs_cfg, im) for im in imgs], [0, 500_000])
+    assert_plan(res[1]["result"], ref[0])
+    assert_plan(res[0]["result"], ref[1])
+    assert res[0]["result"]["sequence"]["state_valid"] and res[0]["result"]["batch_size"] == 1
+    assert not client.app.state.service.engine.has_sequence("", "batch-seq")  # ended
