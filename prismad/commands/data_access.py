@@ -26,8 +26,13 @@ def open_split(data: str, split: str, cfg: ModelConfig, num_scenes: int | None =
         num = num_scenes or DEFAULT_SCENES[split]
         root = Path(arg) if arg else CACHE_ROOT
         d = synthetic_cache_dir(root, split, num, cfg)
-        if not (d / "meta.json").is_file():
+        import torch.distributed as dist
+
+        distributed = dist.is_available() and dist.is_initialized()
+        if (not distributed or dist.get_rank() == 0) and not (d / "meta.json").is_file():
             generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
+        if distributed:
+            dist.barrier()  # the other ranks wait for rank 0's cache
         try:
             return CachedWorldDataset(d)
         except ValueError:  # an old cache version: rebuild it

@@ -16,7 +16,7 @@ TINY_DEFAULTS = {"lr": 1e-3, "epochs": (6, 6, 2)}
 
 def compute_anchors(model, dataset) -> dict:
     """k-means motion/plan anchors from the training split, written into ``model``'s buffers."""
-    from prismad.train.anchors import motion_anchors, plan_anchors
+    from prismad.train.anchors import detection_anchors, map_anchors, motion_anchors, plan_anchors
 
     cfg = model.cfg
     p = cfg.planner
@@ -27,9 +27,14 @@ def compute_anchors(model, dataset) -> dict:
                          fallback=model.motion_anchors.numpy())
     plan = plan_anchors(t["gt_ego_future"], t["gt_ego_future_mask"], t["command"], p.num_commands,
                         p.plan_modes, p.plan_steps, fallback=model.plan_anchors.numpy())
+    det = detection_anchors(t["gt_boxes"][valid], cfg.detection.num_anchors)
+    mvalid = t["gt_map_labels"] >= 0
+    lines = map_anchors(t["gt_map_polylines"][mvalid], cfg.map.num_anchors)
     with torch.no_grad():
         model.motion_anchors.copy_(mot)
         model.plan_anchors.copy_(plan)
+        model.det_head.anchor.copy_(det)
+        model.map_head.anchor.copy_(lines)
     return {"motion_classes_from_data": int(sum(
         int(((t["gt_labels"] == c) & t["gt_agent_future_mask"].all(-1)).sum() >= p.motion_modes)
         for c in range(cfg.num_det_classes)))}

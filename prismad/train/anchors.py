@@ -84,3 +84,31 @@ def plan_anchors(ego_futures, masks, commands, num_commands, modes, steps, seed=
         else:
             raise ValueError(f"command {cmd}: {int(sel.sum())} complete futures, need {modes}")
     return torch.tensor(out, dtype=torch.float32)
+
+
+def detection_anchors(gt_boxes, num: int, seed: int = 0, max_samples: int = 20000) -> torch.Tensor:
+    """[num, 11] initial detection anchors: k-means of GT box centres (SparseDrive's
+    kmeans_det), each with its cluster's mean height, log size and heading, zero velocity."""
+    boxes = np.asarray(gt_boxes, np.float64)
+    rng = np.random.default_rng(seed)
+    if len(boxes) > max_samples:
+        boxes = boxes[rng.choice(len(boxes), max_samples, replace=False)]
+    centres = kmeans(boxes[:, :2], num, iters=30, seed=seed)
+    assign = ((boxes[:, None, :2] - centres[None]) ** 2).sum(-1).argmin(1)
+    out = np.zeros((num, boxes.shape[1]))
+    out[:, :2] = centres
+    for j in range(num):
+        members = boxes[assign == j] if np.any(assign == j) else boxes
+        out[j, 2:6] = members[:, 2:6].mean(0)
+        yaw = np.arctan2(members[:, 6].mean(), members[:, 7].mean())
+        out[j, 6], out[j, 7] = np.sin(yaw), np.cos(yaw)
+    return torch.tensor(out, dtype=torch.float32)
+
+
+def map_anchors(gt_lines, num: int, seed: int = 0, max_samples: int = 20000) -> torch.Tensor:
+    """[num, P * 2] initial map anchors: k-means of GT polylines (SparseDrive's kmeans_map)."""
+    lines = np.asarray(gt_lines, np.float64).reshape(len(gt_lines), -1)
+    rng = np.random.default_rng(seed)
+    if len(lines) > max_samples:
+        lines = lines[rng.choice(len(lines), max_samples, replace=False)]
+    return torch.tensor(kmeans(lines, num, iters=30, seed=seed), dtype=torch.float32)

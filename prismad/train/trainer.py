@@ -129,7 +129,8 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(self.params, lr=sc.lr, weight_decay=sc.weight_decay)
         self.ddp = None
         if self.world > 1:
-            self.ddp = torch.nn.parallel.DistributedDataParallel(self.model)
+            # a batch without GT boxes leaves some branches without gradient
+            self.ddp = torch.nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
         self.step = 0
         self.epoch = 0
         self.pos = 0  # step within the epoch
@@ -221,20 +222,23 @@ class Trainer:
         self.optimizer.step()
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach()
-        return {"loss": float(loss), "grad_norm": float(grad_norm),
-                **{k: float(v) for k, v in terms.items()}}
+        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
+                **{k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in terms.items()}}
 
     def fit(self) -> dict:
         sc = self.sc
         per_epoch = self._steps_per_epoch()
-        self.total_steps = per_epoch * sc.epochs if sc.max_steps is None else min(per_epoch * sc.epochs, sc.max_steps)
-        bar = tqdm(total=self.total_steps, initial=self.step, desc=f"stage {sc.stage}",
+        # the LR schedule spans the planned epochs; max_steps only stops early, so a run cut
+        # short and resumed follows the same schedule as an uninterrupted one
+        self.total_steps = per_epoch * sc.epochs
+        stop = self.total_steps if sc.max_steps is None else min(self.total_steps, sc.max_steps)
+        bar = tqdm(total=stop, initial=self.step, desc=f"stage {sc.stage}",
                    disable=not self.progress, dynamic_ncols=True)
         t0 = time.time()
         running: dict = {}
-        while self.epoch < sc.epochs and self.step < self.total_steps:
+        while self.epoch < sc.epochs and self.step < stop:
             schedule = lane_schedule(self.data.scene_frames, sc.lanes, sc.seed, self.epoch, self.rank, self.world)
-            while self.pos < len(schedule) and self.step < self.total_steps:
+            while self.pos < len(schedule) and self.step < stop:
                 logs = self.train_step(schedule[self.pos])
                 self.pos += 1
                 self.step += 1
