@@ -403,3 +403,16 @@ def test_batch_with_frames_of_one_sequence_applies_them_in_order(client, planner
     assert_plan(res[0]["result"], ref[1])
     assert res[0]["result"]["sequence"]["state_valid"] and res[0]["result"]["batch_size"] == 1
     assert not client.app.state.service.engine.has_sequence("", "batch-seq")  # ended
+
+
+def test_one_log_line_per_request_with_its_id(client, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="prismad.serving.access"):
+        r = post_frame(client, encoded_frame(70), {"command": 2, "sequence_id": "log-seq",
+                                                  "timestamp_us": 0, "sequence_start": True},
+                       headers={"X-Request-ID": "req-42"})
+    assert r.headers["x-request-id"] == "req-42" and r.json()["request_id"] == "req-42"
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "prismad.serving.access"]
+    assert len(lines) == 1
+    assert "rid=req-42 POST /v1/plan 200" in lines[0] and "seq=log-seq" in lines[0]
