@@ -11,7 +11,7 @@ import torch
 from prismad.config import get_config
 
 # The tiny preset's schedule (the values the shipped checkpoint was trained with).
-TINY_DEFAULTS = {"lr": 1e-3, "epochs": (6, 6, 2)}
+TINY_DEFAULTS = {"lr": 1e-3, "epochs": (4, 3, 1)}
 
 
 def compute_anchors(model, dataset) -> dict:
