@@ -11,7 +11,7 @@ import torch
 from prismad.config import get_config
 
 # The tiny preset's schedule (the values the shipped checkpoint was trained with).
-TINY_DEFAULTS = {"lr": 1e-3, "epochs": (4, 3, 1)}
+TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 2, 1)}
 
 
 def compute_anchors(model, dataset) -> dict:
@@ -46,6 +46,8 @@ def _run(args) -> int:
     from prismad.train.trainer import StageConfig, Trainer, init_distributed
 
     cfg = get_config(args.config)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.stage not in ("1", "2", "3", "all"):
         raise UserError("--stage must be 1, 2, 3 or all")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
@@ -111,6 +113,7 @@ def register(sub) -> None:
     p.add_argument("--val-scenes", type=int, default=0, help="validate on this many val scenes per epoch")
     p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
+    p.add_argument("--threads", type=int, help="intra-op threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/stageN/train_state.pt")
     p.add_argument("--json", metavar="PATH", help="write the training report as JSON")
     p.set_defaults(func=_run)
