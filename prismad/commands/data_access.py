@@ -39,8 +39,11 @@ def open_split(data: str, split: str, cfg: ModelConfig, num_scenes: int | None =
             generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
             return CachedWorldDataset(d)
     if kind == "nuscenes":
-        raise ValueError("nuScenes support is not built yet (see the nuScenes issue)")
-    raise ValueError(f"unknown --data {data!r}: use 'synthetic', 'synthetic:CACHE_DIR' or 'nuscenes:ROOT'")
+        # nuscenes:ROOT[@v1.0-mini|@v1.0-trainval] (see prismad/data/nuscenes.py)
+        from prismad.data.nuscenes import open_nuscenes
+
+        return open_nuscenes(arg, split, cfg.image_height, cfg.image_width, num_scenes, progress)
+    raise ValueError(f"unknown --data {data!r}: use 'synthetic', 'synthetic:CACHE_DIR' or 'nuscenes:ROOT[@VERSION]'")
 
 
 def val_callback(data: str, cfg: ModelConfig, num_scenes: int):

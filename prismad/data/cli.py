@@ -1,4 +1,4 @@
-"""``prismad data ...``: generate the synthetic world's cache, look at a frame."""
+"""``prismad data ...``: generate the synthetic world's cache, look at a frame, convert nuScenes."""
 
 from __future__ import annotations
 
@@ -49,6 +49,28 @@ def register(subparsers) -> None:
     s.add_argument("--json", default=None, metavar="PATH", help="write a summary of the frame")
     s.set_defaults(func=_show)
 
+    n = sub.add_parser(
+        "convert-nuscenes", help="convert a nuScenes split into the on-disk cache (needs the nuscenes extra)",
+        description="Read a nuScenes split through nuscenes-devkit (tables, CAN bus and map "
+                    "expansions) and write it once in the cache format the training and "
+                    "evaluation code read: images resized/cropped to the model input "
+                    "(images.npy memmap), targets.npz and meta.json. 'turning' is the "
+                    "Turning-nuScenes subset of val (whole scenes whose ego heading spans >= 60 deg); "
+                    "its counts are printed. Without --out, the cache goes where "
+                    "--data nuscenes:ROOT@VERSION looks for it.")
+    n.add_argument("--root", required=True, metavar="ROOT", help="nuScenes dataroot")
+    n.add_argument("--version", choices=("v1.0-mini", "v1.0-trainval"), default="v1.0-trainval")
+    n.add_argument("--split", choices=("train", "val", "turning"), required=True)
+    n.add_argument("--out", default=None, metavar="DIR", help="output directory (default: the --data cache)")
+    n.add_argument("--config", default=None, metavar="NAME",
+                   help="take the image size from a config (tiny, paper, xs or a .json)")
+    n.add_argument("--height", type=int, default=None, help="image height (default: tiny's 96)")
+    n.add_argument("--width", type=int, default=None, help="image width (default: tiny's 256)")
+    n.add_argument("--num-scenes", type=int, default=None, help="only the first N scenes of the split")
+    n.add_argument("--json", default=None, metavar="PATH", help="write the cache metadata here")
+    n.add_argument("--no-progress", action="store_true", help="no progress bar")
+    n.set_defaults(func=_convert_nuscenes)
+
 
 def _size(args) -> tuple[int, int]:
     from prismad.config import get_config
@@ -92,4 +114,28 @@ def _show(args: argparse.Namespace) -> int:
     summary = render_overview(args.split, args.scene, args.frame, args.out, args.width)
     print(f"wrote {args.out}")
     write_json(args.json, summary)
+    return 0
+
+
+def _convert_nuscenes(args: argparse.Namespace) -> int:
+    from prismad.cli import UserError, write_json
+    from prismad.data.nuscenes import NuScenesConverter, convert_split, default_cache_dir, turning_scenes
+
+    if args.num_scenes is not None and args.num_scenes < 1:
+        raise UserError("--num-scenes must be >= 1")
+    h, w = _size(args)
+    conv = NuScenesConverter(args.root, args.version)
+    out = args.out or default_cache_dir(args.root, args.version, args.split, h, w, args.num_scenes)
+    meta = convert_split(args.root, args.version, args.split, out, h, w, args.num_scenes,
+                         progress=not args.no_progress, converter=conv)
+    if args.split in ("val", "turning"):
+        t = turning_scenes(conv)
+        meta["turning"] = t
+        print(f"Turning-nuScenes ({t['rule']}): {t['turning_scenes']} of {t['val_scenes']} val scenes, "
+              f"{t['turning_samples']} samples")
+    print(f"wrote {meta['num_scenes']} scenes ({meta['num_scenes'] * meta['frames_per_scene']} frames, "
+          f"{h}x{w}) to {out}: {meta['bytes_per_scene'] / 1e6:.1f} MB per scene; ego status from "
+          f"CAN bus in {meta['ego_status_sources']['can_bus']} frames, from poses in "
+          f"{meta['ego_status_sources']['poses']}")
+    write_json(args.json, meta)
     return 0
