@@ -10,6 +10,9 @@ import torch
 from prismad.config import get_config
 from prismad.model.prismad import PrismAD
 
+# tests/nuscenes need the nuscenes extra and run in their own venv (make test-nuscenes sets this)
+collect_ignore = [] if __import__("os").environ.get("PRISMAD_NUSCENES_TESTS") == "1" else ["nuscenes"]
+
 
 def simple_rig_ego2img(height: int, width: int) -> torch.Tensor:
     """A six-camera ring (DESIGN §2 order) at 1.5 m height, 70° horizontal FOV: [6, 4, 4]."""

@@ -1,0 +1,36 @@
+"""Fixtures of the nuScenes tests (run in .venv-nuscenes: ``make test-nuscenes``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("nuscenes", reason="needs the nuscenes extra (make test-nuscenes)")
+sys.path.insert(0, str(Path(__file__).parent))
+
+import fixture  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def nusc_root(tmp_path_factory) -> Path:
+    return fixture.build(tmp_path_factory.mktemp("nuscenes"))
+
+
+@pytest.fixture(scope="session")
+def converter(nusc_root):
+    from prismad.data.nuscenes import NuScenesConverter
+
+    return NuScenesConverter(nusc_root, "v1.0-mini")
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("nuscenes-cache")
+
+
+@pytest.fixture()
+def nusc_cache_env(monkeypatch, cache_dir):
+    monkeypatch.setenv("PRISMAD_NUSCENES_CACHE", str(cache_dir))
+    return cache_dir
