@@ -1,0 +1,321 @@
+"""The NeuroNCAP model-server endpoints: ``GET /alive``, ``POST /reset``, ``POST /infer``.
+
+NeuroNCAP's closed-loop runner drives one sequence at a time: ``/reset`` starts a new one (a
+fresh sequence id in the API key's namespace; the previous one's state is dropped) and each
+``/infer`` advances it (``sequence_start`` on the first frame after a reset, ``dt`` from the
+frames' ``timestamp``). The router only translates NeuroNCAP's JSON to the engine's
+:class:`~serving.engine.FrameRequest` through THE preprocessing (``build_inputs``): the same
+batcher and sequence manager as ``/v1`` and ``/v2``.
+
+Images are base64 of ``torch.save``'d (h, w, 3) RGB tensors (uint8, or float in [0, 1]).
+A client payload never runs code: a blob must be torch's zip format with sane entry sizes, is
+read with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling), and must hold a
+plain dense tensor of an image's shape and size; anything else is a 400. Only this adapter
+needs torch, imported on the first ``/infer`` (a clear 501 if it is missing), so a server with
+the ONNX backend alone still serves ``/v1`` and ``/v2``.
+
+``canbus`` (16 values: position 0:3, quaternion 3:7, acceleration 7:10, rotation rate 10:13,
+ego-frame velocity 13:16) gives the model's ego status: acceleration, rotation rate, velocity
+and a steering angle from the bicycle model of the training data, ``atan(wheelbase * yaw_rate
+/ v_x)`` (0 below 0.5 m/s). ``lidar2ego`` is accepted and unused (the model works in the ego
+frame). Every trajectory answered is in the ego frame of the frame: x forward, y left.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+import threading
+import time
+import uuid
+import zipfile
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
+
+from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM
+from serving.deps import authenticate, get_service, log_field, read_body, request_id
+from serving.engine import FrameRequest
+from serving.errors import BadRequest, InvalidFrame, ServingError
+from serving.frames import (MAX_PIXELS, build_inputs, check_camera_names, decode_base64,
+                            describe_validation)
+from serving.schemas import FrameMeta, Matrix4
+
+router = APIRouter(tags=["neuroncap"])
+
+WHEELBASE = 2.588  # metres, the bicycle model of the training data (prismad.data.world)
+MAX_BLOB_BYTES = 64 * 2**20  # one camera's torch.save file
+MAX_ZIP_ENTRIES = 64
+CANBUS_LEN = 16
+
+
+class TorchMissing(ServingError):
+    status = 501
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise TorchMissing("the NeuroNCAP endpoints read torch.save'd image tensors and need "
+                           "PyTorch on the server: pip install torch (the native /v1 and "
+                           "KServe /v2 APIs work without it)") from None
+    return torch
+
+
+# -- schemas -------------------------------------------------------------------------------
+Row = Annotated[list[FiniteFloat], Field(min_length=3, max_length=4)]
+Matrix = Annotated[list[Row], Field(min_length=3, max_length=4)]
+
+
+class NeuroncapCalibration(BaseModel):
+    camera2image: dict[str, Matrix] = Field(description="camera name -> intrinsics of the "
+                                            "image as sent (3x3; a 4x4 uses its top-left 3x3)")
+    camera2ego: dict[str, Matrix4] = Field(description="camera name -> camera (x right, y "
+                                           "down, z forward) to ego, 4x4")
+    lidar2ego: Matrix4 | None = Field(None, description="accepted, unused")
+
+
+class NeuroncapInput(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    images: dict[str, str] = Field(description="camera name -> base64 of a torch.save'd "
+                                   "(h, w, 3) RGB tensor (uint8, or float in [0, 1])")
+    ego2world: Matrix4 = Field(description="pose of this frame")
+    canbus: Annotated[list[FiniteFloat], Field(min_length=CANBUS_LEN, max_length=18)] = Field(
+        description="position 0:3, quaternion 3:7, acceleration 7:10, rotation rate 10:13, "
+                    "ego-frame velocity 13:16 (extra values ignored)")
+    timestamp: int = Field(ge=0, description="integer microseconds")
+    command: Literal[0, 1, 2] = Field(description="0 right, 1 left, 2 straight")
+    calibration: NeuroncapCalibration
+
+
+class NeuroncapAux(BaseModel):
+    objects_in_bev: list[list[float]] = Field(description="N x [x, y, length, width, yaw], "
+                                              "ego frame")
+    object_classes: list[str]
+    object_scores: list[float]
+    object_ids: list[int] = Field(description="row of the top-A agents (not a track id)")
+    future_trajs: list[list[list[list[float]]]] = Field(description="N x modes x T x [x, y]")
+
+
+class NeuroncapOutput(BaseModel):
+    trajectory: list[list[float]] = Field(description="6 x [x, y], 0.5 s apart, ego frame "
+                                          "(x forward, y left)")
+    aux_outputs: NeuroncapAux
+
+
+# -- one client, one sequence -------------------------------------------------------------
+class _Runs:
+    """The current NeuroNCAP sequence per API key, on the app (``app.state.neuroncap``)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.current: dict[str, dict] = {}  # owner -> {"id": str, "fresh": bool}
+
+    def reset(self, owner: str) -> tuple[str, str | None]:
+        new = f"neuroncap-{uuid.uuid4().hex[:16]}"
+        with self.lock:
+            old = self.current.get(owner)
+            self.current[owner] = {"id": new, "fresh": True}
+        return new, None if old is None else old["id"]
+
+    def get(self, owner: str) -> tuple[str, bool]:
+        with self.lock:
+            run = self.current.get(owner)
+            if run is None:  # /infer before any /reset: a new run
+                run = self.current[owner] = {"id": f"neuroncap-{uuid.uuid4().hex[:16]}",
+                                             "fresh": True}
+            return run["id"], run["fresh"]
+
+    def advanced(self, owner: str, sequence_id: str) -> None:
+        with self.lock:
+            run = self.current.get(owner)
+            if run is not None and run["id"] == sequence_id:
+                run["fresh"] = False
+
+
+def _runs(request: Request) -> _Runs:
+    state = request.app.state
+    runs = getattr(state, "neuroncap", None)
+    if runs is None:
+        runs = state.neuroncap = _Runs()
+    return runs
+
+
+# -- tensors -------------------------------------------------------------------------------
+def load_image_tensor(blob: bytes, field: str) -> np.ndarray:
+    """A torch.save'd (h, w, 3) image -> RGB uint8, or BadRequest; never unpickles objects."""
+    if len(blob) > MAX_BLOB_BYTES:
+        raise BadRequest(f"{field}: {len(blob)} bytes is over the limit of {MAX_BLOB_BYTES}")
+    try:  # torch.save's format since PyTorch 1.6: a zip of stored (uncompressed) entries
+        with zipfile.ZipFile(io.BytesIO(blob)) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError):
+        raise BadRequest(f"{field}: not a torch.save file (expected its zip format)") from None
+    if len(infos) > MAX_ZIP_ENTRIES or sum(i.file_size for i in infos) > len(blob) + 2**20:
+        raise BadRequest(f"{field}: refused: a torch.save file does not expand like this one")
+    torch = _torch()
+    try:
+        obj = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except Exception as exc:  # UnpicklingError for anything but tensors and plain containers
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise BadRequest(f"{field}: refused: not a plain tensor saved with torch.save "
+                         f"({reason})") from None
+    if not isinstance(obj, torch.Tensor) or obj.layout != torch.strided or obj.is_quantized:
+        raise BadRequest(f"{field}: expected a dense (h, w, 3) tensor, got "
+                         f"{type(obj).__name__}")
+    shape = list(obj.shape)
+    if obj.ndim != 3 or shape[2] != 3 or shape[0] < 1 or shape[1] < 1:
+        raise BadRequest(f"{field}: tensor of shape {shape}, expected (h, w, 3)")
+    if shape[0] * shape[1] > MAX_PIXELS:
+        raise BadRequest(f"{field}: image of {shape[1]}x{shape[0]} pixels is over the limit "
+                         f"of {MAX_PIXELS}")
+    t = obj.detach()
+    if t.dtype == torch.uint8:
+        return t.contiguous().numpy().copy()
+    if t.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+        t = t.float()
+        if not bool(torch.isfinite(t).all()) or float(t.min()) < 0.0 or float(t.max()) > 1.0:
+            raise BadRequest(f"{field}: float pixels must be finite and in [0, 1]")
+        return (t * 255.0).round().to(torch.uint8).contiguous().numpy().copy()
+    raise BadRequest(f"{field}: dtype {str(t.dtype).replace('torch.', '')}, expected uint8 "
+                     "or float in [0, 1]")
+
+
+def ego_status_from_canbus(canbus) -> list[float]:
+    """(10,) accel (3), rotation rate (3), velocity (3), steering (1) from NeuroNCAP's canbus."""
+    c = [float(v) for v in canbus[:CANBUS_LEN]]
+    accel, rate, vel = c[7:10], c[10:13], c[13:16]
+    vx = vel[0]
+    steer = math.atan(WHEELBASE * rate[2] / vx) if abs(vx) >= 0.5 else 0.0
+    status = accel + rate + vel + [steer]
+    assert len(status) == EGO_STATUS_DIM
+    return status
+
+
+def parse_input(body: bytes) -> NeuroncapInput:
+    try:
+        return NeuroncapInput.model_validate_json(body)
+    except ValidationError as exc:
+        if any(e["type"] == "json_invalid" for e in exc.errors()):
+            raise BadRequest("body: not valid JSON") from None
+        raise InvalidFrame(describe_validation(exc)) from None
+
+
+def frame_meta(data: NeuroncapInput, sequence_id: str, start: bool) -> FrameMeta:
+    cal = data.calibration
+    check_camera_names(data.images, "images.")
+    unpaired = sorted(set(cal.camera2image) ^ set(cal.camera2ego))
+    if unpaired:
+        raise InvalidFrame(f"calibration: camera {unpaired[0]} needs both camera2image and "
+                           "camera2ego")
+    calibration = {}
+    for name, k in cal.camera2image.items():
+        k = np.asarray(k, np.float64)
+        if k.shape not in ((3, 3), (4, 4)):
+            raise InvalidFrame(f"calibration.camera2image.{name}: expected 3x3 (or 4x4), got "
+                               f"{'x'.join(map(str, k.shape))}")
+        calibration[name] = {"intrinsics": k[:3, :3].tolist(), "camera2ego": cal.camera2ego[name]}
+    try:
+        return FrameMeta(command=data.command, sequence_id=sequence_id, sequence_start=start,
+                         timestamp_us=data.timestamp, ego2world=data.ego2world,
+                         ego_status=ego_status_from_canbus(data.canbus),
+                         calibration=calibration)
+    except ValidationError as exc:
+        raise InvalidFrame(describe_validation(exc)) from None
+
+
+# -- routes --------------------------------------------------------------------------------
+def _inline_schema(model) -> dict:
+    """A model's JSON schema with its ``$defs`` inlined (the body is parsed by hand)."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+
+    def sub(node):
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return sub(dict(defs[ref.split("/")[-1]]))
+            return {k: sub(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [sub(v) for v in node]
+        return node
+
+    return sub(schema)
+
+
+@router.get("/alive", summary="NeuroNCAP: true once the model is loaded",
+            responses={503: {"description": "model not ready"}})
+async def alive(request: Request):
+    service = get_service(request)
+    if not service.ready:
+        return JSONResponse({"detail": "the model is not ready yet" if service.error is None
+                             else f"the model failed to load: {service.error}"},
+                            status_code=503, headers={"Retry-After": "5"})
+    return True
+
+
+@router.post("/reset", summary="NeuroNCAP: start a new run (a fresh sequence)")
+async def reset(request: Request, owner: str = Depends(authenticate)) -> bool:
+    new, old = _runs(request).reset(owner)
+    engine = get_service(request).engine
+    if old is not None and engine is not None:
+        engine.end_sequence(owner, old)
+    log_field(request, "seq", new)
+    return True
+
+
+@router.post("/infer", response_model=NeuroncapOutput,
+             summary="NeuroNCAP: plan one frame of the current run",
+             responses={400: {"description": "malformed body or image tensor"},
+                        413: {"description": "body over the limit"},
+                        422: {"description": "invalid field"},
+                        501: {"description": "PyTorch is not installed"},
+                        503: {"description": "overloaded or not ready"}},
+             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                 "schema": _inline_schema(NeuroncapInput)}}}})
+async def infer(request: Request, owner: str = Depends(authenticate)) -> NeuroncapOutput:
+    service = get_service(request)
+    engine = service.require_engine()
+    _torch()  # fail before reading 35 MB when torch is absent
+    # six raw 1600x900 tensors are ~35 MB of JSON: over the single-frame limit of /v1
+    body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
+    t0 = time.perf_counter()
+    data = await service.run_blocking(parse_input, body)
+    del body
+    check_camera_names(data.images, "images.")
+
+    def decode(name: str) -> np.ndarray:
+        return load_image_tensor(decode_base64(data.images[name], f"images.{name}"),
+                                 f"images.{name}")
+
+    images = await asyncio.gather(*(service.run_blocking(decode, n) for n in CAMERA_NAMES))
+    runs = _runs(request)
+    sequence_id, fresh = runs.get(owner)
+    meta = frame_meta(data, sequence_id, fresh)
+    inputs = await service.run_blocking(build_inputs, engine.cfg, list(images), meta)
+    service.metrics.decode_seconds.observe(time.perf_counter() - t0)
+    log_field(request, "seq", sequence_id)
+    req = FrameRequest(inputs=inputs, sequence_id=sequence_id, owner=owner,
+                       sequence_start=fresh, timestamp_us=data.timestamp,
+                       request_id=request_id(request))
+    result = await service.infer(req)
+    runs.advanced(owner, sequence_id)
+    log_field(request, "batch", result.batch_size)
+    o = result.outputs
+    boxes = np.asarray(o["agent_boxes"], np.float64)
+    bev = np.stack([boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4],
+                    np.arctan2(boxes[:, 6], boxes[:, 7])], -1) if len(boxes) else boxes[:, :5]
+    return NeuroncapOutput(
+        trajectory=np.asarray(o["plan"], np.float64).tolist(),
+        aux_outputs=NeuroncapAux(
+            objects_in_bev=bev.tolist(),
+            object_classes=[DET_CLASSES[int(c)] for c in o["agent_labels"]],
+            object_scores=[float(s) for s in o["agent_scores"]],
+            object_ids=list(range(len(boxes))),
+            future_trajs=np.asarray(o["agent_motion"], np.float64).tolist()))
