@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test test-nuscenes clean
 
 setup: $(STAMP)
 
@@ -20,7 +20,30 @@ demo: setup
 	$(BIN)/prismad demo --out runs/demo
 
 test: setup
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests --ignore=tests/nuscenes
+	$(MAKE) test-nuscenes
+
+# nuScenes tests in their own venv: nuscenes-devkit pins numpy < 2 and some of its releases pull
+# the full opencv-python (its import needs libGL, absent on a fresh Debian, and it clashes with
+# the headless build), so the extra stays out of .venv. A full opencv-python is swapped for the
+# headless one; the import check below fails the build early if that did not work.
+NVENV := .venv-nuscenes
+NBIN := $(NVENV)/bin
+NSTAMP := $(NVENV)/.installed
+
+$(NSTAMP): pyproject.toml
+	$(PY) -m venv $(NVENV)
+	$(NBIN)/pip install --quiet --upgrade pip
+	$(NBIN)/pip install --quiet torch==2.13.0
+	$(NBIN)/pip install --quiet -e '.[nuscenes]' pytest
+	if $(NBIN)/pip show opencv-python >/dev/null 2>&1; then \
+	  $(NBIN)/pip uninstall --quiet -y opencv-python && \
+	  $(NBIN)/pip install --quiet --force-reinstall --no-deps opencv-python-headless; fi
+	$(NBIN)/python -c "import cv2, nuscenes.nuscenes, nuscenes.map_expansion.map_api, nuscenes.can_bus.can_bus_api"
+	touch $(NSTAMP)
+
+test-nuscenes: $(NSTAMP)
+	PRISMAD_NUSCENES_TESTS=1 $(NBIN)/python -m pytest tests/nuscenes
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(NVENV) runs
