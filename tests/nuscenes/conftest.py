@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
 
 import pytest
 
-pytest.importorskip("nuscenes", reason="needs the nuscenes extra (make test-nuscenes)")
+if importlib.util.find_spec("nuscenes") is None:  # needs the nuscenes extra: make test-nuscenes
+    collect_ignore_glob = ["test_*.py"]
 sys.path.insert(0, str(Path(__file__).parent))
-
-import fixture  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def nusc_root(tmp_path_factory) -> Path:
+    import fixture
+
     return fixture.build(tmp_path_factory.mktemp("nuscenes"))
 
 
