@@ -246,3 +246,34 @@ def test_overload_is_503(server, xs_cfg, monkeypatch):
         assert e.value.status() == "503" and "queue full" in e.value.message()
     finally:
         client.close()
+
+
+def test_json_inputs_of_every_kind_and_integer_casts(triton, planner, xs_cfg):
+    rows = rows_of(xs_cfg, 2, seed=7)
+    inputs = make_request(rows, binary=False)
+    # command as INT32 (integer inputs accept any integer datatype)
+    inputs[2] = httpclient.InferInput("command", [2], "INT32")
+    inputs[2].set_data_from_numpy(np.array([r["command"] for r in rows], np.int32),
+                                  binary_data=False)
+    result = triton.infer("prismad", inputs,
+                          outputs=[httpclient.InferRequestedOutput("plan", binary_data=False)])
+    ref = plan_direct(planner, rows, fresh_each=True)
+    np.testing.assert_allclose(result.as_numpy("plan"),
+                               np.concatenate([o["plan"] for o in ref]), atol=ATOL, rtol=RTOL)
+
+
+def test_api_keys_give_error_bodies(ckpt, tmp_path):
+    from fastapi.testclient import TestClient
+
+    keys = tmp_path / "keys"
+    keys.write_text("alice:key-a\n")
+    config = ServingConfig(model=str(ckpt), backend="torch", threads=2, warmup=False,
+                           api_key_file=str(keys)).validate()
+    app = create_app(config)
+    with TestClient(app) as c:
+        assert app.state.service.wait_ready(60)
+        assert c.get("/v2/health/live").status_code == 200  # health stays open
+        r = c.get("/v2/models/prismad")
+        assert r.status_code == 401 and set(r.json()) == {"error"}
+        r = c.get("/v2/models/prismad", headers={"Authorization": "Bearer key-a"})
+        assert r.status_code == 200 and r.json()["name"] == "prismad"
