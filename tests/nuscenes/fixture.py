@@ -7,7 +7,8 @@ table's prior mask), ``maps/expansion/boston-seaport.json`` (a map expansion v1.
 divider, one pedestrian crossing and one road segment), ``can_bus/scene-0916_*.json``.
 
 Scenes (10 samples at 2 Hz each, one log in boston-seaport):
-- ``scene-0061`` (mini train): starts at (400, 600) heading +x, right turn on a 10 m radius at 5 m/s.
+- ``scene-0061`` (mini train): starts at (400, 600) heading +x, right turn on a 10 m radius at 5 m/s;
+  a static car at (410, 597), a divider along y = 598 and a road x 380..440 / y 585..606.
 - ``scene-0103`` (mini val): starts at (600, 1000) heading +y (yaw 90 deg), straight at 5 m/s.
   Annotations: a static car at global (597, 1010, 1.0) with yaw 120 deg (ego: (10, 3, 1), yaw
   30 deg); a pedestrian at (605, 1000 + k, 0.9), heading +y, seen in samples 0..2 only; a car with
@@ -138,6 +139,11 @@ def build(root) -> Path:
                     "filename": f"samples/{ch}/frame.jpg" if is_cam else f"samples/LIDAR_TOP/{sd}.pcd.bin",
                     "prev": f"{stoks[k - 1]}_{ch}" if k else "",
                     "next": f"{stoks[k + 1]}_{ch}" if k + 1 < N_SAMPLES else ""})
+        if scene == "scene-0061":  # something to learn from (the anchors' k-means needs boxes)
+            for k in range(N_SAMPLES):
+                anns.setdefault("inst_train_car", []).append(dict(
+                    sample_token=stoks[k], translation=[410.0, 597.0, 1.0], size=[1.9, 4.5, 1.6],
+                    rotation=yaw_quat(0.0), num_lidar_pts=10, num_radar_pts=0, cat="cat_car"))
         if scene == "scene-0103":
             for k in range(N_SAMPLES):
                 anns.setdefault("inst_car", []).append(dict(
@@ -187,6 +193,8 @@ def _write_map(root: Path) -> None:
     lines.append({"token": "line_div", "node_tokens": [node(598.0, 990.0), node(598.0, 1040.0)]})
     polygon("poly_cross", (595.0, 605.0), (1015.0, 1019.0))
     polygon("poly_road", (592.0, 608.0), (900.0, 1100.0))
+    lines.append({"token": "line_div_train", "node_tokens": [node(380.0, 598.0), node(440.0, 598.0)]})
+    polygon("poly_road_train", (380.0, 440.0), (585.0, 606.0))
     m = {
         "version": "1.3", "canvas_edge": [3000.0, 3000.0],
         "node": nodes, "line": lines, "polygon": polygons,
@@ -194,9 +202,12 @@ def _write_map(root: Path) -> None:
         "carpark_area": [], "road_divider": [], "traffic_light": [], "lane_connector": [],
         "arcline_path_3": {}, "connectivity": {},
         "road_segment": [{"token": "rs0", "polygon_token": "poly_road", "is_intersection": False,
+                          "drivable_area_token": ""},
+                         {"token": "rs1", "polygon_token": "poly_road_train", "is_intersection": False,
                           "drivable_area_token": ""}],
         "ped_crossing": [{"token": "pc0", "polygon_token": "poly_cross", "road_segment_token": "rs0"}],
-        "lane_divider": [{"token": "ld0", "line_token": "line_div", "lane_divider_segments": []}],
+        "lane_divider": [{"token": "ld0", "line_token": "line_div", "lane_divider_segments": []},
+                         {"token": "ld1", "line_token": "line_div_train", "lane_divider_segments": []}],
     }
     d = root / "maps" / "expansion"
     d.mkdir(parents=True, exist_ok=True)

@@ -252,3 +252,13 @@ def test_convert_cli_prints_turning_counts(nusc_root, tmp_path):
     assert meta["scene_names"] == ["scene-0916"] and (out / "images.npy").is_file()
     bad = subprocess.run(cmd[:-2] + ["--split", "test"], cwd=REPO, capture_output=True, text=True)
     assert bad.returncode == 2
+
+
+def test_prismad_train_runs_on_the_cache(nusc_root, tmp_path):
+    env = {**os.environ, "PRISMAD_NUSCENES_CACHE": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "prismad.cli", "train", "--config", "xs", "--data",
+           f"nuscenes:{nusc_root}@v1.0-mini", "--stage", "1", "--out", str(tmp_path / "run"),
+           "--epochs", "1", "--lanes", "1", "--max-steps", "1", "--json", str(tmp_path / "train.json")]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "run" / "stage1" / "model.safetensors").is_file()
