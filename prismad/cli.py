@@ -12,16 +12,21 @@ import json
 import sys
 from pathlib import Path
 
-# (module, attribute) providing ``register(subparsers)`` for each subcommand group.
+# (module, attribute) providing ``register(subparsers)`` for each subcommand group, and the
+# subcommands it adds (so a missing optional extra gets a clear message, not "invalid choice").
 _SUBCOMMANDS = [
-    ("prismad.commands.params", "register"),
-    ("prismad.data.cli", "register"),
-    ("prismad.commands.train", "register"),
-    ("prismad.commands.eval", "register"),
-    ("prismad.commands.demo", "register"),
-    ("export.cli", "register"),
-    ("serving.cli", "register"),
+    ("prismad.commands.params", "register", ("params",)),
+    ("prismad.data.cli", "register", ("data",)),
+    ("prismad.commands.train", "register", ("train",)),
+    ("prismad.commands.eval", "register", ("eval",)),
+    ("prismad.commands.demo", "register", ("demo",)),
+    ("export.cli", "register", ("export",)),
+    ("serving.cli", "register", ("serve",)),
+    ("prismad.closedloop.cli", "register", ("closed-loop",)),
+    ("benchmarks.cli", "register", ("bench",)),
 ]
+_EXTRA_OF = {"torch": "torch", "onnx": "onnx", "onnxruntime": "onnx", "fastapi": "serve",
+             "uvicorn": "serve", "matplotlib": "plot", "nuscenes": "nuscenes"}
 
 
 class UserError(Exception):
@@ -46,15 +51,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="prismad", description="PrismAD: semantic mixture-of-planners for driving")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for module, attr in _SUBCOMMANDS:
+    for module, attr, names in _SUBCOMMANDS:
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:  # an optional extra is missing
             if exc.name and exc.name.startswith(("prismad", "export", "serving", "benchmarks")):
                 raise
+            missing = (exc.name or "?").split(".")[0]
+            extra = _EXTRA_OF.get(missing, missing)
+            for name in names:
+                p = sub.add_parser(name, help=f"(needs the '{extra}' extra)", add_help=False)
+                p.set_defaults(func=_needs_extra(name, missing, extra))
+                p.add_argument("rest", nargs=argparse.REMAINDER)
             continue
         getattr(mod, attr)(sub)
     return parser
+
+
+def _needs_extra(command: str, missing: str, extra: str):
+    def run(_args):
+        raise UserError(f"needs the optional dependency {missing!r}: pip install 'prismad[{extra}]'")
+    return run
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,206 @@
+"""``prismad bench fps|http|preprocess|gemm``: the benchmarks on the command line."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _write(path, text: str) -> None:
+    if path:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+
+
+def _fps(args) -> int:
+    from benchmarks.common import parse_choice_list, parse_int_list
+    from benchmarks.fps import BACKENDS, EXECUTIONS, fps_markdown, fps_plot, run_fps
+    from prismad.cli import write_json
+
+    report = run_fps(
+        config=args.config, checkpoint=args.checkpoint,
+        backends=tuple(parse_choice_list(args.backend, "--backend", BACKENDS)),
+        executions=tuple(parse_choice_list(args.execution, "--execution", EXECUTIONS)),
+        top_ks=tuple(parse_int_list(args.top_k, "--top-k", 1, 3)),
+        batch_sizes=tuple(parse_int_list(args.batch_sizes, "--batch-sizes", 1, 4096)),
+        iters=args.iters, warmup=args.warmup, block=args.block, threads=args.threads or None,
+        device=args.device, precision=args.precision, head=args.head, profile=args.profile,
+        frames=args.frames, scenes=args.scenes, workdir=args.workdir, note=args.note,
+        max_seconds=args.max_seconds, log=_log)
+    text = fps_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text + "\n")
+    if args.plot:
+        fps_plot(report, args.plot)
+    return 0
+
+
+def _http(args) -> int:
+    from benchmarks.common import parse_int_list
+    from benchmarks.http_load import http_markdown, run_http
+    from prismad.cli import write_json
+
+    report = run_http(
+        url=args.url, serve=args.serve, model=args.model, backend=args.backend,
+        concurrency=tuple(parse_int_list(args.concurrency, "--concurrency", 1, 4096)),
+        duration_s=args.duration_s, max_requests=args.max_requests, sequences=args.sequences,
+        frames=args.frames, height=args.height, width=args.width, quality=args.quality,
+        top_k=args.top_k, warmup_requests=args.warmup_requests,
+        server_threads=args.server_threads, max_batch_size=args.max_batch_size,
+        max_queue_delay_ms=args.max_queue_delay_ms, direct_threads=args.direct_threads,
+        direct_iters=args.direct_iters, timeout_s=args.timeout_s, note=args.note, log=_log)
+    text = http_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text)
+    return 0
+
+
+def _preprocess(args) -> int:
+    from benchmarks.preprocess import DECODERS, preprocess_markdown, run_preprocess
+    from benchmarks.common import parse_choice_list
+    from prismad.cli import write_json
+    from prismad.config import get_config
+
+    configs = [c.strip() for c in args.config.split(",") if c.strip()]
+    for c in configs:
+        get_config(c)  # an unknown name is a one-line error
+    decoders = parse_choice_list(args.decoders, "--decoders", DECODERS) if args.decoders else None
+    report = run_preprocess(configs, iters=args.iters, warmup=args.warmup, quality=args.quality,
+                            height=args.height, width=args.width, decoders=decoders, log=_log)
+    text = preprocess_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text)
+    return 0
+
+
+def _gemm(args) -> int:
+    from benchmarks.common import available_cpus, gemm_peak
+    from prismad.cli import write_json
+
+    sizes = tuple(int(s) for s in args.sizes.split(",") if s.strip())
+    report = gemm_peak(args.threads or available_cpus(), args.device, args.dtype, sizes)
+    print(json.dumps(report, indent=2))
+    write_json(args.json, report)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks: FPS per top-K, HTTP load, preprocessing",
+                       description="Benchmarks of PrismAD on this machine. Each writes a JSON "
+                       "report (--json) with the date and the machine, and prints a Markdown "
+                       "table.")
+    bench = p.add_subparsers(dest="bench_command", metavar="BENCHMARK")
+    bench.required = True
+
+    f = bench.add_parser(
+        "fps", help="frames per second per backend, execution mode, top-K and batch size",
+        description="Frames per second of the full model and of the planning head alone, per "
+                    "(backend torch|onnx, execution sparse|dense, top-K, batch size), on rendered "
+                    "frames with the temporal state threaded; parameters and FLOPs counted per "
+                    "frame for the experts actually executed; achieved GFLOP/s against the "
+                    "machine's measured GEMM peak; the sparse-execution efficiency "
+                    "((t3 - t1)/t3) / ((F3 - F1)/F3); the top operators of one forward.")
+    f.add_argument("--config", default=None, help="preset (tiny, paper, xs) or config .json "
+                   "(default: the checkpoint's, else tiny)")
+    f.add_argument("--checkpoint", metavar="PATH", help="checkpoint directory (default: a "
+                   "seeded random initialisation of --config, saved under --workdir)")
+    f.add_argument("--backend", default="torch,onnx", help="comma list of torch, onnx")
+    f.add_argument("--execution", default="sparse,dense", help="comma list of sparse, dense")
+    f.add_argument("--top-k", default="1,2,3", help="comma list of 1, 2, 3")
+    f.add_argument("--batch-sizes", default="1,8", help="comma list of batch sizes")
+    f.add_argument("--iters", type=int, default=30, help="timed calls per row")
+    f.add_argument("--warmup", type=int, default=3, help="untimed calls per row first")
+    f.add_argument("--block", type=int, default=5, help="consecutive calls per row per round "
+                   "(rows are interleaved round by round)")
+    f.add_argument("--frames", type=int, default=8, help="rendered frames per sequence lane")
+    f.add_argument("--scenes", type=int, default=None, help="scenes rendered (default: one per "
+                   "lane, lanes = the largest batch size)")
+    f.add_argument("--threads", type=int, default=0, help="threads (0: the CPUs available)")
+    f.add_argument("--device", default="cpu", help="cpu or cuda[:N] (torch backend)")
+    f.add_argument("--precision", default="fp32", choices=("fp32", "fp16", "bf16"),
+                   help="autocast precision on CUDA")
+    f.add_argument("--no-head", dest="head", action="store_false",
+                   help="skip the planning-head-alone rows")
+    f.add_argument("--no-profile", dest="profile", action="store_false",
+                   help="skip the torch.profiler top-operator profile")
+    f.add_argument("--max-seconds", type=float, default=None,
+                   help="stop the timed rounds of one batch size after this long")
+    f.add_argument("--workdir", default="runs/bench", help="exports, caches, random checkpoints")
+    f.add_argument("--note", default=None, help="free text stored in the report (e.g. load)")
+    f.add_argument("--json", metavar="PATH", help="write the report as JSON")
+    f.add_argument("--markdown", metavar="PATH", help="write the Markdown tables")
+    f.add_argument("--plot", metavar="PATH", help="write a PNG plot of FPS vs top-K")
+    f.set_defaults(func=_fps)
+
+    h = bench.add_parser(
+        "http", help="the HTTP service under load, against the planner called directly",
+        description="Async HTTP load generator (loopback only) posting multipart JPEG frames of "
+                    "several sequences to POST /v1/plan at each concurrency level, bounded in "
+                    "time and request count: throughput, latency p50/p95/p99, statuses, the batch "
+                    "sizes the server formed; then the planner called directly at those batch "
+                    "sizes, so the service's overhead is a ratio.")
+    target = h.add_mutually_exclusive_group(required=True)
+    target.add_argument("--url", help="a running server, e.g. http://127.0.0.1:8000 (loopback only)")
+    target.add_argument("--serve", metavar="MODEL", help="start `prismad serve --model MODEL` on "
+                        "a free loopback port for the run")
+    h.add_argument("--model", help="with --url: the served model (checkpoint or .onnx) for the "
+                   "direct figures")
+    h.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
+    h.add_argument("--concurrency", default="1,4,16", help="comma list of concurrent clients")
+    h.add_argument("--duration-s", type=float, default=20.0, help="seconds per level")
+    h.add_argument("--max-requests", type=int, default=None, help="requests per level at most")
+    h.add_argument("--sequences", type=int, default=4, help="sequences rendered")
+    h.add_argument("--frames", type=int, default=10, help="frames per sequence")
+    h.add_argument("--height", type=int, default=900, help="height of the JPEGs sent")
+    h.add_argument("--width", type=int, default=1600, help="width of the JPEGs sent")
+    h.add_argument("--quality", type=int, default=90, help="JPEG quality")
+    h.add_argument("--top-k", type=int, default=None, choices=(1, 2, 3),
+                   help="top_k in every request (default: the model's)")
+    h.add_argument("--warmup-requests", type=int, default=4)
+    h.add_argument("--server-threads", type=int, default=0, help="--threads of the spawned server")
+    h.add_argument("--max-batch-size", type=int, default=8, help="of the spawned server")
+    h.add_argument("--max-queue-delay-ms", type=float, default=5.0, help="of the spawned server")
+    h.add_argument("--direct-threads", type=int, default=0, help="threads of the direct planner "
+                   "(0: the spawned server's model threads, else the CPUs available)")
+    h.add_argument("--direct-iters", type=int, default=10)
+    h.add_argument("--timeout-s", type=float, default=60.0, help="per request")
+    h.add_argument("--note", default=None)
+    h.add_argument("--json", metavar="PATH")
+    h.add_argument("--markdown", metavar="PATH")
+    h.set_defaults(func=_http)
+
+    q = bench.add_parser(
+        "preprocess", help="JPEG decode + resize of a six-camera frame, per decoder",
+        description="Decode six 1600x900 JPEGs and resize/crop them to the model input "
+                    "(prismad.data.preprocess), ms per frame on one thread, for each decoder "
+                    "available: cv2, PIL, the server's path with reduced-size JPEG decoding, and "
+                    "the same without it.")
+    q.add_argument("--config", default="tiny,paper", help="comma list of configs (input sizes)")
+    q.add_argument("--decoders", default=None, help="comma list of cv2, pil, server, server-full")
+    q.add_argument("--iters", type=int, default=30)
+    q.add_argument("--warmup", type=int, default=3)
+    q.add_argument("--quality", type=int, default=90)
+    q.add_argument("--height", type=int, default=900)
+    q.add_argument("--width", type=int, default=1600)
+    q.add_argument("--json", metavar="PATH")
+    q.add_argument("--markdown", metavar="PATH")
+    q.set_defaults(func=_preprocess)
+
+    g = bench.add_parser("gemm", help="the machine's fp32 GEMM peak (torch.mm)",
+                         description="Best GFLOP/s of square torch.mm over a few sizes: the peak "
+                         "`bench fps` reports efficiency against.")
+    g.add_argument("--threads", type=int, default=0)
+    g.add_argument("--device", default="cpu")
+    g.add_argument("--dtype", default="float32", choices=("float32", "float16", "bfloat16"))
+    g.add_argument("--sizes", default="1024,2048")
+    g.add_argument("--json", metavar="PATH")
+    g.set_defaults(func=_gemm)

@@ -1,0 +1,241 @@
+"""The planning head alone: partition, agent selection, router, the three experts and fusion,
+run on cached perception outputs (perception excluded).
+
+:class:`PlanningHead` wraps a stage-3 :class:`~prismad.model.prismad.PrismAD` and calls the
+model's own parts (``partition``, ``_select_agents``, ``_expert_inputs``, ``router``,
+``_run_experts``, ``select_command``) in the order of ``PrismAD.forward`` steps 2-6, so the
+experts run exactly as in the full model (sparse: each on the rows that activate it). Its
+inputs are flat tensors (the perception outputs and state the head reads), so it can be
+exported to ONNX too and timed under ONNX Runtime.
+
+:func:`capture_perception` runs the full model once per batch and records those tensors.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from prismad.model.fusion import select_command
+from prismad.model.prismad import sanitize_state
+from prismad.model.router import gate, top_k_active
+
+HEAD_INPUTS = (
+    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
+    "map_feature", "map_embed", "map_conf", "ego_token",
+    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
+    "command", "ego_status", "top_k", "expert_mask",
+)
+HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores",
+                "route_motion", "route_plan", "expert_active", "expert_rows")
+
+
+class PlanningHead(nn.Module):
+    """Steps 2-6 of ``PrismAD.forward`` (without the map decoding and the new state)."""
+
+    def __init__(self, model, execution: str = "sparse"):
+        super().__init__()
+        if execution not in ("sparse", "dense"):
+            raise ValueError("execution must be 'sparse' or 'dense'")
+        if getattr(model, "stage", 3) != 3:
+            raise ValueError("the planning head needs the stage-3 model (router on)")
+        self.model = model
+        self.execution = execution
+        self._rows: dict[int, torch.Tensor] = {}
+        self._handles: list = []
+
+    def attach(self) -> None:
+        """Count the rows each expert receives (forward attaches and removes by itself unless
+        attached beforehand, as for export: the full model's timing never pays for hooks)."""
+        if not self._handles:
+            self._handles = [ex.register_forward_hook(self._counter(e))
+                             for e, ex in enumerate(self.model.experts)]
+
+    def _counter(self, e: int):
+        def count(_module, _args, out):
+            # rows the expert produced = rows it received (a graph tensor in ONNX as well)
+            self._rows[e] = torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
+        return count
+
+    def remove_hooks(self) -> None:
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+
+    def forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
+                map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
+                ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
+        own = not self._handles
+        if own:
+            self.attach()
+        try:
+            return self._forward(det_feature, det_embed, det_conf, det_anchor, det_logits,
+                                 det_slot, map_feature, map_embed, map_conf, ego_token,
+                                 agent_hist, agent_hist_mask, ego_hist, ego_hist_mask, command,
+                                 ego_status, top_k, expert_mask)
+        finally:
+            if own:
+                self.remove_hooks()
+
+    def _forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
+                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
+                 ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
+        m = self.model
+        self._rows.clear()
+        det = {"feature": det_feature, "embed": det_embed, "conf": det_conf,
+               "anchor": det_anchor, "logits": det_logits, "slot": det_slot}
+        map_ = {"feature": map_feature, "embed": map_embed, "conf": map_conf}
+        st = {"agent_hist": agent_hist, "agent_hist_mask": agent_hist_mask,
+              "ego_hist": ego_hist, "ego_hist_mask": ego_hist_mask}
+        groups = m.partition(det, map_, ego_token, command, ego_status)
+        agents = m._select_agents(det)
+        expert_inputs = m._expert_inputs(agents, det, ego_token, st)
+        logits, _ = m.router(ego_token, groups["det_tokens"], groups["map_tokens"], command,
+                             ego_status)
+        active_m = top_k_active(logits[:, :3], top_k, expert_mask)
+        active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
+        w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
+        executed = active_m | active_p
+        fused, _ = m._run_experts(expert_inputs, groups, executed, w_motion, w_plan,
+                                  self.execution)
+        plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
+        zero = torch.zeros((), dtype=torch.long, device=command.device)
+        rows = torch.stack([self._rows.get(e, zero) for e in range(len(m.experts))])
+        return (plan, plan_prob, fused["motion"], fused["motion_prob"], w_motion, w_plan,
+                executed, rows)
+
+
+def capture_perception(model, inputs: dict, state: dict) -> dict:
+    """Run the full model once (torch, numpy in) and return the head's inputs as numpy."""
+    caught = {}
+    hooks = [
+        model.det_head.register_forward_hook(lambda _m, _a, out: caught.__setitem__("det", out)),
+        model.map_head.register_forward_hook(lambda _m, _a, out: caught.__setitem__("map", out)),
+        model.ego_encoder.register_forward_hook(lambda _m, _a, out: caught.__setitem__("ego", out)),
+    ]
+    t_in = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in inputs.items()}
+    t_st = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in state.items()}
+    dev = next(model.parameters()).device
+    t_in = {k: v.to(dev) for k, v in t_in.items()}
+    t_st = {k: v.to(dev) for k, v in t_st.items()}
+    try:
+        with torch.inference_mode():
+            _, new_state, _ = model(t_in, t_st, execution="sparse")
+            st = sanitize_state(t_st, t_st["valid"])
+    finally:
+        for h in hooks:
+            h.remove()
+    det, map_, ego = caught["det"], caught["map"], caught["ego"]
+    tensors = {
+        "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
+        "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
+        "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
+        "ego_token": ego, "agent_hist": st["agent_hist"], "agent_hist_mask": st["agent_hist_mask"],
+        "ego_hist": st["ego_hist"], "ego_hist_mask": st["ego_hist_mask"],
+        "command": t_in["command"], "ego_status": t_in["ego_status"], "top_k": t_in["top_k"],
+        "expert_mask": t_in["expert_mask"],
+    }
+    head_inputs = {k: v.detach().cpu().numpy().copy() for k, v in tensors.items()}
+    return head_inputs, {k: v.cpu().numpy() for k, v in new_state.items()}
+
+
+class TorchHead:
+    """The head behind the planners' call shape: ``run(inputs) -> outputs``, ``expert_rows``."""
+
+    backend = "torch"
+
+    def __init__(self, model, execution: str, device: str = "cpu", autocast=None):
+        self.module = PlanningHead(model, execution).eval()
+        self.execution = execution
+        self.device = torch.device(device)
+        self.autocast = autocast
+        self.expert_rows = [0, 0, 0]
+
+    def run(self, inputs: dict) -> dict:
+        args = [torch.from_numpy(inputs[k]).to(self.device) for k in HEAD_INPUTS]
+        with torch.inference_mode():
+            if self.autocast is not None:
+                with self.autocast():
+                    out = self.module(*args)
+            else:
+                out = self.module(*args)
+        res = {k: v.float().cpu().numpy() if v.is_floating_point() else v.cpu().numpy()
+               for k, v in zip(HEAD_OUTPUTS, out)}
+        self.expert_rows = [int(v) for v in res["expert_rows"]]
+        return res
+
+
+class OrtHead:
+    backend = "onnx"
+
+    def __init__(self, path: Path, threads: int):
+        import onnxruntime as ort
+
+        from benchmarks.common import ort_session_options
+
+        self.session = ort.InferenceSession(str(path), ort_session_options(threads),
+                                            providers=["CPUExecutionProvider"])
+        self.expert_rows = [0, 0, 0]
+
+    def run(self, inputs: dict) -> dict:
+        values = self.session.run(list(HEAD_OUTPUTS), {k: inputs[k] for k in HEAD_INPUTS})
+        res = dict(zip(HEAD_OUTPUTS, values))
+        self.expert_rows = [int(v) for v in res["expert_rows"]]
+        return res
+
+
+def example_head_inputs(model, batch: int = 3) -> dict:
+    """Perception outputs of random images, with every routing case (K = 1, 2, 3)."""
+    from export.onnx_export import numpy_example
+
+    inputs, state = numpy_example(model.cfg, batch)
+    inputs["top_k"] = (np.arange(batch) % 3 + 1).astype(np.int64)
+    inputs["expert_mask"][:] = True
+    head_inputs, _ = capture_perception(model, inputs, state)
+    return head_inputs
+
+
+def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
+    """The planning head to ONNX (dynamic batch; sparse or dense experts)."""
+    import warnings
+
+    from export.onnx_export import _exporting
+
+    example = example_head_inputs(model)
+    args = tuple(torch.from_numpy(example[k]) for k in HEAD_INPUTS)
+    errors = []
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    for kind in ("dynamo", "legacy"):
+        head = PlanningHead(model, execution).eval()
+        head.attach()
+        try:
+            with _exporting(model), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                if kind == "dynamo":
+                    b = torch.export.Dim("B", min=1, max=1 << 16)
+                    program = torch.onnx.export(
+                        head, args, dynamo=True, dynamic_shapes=(tuple({0: b} for _ in args),),
+                        input_names=list(HEAD_INPUTS), output_names=list(HEAD_OUTPUTS),
+                        opset_version=opset, optimize=True, verbose=False)
+                    program.save(str(tmp))
+                else:
+                    axes = {n: {0: "B"} for n in list(HEAD_INPUTS) + list(HEAD_OUTPUTS[:-1])}
+                    torch.onnx.export(head, args, str(tmp), dynamo=False,
+                                      input_names=list(HEAD_INPUTS),
+                                      output_names=list(HEAD_OUTPUTS), dynamic_axes=axes,
+                                      opset_version=opset, do_constant_folding=True)
+            tmp.replace(out)
+            return {"path": str(out), "exporter": kind, "export_s": round(time.perf_counter() - t0, 1),
+                    "fallback_errors": errors}
+        except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
+            errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+        finally:
+            head.remove_hooks()
+    raise RuntimeError("planning-head ONNX export failed: " + " | ".join(errors))

@@ -1,0 +1,481 @@
+"""``prismad bench http``: the HTTP service under load, and its overhead over the bare planner.
+
+A real load generator: ``httpx.AsyncClient`` with ``C`` concurrent workers (one level per
+``--concurrency`` value), each posting ``multipart/form-data`` frames (six JPEG parts named by
+camera + a ``meta`` JSON part) of whole sequences to ``POST /v1/plan``: frames in timestamp
+order under one ``sequence_id`` (so the server threads the temporal state), then the next
+sequence under a fresh id. A level ends after ``duration_s`` or ``max_requests`` requests,
+whichever comes first. Loopback only: any URL whose host is not ``localhost``, 127.0.0.0/8 or
+``::1`` is refused.
+
+Per level: throughput (frames/s), latency p50/p95/p99, responses by status, the batch sizes the
+server formed (every response names its ``batch_size``; the ``prismad_batch_size`` histogram of
+``/metrics`` is read before and after as a cross-check), the server's own timing split and the
+load generator's CPU time. Then the planner is called directly (same model, same backend) at
+each batch size the server formed, on the same frames decoded by the server's own decode path,
+and the level's frames are costed at those direct times: ``overhead_ratio`` = direct
+frames/s / served frames/s (1.0: the service adds nothing).
+
+``--serve MODEL`` starts ``prismad serve`` on a free loopback port for the run (and stops it);
+``--url`` targets a running server (``--model`` then names its model for the direct figures).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import available_cpus, latency_summary, machine_info
+
+BOUNDARY = "prismad-bench-7d1f0c"
+
+
+def check_loopback(url: str) -> str:
+    """The base URL (no trailing slash) if it points at this machine; else ``ValueError``."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(f"--url must be an http(s) URL, got {url!r}")
+    host = parts.hostname
+    ok = host == "localhost"
+    if not ok:
+        try:
+            ok = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            ok = False
+    if not ok:
+        raise ValueError(f"--url {url!r}: the load generator only targets loopback addresses "
+                         "(localhost, 127.0.0.0/8, ::1)")
+    return url.rstrip("/")
+
+
+# -- the frames -------------------------------------------------------------------------------
+def _part(name: str, data: bytes, ctype: str, filename: str | None = None) -> bytes:
+    disp = f'form-data; name="{name}"' + (f'; filename="{filename}"' if filename else "")
+    return (f"--{BOUNDARY}\r\nContent-Disposition: {disp}\r\nContent-Type: {ctype}\r\n\r\n"
+            .encode() + data + b"\r\n")
+
+
+class Corpus:
+    """Sequences of JPEG frames (rendered synthetic world), pre-encoded as multipart parts."""
+
+    def __init__(self, sequences: int, frames: int, height: int, width: int, quality: int = 90):
+        import cv2
+
+        from prismad.config import CAMERA_NAMES
+        from prismad.data.dataset import WorldDataset
+
+        ds = WorldDataset("val", sequences, height, width, keep_scenes=1)
+        self.sequences = []
+        self.jpeg_bytes = 0
+        for s in range(sequences):
+            seq = []
+            for f in range(frames):
+                item = ds.numpy_item(ds.index(s, f % ds.frames_per_scene))
+                parts, blob = {}, b""
+                for name, img in zip(CAMERA_NAMES, item["images"]):
+                    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+                    parts[name] = buf.tobytes()
+                    blob += _part(name, parts[name], "image/jpeg", f"{name}.jpg")
+                    self.jpeg_bytes += len(parts[name])
+                meta = {"command": int(item["command"]),
+                        "timestamp_us": int(item["timestamp"]),
+                        "ego2world": np.asarray(item["ego2world"], float).round(6).tolist(),
+                        "ego_status": np.asarray(item["ego_status"], float).round(6).tolist()}
+                seq.append({"parts": parts, "images_blob": blob, "meta": meta})
+            self.sequences.append(seq)
+        self.frames = sequences * frames
+        self.size = (height, width)
+
+    @staticmethod
+    def body(frame: dict, meta: dict) -> bytes:
+        return (_part("meta", json.dumps(meta).encode(), "application/json") + frame["images_blob"]
+                + f"--{BOUNDARY}--\r\n".encode())
+
+
+# -- the load -----------------------------------------------------------------------------------
+class _Budget:
+    def __init__(self, max_requests: int | None, deadline: float):
+        self.left = max_requests if max_requests else None
+        self.deadline = deadline
+
+    def take(self) -> bool:
+        if time.perf_counter() >= self.deadline:
+            return False
+        if self.left is not None:
+            if self.left <= 0:
+                return False
+            self.left -= 1
+        return True
+
+
+async def _worker(wid: int, client, url: str, corpus: Corpus, budget: _Budget, run_id: str,
+                  top_k: int | None, out: list) -> None:
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+    seq_no = 0
+    while True:
+        frames = corpus.sequences[(wid + seq_no) % len(corpus.sequences)]
+        seq_id = f"bench-{run_id}-w{wid}-s{seq_no}"
+        for i, frame in enumerate(frames):
+            if not budget.take():
+                return
+            meta = dict(frame["meta"], sequence_id=seq_id, sequence_start=i == 0,
+                        sequence_end=i == len(frames) - 1)
+            if top_k is not None:
+                meta["top_k"] = top_k
+            body = Corpus.body(frame, meta)
+            t0 = time.perf_counter()
+            rec = {"worker": wid}
+            try:
+                r = await client.post(url + "/v1/plan", content=body, headers=headers)
+                rec["status"] = r.status_code
+                if r.status_code == 200:
+                    doc = r.json()
+                    rec["batch_size"] = int(doc.get("batch_size", 0))
+                    rec["timing"] = doc.get("timing_ms")
+                    rec["experts"] = len(doc.get("active_experts", []))
+            except Exception as exc:  # noqa: BLE001 - a failed request is a result, not a crash
+                rec["status"] = f"error:{type(exc).__name__}"
+            rec["seconds"] = time.perf_counter() - t0
+            out.append(rec)
+        seq_no += 1
+
+
+async def _level(url: str, corpus: Corpus, concurrency: int, duration_s: float,
+                 max_requests: int | None, top_k: int | None, timeout_s: float) -> tuple[list, float]:
+    import httpx
+
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    run_id = uuid.uuid4().hex[:8]
+    out: list = []
+    async with httpx.AsyncClient(timeout=timeout_s, limits=limits, trust_env=False) as client:
+        t0 = time.perf_counter()
+        budget = _Budget(max_requests, t0 + duration_s)
+        await asyncio.gather(*(_worker(w, client, url, corpus, budget, run_id, top_k, out)
+                               for w in range(concurrency)))
+        wall = time.perf_counter() - t0
+    return out, wall
+
+
+def _metrics_batch_hist(url: str) -> dict | None:
+    """``prismad_batch_size`` histogram (count, sum, buckets) from ``/metrics``."""
+    import httpx
+
+    try:
+        text = httpx.get(url + "/metrics", timeout=10, trust_env=False).text
+    except Exception:  # noqa: BLE001 - the cross-check is optional
+        return None
+    out = {"buckets": {}}
+    for line in text.splitlines():
+        m = re.match(r'^prismad_batch_size_(bucket|count|sum)(\{le="([^"]+)"\})?\s+(\S+)', line)
+        if not m:
+            continue
+        kind, le, value = m.group(1), m.group(3), float(m.group(4))
+        if kind == "bucket":
+            out["buckets"][le] = value
+        else:
+            out[kind] = value
+    return out if "count" in out else None
+
+
+def _hist_delta(before, after) -> dict | None:
+    if not before or not after:
+        return None
+    calls = after["count"] - before["count"]
+    frames = after["sum"] - before["sum"]
+    return {"model_calls": int(calls), "frames": int(frames),
+            "mean_batch_size": round(frames / calls, 3) if calls else None,
+            "cumulative_buckets": {le: int(after["buckets"].get(le, 0) - before["buckets"].get(le, 0))
+                                   for le in after["buckets"]}}
+
+
+def _summarise(records: list, wall: float, concurrency: int, cpu_s: float) -> dict:
+    ok = [r for r in records if r["status"] == 200]
+    statuses: dict[str, int] = {}
+    for r in records:
+        statuses[str(r["status"])] = statuses.get(str(r["status"]), 0) + 1
+    row = {"concurrency": concurrency, "requests": len(records), "ok": len(ok),
+           "duration_s": round(wall, 3), "throughput_fps": round(len(ok) / wall, 3) if wall else 0.0,
+           "statuses": statuses, "client_cpu_s": round(cpu_s, 3)}
+    if ok:
+        row.update(latency_summary([r["seconds"] for r in ok], "latency_ms", (50, 95, 99)))
+        sizes: dict[int, int] = {}
+        for r in ok:
+            sizes[r["batch_size"]] = sizes.get(r["batch_size"], 0) + 1
+        row["frames_by_batch_size"] = {str(k): v for k, v in sorted(sizes.items())}
+        calls = sum(v / k for k, v in sizes.items() if k)
+        row["mean_batch_size"] = round(len(ok) / calls, 3) if calls else None
+        timing = [r["timing"] for r in ok if r.get("timing")]
+        if timing:
+            row["server_timing_ms_p50"] = {k: round(float(np.median([t[k] for t in timing])), 3)
+                                           for k in timing[0]}
+        row["experts_executed_per_frame"] = round(float(np.mean([r.get("experts", 0) for r in ok])), 3)
+    return row
+
+
+# -- the planner called directly ------------------------------------------------------------------
+def load_planner(model: str, backend: str, threads: int):
+    from prismad.planner import TorchPlanner
+
+    path = Path(model)
+    if backend == "auto":
+        backend = "onnx" if path.suffix == ".onnx" or (path / "model.onnx").is_file() else "torch"
+    if backend == "onnx":
+        from export.ort_planner import OrtPlanner
+
+        onnx_path = path / "model.onnx" if path.is_dir() else path
+        return OrtPlanner(onnx_path, threads=threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    return TorchPlanner.from_checkpoint(path)
+
+
+def direct_times(planner, corpus: Corpus, batch_sizes, iters: int, warmup: int,
+                 top_k: int | None) -> dict:
+    """Median seconds of one planner call at each batch size, on the corpus frames decoded by
+    the server's decode path, state threaded (each row a sequence lane)."""
+    from serving.frames import decode_frame
+    from serving.schemas import FrameMeta
+
+    cfg = planner.cfg
+    frames = []  # per sequence: list of model input rows
+    for seq in corpus.sequences:
+        rows = []
+        for i, fr in enumerate(seq):
+            meta = FrameMeta(**fr["meta"])
+            row = decode_frame(cfg, fr["parts"], meta)
+            if top_k is not None:
+                row["top_k"] = np.int64(top_k)
+            row["dt"] = np.float32(0.5 if i else 0.0)
+            rows.append(row)
+        frames.append(rows)
+    out = {}
+    for b in sorted(set(batch_sizes)):
+        lanes = [frames[i % len(frames)] for i in range(b)]
+        state = planner.initial_state(b)
+        times = []
+        n = len(lanes[0])
+        for step in range(warmup + iters):
+            f = step % n
+            if f == 0:
+                state = planner.initial_state(b)
+            inputs = {k: np.stack([np.asarray(lane[f][k]) for lane in lanes]) for k in lanes[0][0]}
+            t0 = time.perf_counter()
+            _, state = planner.plan(inputs, state)
+            if step >= warmup:
+                times.append(time.perf_counter() - t0)
+        out[b] = {"median_s": float(np.median(times)), **latency_summary(times)}
+    return out
+
+
+def _cost_at_direct(row: dict, direct: dict) -> None:
+    sizes = {int(k): v for k, v in row.get("frames_by_batch_size", {}).items() if int(k) > 0}
+    if not sizes or not all(b in direct for b in sizes):
+        return
+    seconds = sum(frames / b * direct[b]["median_s"] for b, frames in sizes.items())
+    frames = sum(sizes.values())
+    row["direct_fps_at_server_batches"] = round(frames / seconds, 3)
+    row["overhead_ratio"] = round(row["direct_fps_at_server_batches"] / row["throughput_fps"], 3) \
+        if row["throughput_fps"] else None
+    lat = sum(frames_b * direct[b]["median_s"] for b, frames_b in sizes.items()) / frames * 1e3
+    row["direct_latency_ms_at_server_batches"] = round(lat, 3)
+    if "latency_ms_p50" in row:
+        row["latency_ratio_p50"] = round(row["latency_ms_p50"] / lat, 3)
+
+
+# -- a server of our own --------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LocalServer:
+    """``prismad serve`` in a child process on a free loopback port (stopped on exit)."""
+
+    def __init__(self, model: str, backend: str = "auto", threads: int = 0,
+                 max_batch_size: int = 8, max_queue_delay_ms: float = 5.0, ready_s: float = 600,
+                 log=print):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [sys.executable, "-m", "prismad.cli", "serve", "--model", str(model),
+               "--backend", backend, "--host", "127.0.0.1", "--port", str(self.port),
+               "--max-batch-size", str(max_batch_size),
+               "--max-queue-delay-ms", str(max_queue_delay_ms), "--max-queue-size", "1024",
+               "--threads", str(threads), "--log-level", "warning"]
+        self.cmd = cmd
+        env = dict(os.environ)
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, cwd=str(Path(__file__).resolve().parents[1]))
+        self._wait_ready(ready_s)
+        log(f"started prismad serve (pid {self.proc.pid}) at {self.url}")
+
+    def _wait_ready(self, limit: float) -> None:
+        import httpx
+
+        t0 = time.time()
+        while time.time() - t0 < limit:
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace").strip().splitlines()
+                raise RuntimeError("prismad serve exited: " + (err[-1] if err else "no message"))
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2, trust_env=False).status_code == 200:
+                    return
+            except Exception:  # noqa: BLE001 - not listening yet
+                pass
+            time.sleep(0.3)
+        self.stop()
+        raise RuntimeError(f"prismad serve was not ready after {limit:.0f} s")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+# -- the run --------------------------------------------------------------------------------------
+def run_http(url: str | None = None, serve: str | None = None, model: str | None = None,
+             backend: str = "auto", concurrency=(1, 4, 16), duration_s: float = 20.0,
+             max_requests: int | None = None, sequences: int = 4, frames: int = 10,
+             height: int = 900, width: int = 1600, quality: int = 90, top_k: int | None = None,
+             warmup_requests: int = 4, server_threads: int = 0, max_batch_size: int = 8,
+             max_queue_delay_ms: float = 5.0, direct_threads: int = 0, direct_iters: int = 10,
+             timeout_s: float = 60.0, note: str | None = None, log=print) -> dict:
+    from serving.config import ServingConfig
+
+    if (url is None) == (serve is None):
+        raise ValueError("give exactly one of --url (a running server) and --serve MODEL")
+    if duration_s <= 0 or (max_requests is not None and max_requests < 1):
+        raise ValueError("--duration-s must be positive and --max-requests at least 1")
+    if sequences < 1 or frames < 1:
+        raise ValueError("--sequences and --frames must be at least 1")
+    if url is not None:
+        url = check_loopback(url)
+    t0 = time.perf_counter()
+    corpus = Corpus(sequences, frames, height, width, quality)
+    log(f"encoded {corpus.frames} frames ({sequences} sequences, six {width}x{height} JPEGs, "
+        f"{corpus.jpeg_bytes / corpus.frames / 1e6:.2f} MB per frame) in "
+        f"{time.perf_counter() - t0:.1f} s")
+    server = None
+    if serve is not None:
+        server = LocalServer(serve, backend, server_threads, max_batch_size, max_queue_delay_ms,
+                             log=log)
+        url, model = server.url, serve
+    try:
+        import httpx
+
+        info = httpx.get(url + "/v1/model", timeout=30, trust_env=False).json()
+        if warmup_requests:
+            asyncio.run(_level(url, corpus, 1, 1e9, warmup_requests, top_k, timeout_s))
+        levels = []
+        for c in concurrency:
+            before = _metrics_batch_hist(url)
+            cpu0 = time.process_time()
+            records, wall = asyncio.run(_level(url, corpus, c, duration_s, max_requests, top_k,
+                                               timeout_s))
+            row = _summarise(records, wall, c, time.process_time() - cpu0)
+            row["server_metrics"] = _hist_delta(before, _metrics_batch_hist(url))
+            levels.append(row)
+            log(f"  concurrency {c}: {row['ok']}/{row['requests']} ok, "
+                f"{row['throughput_fps']:.2f} frames/s, p50 {row.get('latency_ms_p50', 0):.1f} ms, "
+                f"mean batch {row.get('mean_batch_size')}")
+    finally:
+        if server is not None:
+            server.stop()
+
+    direct = None
+    if model is not None:
+        budget = ServingConfig(threads=server_threads).thread_budget() if serve else None
+        threads = direct_threads or (budget["threads_per_instance"] if budget else available_cpus())
+        planner = load_planner(model, backend, threads)
+        sizes = {int(k) for row in levels for k in row.get("frames_by_batch_size", {}) if int(k) > 0}
+        d = direct_times(planner, corpus, sizes or {1}, direct_iters, 2, top_k)
+        direct = {"model": str(model), "backend": planner.backend, "threads": threads,
+                  "by_batch_size": {str(b): {k: round(v, 6) if isinstance(v, float) else v
+                                             for k, v in t.items()} for b, t in d.items()}}
+        for row in levels:
+            _cost_at_direct(row, d)
+    return {
+        "benchmark": "http",
+        "machine": machine_info(direct["threads"] if direct else available_cpus()),
+        "server": {"url": url, "spawned": serve is not None, "model": info,
+                   "command": server.cmd if server else None,
+                   "max_batch_size": max_batch_size if serve else info.get("max_batch_size"),
+                   "max_queue_delay_ms": max_queue_delay_ms if serve else None,
+                   "thread_budget": ServingConfig(threads=server_threads).thread_budget()
+                   if serve else None},
+        "load": {"concurrency": list(concurrency), "duration_s": duration_s,
+                 "max_requests": max_requests, "sequences": sequences,
+                 "frames_per_sequence": frames, "image": f"{width}x{height} JPEG q{quality}",
+                 "bytes_per_frame": round(corpus.jpeg_bytes / corpus.frames),
+                 "top_k": top_k, "warmup_requests": warmup_requests},
+        "note": note,
+        "levels": levels,
+        "direct": direct,
+    }
+
+
+def http_markdown(report: dict) -> str:
+    m, s, ld = report["machine"], report["server"], report["load"]
+    lines = [
+        "# PrismAD HTTP service under load",
+        "",
+        f"- Date (UTC): {m['date_utc']}",
+        f"- Machine: {m['cpu']} ({m['available_cpus']} CPUs available; the load generator, the "
+        "server and the model share them)",
+        f"- Server: model `{s['model'].get('id')}` ({s['model'].get('backend')}, config "
+        f"{s['model'].get('config')}), max batch {s['max_batch_size']}, queue delay "
+        f"{s['max_queue_delay_ms']} ms, thread budget {s['thread_budget']}",
+        f"- Load: multipart POST /v1/plan, six {ld['image']} per frame "
+        f"({ld['bytes_per_frame'] / 1e6:.2f} MB), {ld['sequences']} sequences x "
+        f"{ld['frames_per_sequence']} frames cycled, {ld['duration_s']} s per level"
+        f"{', at most ' + str(ld['max_requests']) + ' requests' if ld['max_requests'] else ''}",
+        f"- Load: {m['load']}",
+    ]
+    if report.get("note"):
+        lines.append(f"- Note: {report['note']}")
+    lines += ["", "| Concurrency | OK / requests | frames/s | p50 ms | p95 ms | p99 ms | mean batch "
+              "| server decode / queue / inference ms (p50) | direct frames/s at those batches "
+              "| overhead ratio | statuses |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in report["levels"]:
+        t = r.get("server_timing_ms_p50", {})
+        lines.append(
+            f"| {r['concurrency']} | {r['ok']} / {r['requests']} | {r['throughput_fps']:.2f} "
+            f"| {r.get('latency_ms_p50', float('nan')):.1f} | {r.get('latency_ms_p95', float('nan')):.1f} "
+            f"| {r.get('latency_ms_p99', float('nan')):.1f} | {r.get('mean_batch_size')} "
+            f"| {t.get('decode', '')} / {t.get('queue', '')} / {t.get('inference', '')} "
+            f"| {r.get('direct_fps_at_server_batches', '')} | {r.get('overhead_ratio', '')} "
+            f"| {r['statuses']} |")
+    d = report.get("direct")
+    if d:
+        lines += ["", f"Planner called directly ({d['backend']}, {d['threads']} threads):", "",
+                  "| Batch | p50 ms / call | frames/s |", "|---|---|---|"]
+        for b, t in d["by_batch_size"].items():
+            lines.append(f"| {b} | {t['latency_ms_p50']:.2f} | {int(b) / t['median_s']:.2f} |")
+    lines += ["", "overhead ratio = direct frames/s (the planner alone at the batch sizes the "
+              "server formed) / served frames/s. The server's time includes multipart parsing, "
+              "JPEG decoding + preprocessing (see the preprocess benchmark), batching and JSON."]
+    return "\n".join(lines) + "\n"
