@@ -319,6 +319,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "exporter": kind,
         "torch_version": torch.__version__,
     }
+    _strip_trace_metadata(proto.graph)
     del proto.metadata_props[:]
     proto.producer_name = "prismad"
     proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
@@ -354,6 +355,35 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "interface_version": INTERFACE_VERSION,
         "nodes": len(proto.graph.node),
     }
+
+
+_KEEP_NODE_META = ("namespace", "pkg.torch.onnx.name_scopes")
+
+
+def _strip_trace_metadata(graph) -> None:
+    """Keep each node's module scope (profiles map nodes to experts by it); drop the exporter's
+    stack traces and FX text (local paths, most of the metadata's bytes)."""
+    for node in graph.node:
+        keep = [(p.key, p.value) for p in node.metadata_props if p.key in _KEEP_NODE_META]
+        del node.metadata_props[:]
+        for k, v in keep:
+            entry = node.metadata_props.add()
+            entry.key, entry.value = k, v
+        for attr in node.attribute:
+            if attr.HasField("g"):
+                _strip_trace_metadata(attr.g)
+            for g in attr.graphs:
+                _strip_trace_metadata(g)
+
+
+def expert_of_node(node) -> int | None:
+    """Which expert (0, 1, 2) a node of the exported graph belongs to, from its module scope."""
+    for p in node.metadata_props:
+        if p.key == "pkg.torch.onnx.name_scopes":
+            for e in range(3):
+                if f"'model.experts.{e}'" in p.value:
+                    return e
+    return None
 
 
 def zero_row_check(data: bytes, cfg: ModelConfig, execution: str) -> None:

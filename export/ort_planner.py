@@ -116,6 +116,8 @@ class OrtPlanner:
                     self.cache_path.parent.mkdir(parents=True, exist_ok=True)
                     tmp = self.cache_path.with_name(f"{self.cache_path.name}.{os.getpid()}.tmp")
                     so.optimized_model_filepath = str(tmp)
+                    # ORT warns that the saved graph is hardware specific: hence the CPU key
+                    so.log_severity_level = 3
                 except OSError:  # read-only folder: run without a cache
                     tmp = None
         try:
