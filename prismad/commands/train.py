@@ -11,7 +11,7 @@ import torch
 from prismad.config import get_config
 
 # The tiny preset's schedule (the values the shipped checkpoint was trained with).
-TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 2, 1)}
+TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 1, 1), "lanes": 32}
 
 
 def compute_anchors(model, dataset) -> dict:
@@ -53,16 +53,17 @@ def _run(args) -> int:
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     defaults = TINY_DEFAULTS if cfg.name in ("tiny", "xs") else {"lr": 1e-4, "epochs": (24, 24, 5)}
     lr = args.lr if args.lr is not None else defaults["lr"]
+    lanes = args.lanes or defaults.get("lanes", 8)
     distributed = init_distributed()
     out = Path(args.out)
     train_set = open_split(args.data, "train", cfg, args.num_scenes)
     val_fn = val_callback(args.data, cfg, args.val_scenes) if args.val_scenes else None
     init = Path(args.init) if args.init else None
     report = {"config": cfg.name, "data": args.data, "lr": lr, "weight_decay": args.weight_decay,
-              "lanes": args.lanes, "seed": args.seed, "stages": []}
+              "lanes": lanes, "seed": args.seed, "stages": []}
     for stage in stages:
         epochs = args.epochs if args.epochs is not None else defaults["epochs"][stage - 1]
-        sc = StageConfig(stage=stage, epochs=epochs, lanes=args.lanes, lr=lr, weight_decay=args.weight_decay,
+        sc = StageConfig(stage=stage, epochs=epochs, lanes=lanes, lr=lr, weight_decay=args.weight_decay,
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every)
         if stage > 1 and init is None:
@@ -102,7 +103,7 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1})")
     p.add_argument("--epochs", type=int, help="epochs per stage (default: the config's schedule)")
-    p.add_argument("--lanes", type=int, default=8, help="batch size: scenes advanced in parallel")
+    p.add_argument("--lanes", type=int, help="batch size: scenes advanced in parallel (tiny: 32, else 8)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (paper 1e-4; tiny default 1e-3)")
     p.add_argument("--weight-decay", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)

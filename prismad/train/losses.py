@@ -21,11 +21,14 @@ from scipy.optimize import linear_sum_assignment
 # Box-L1 weights over the 11 anchor dims: position counts twice, vz not at all (SparseDrive).
 BOX_WEIGHTS = torch.tensor([2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
 
+# SparseDrive's weights, except that box, polyline and motion regression (summed metres per
+# instance, the largest terms by far at our scale) are scaled down and planning up: in a first
+# tiny run with SparseDrive's ratios the plan-mode classifier did not learn (val L2 2.2 m).
 WEIGHTS = {
-    "det_cls": 2.0, "det_box": 0.25, "det_quality": 0.5,
-    "map_cls": 1.0, "map_line": 0.5,
-    "motion_reg": 0.2, "motion_cls": 0.2,
-    "plan_reg": 1.0, "plan_cls": 0.5, "ego_status": 0.2,
+    "det_cls": 2.0, "det_box": 0.1, "det_quality": 0.5,
+    "map_cls": 1.0, "map_line": 0.25,
+    "motion_reg": 0.1, "motion_cls": 0.2,
+    "plan_reg": 2.0, "plan_cls": 1.0, "ego_status": 0.2,
 }
 
 
