@@ -30,7 +30,9 @@ def _fps(args) -> int:
         top_ks=tuple(parse_int_list(args.top_k, "--top-k", 1, 3)),
         batch_sizes=tuple(parse_int_list(args.batch_sizes, "--batch-sizes", 1, 4096)),
         iters=args.iters, warmup=args.warmup, block=args.block, threads=args.threads or None,
-        device=args.device, precision=args.precision, head=args.head, profile=args.profile,
+        device=args.device, precision=args.precision,
+        parts=tuple(parse_choice_list(args.parts, "--parts", ("model", "head"))),
+        profile=args.profile,
         frames=args.frames, scenes=args.scenes, workdir=args.workdir, note=args.note,
         max_seconds=args.max_seconds, log=_log)
     text = fps_markdown(report)
@@ -128,8 +130,8 @@ def register(sub) -> None:
     f.add_argument("--device", default="cpu", help="cpu or cuda[:N] (torch backend)")
     f.add_argument("--precision", default="fp32", choices=("fp32", "fp16", "bf16"),
                    help="autocast precision on CUDA")
-    f.add_argument("--no-head", dest="head", action="store_false",
-                   help="skip the planning-head-alone rows")
+    f.add_argument("--parts", default="model,head", help="comma list: model (the full model) "
+                   "and/or head (the planning head alone, perception outputs cached)")
     f.add_argument("--no-profile", dest="profile", action="store_false",
                    help="skip the torch.profiler top-operator profile")
     f.add_argument("--max-seconds", type=float, default=None,

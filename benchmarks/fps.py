@@ -21,14 +21,13 @@ What one run measures, all in one process so that comparisons are ratios within 
 The sparse-execution efficiency per backend and batch size is ``((t3 - t1) / t3) /
 ((F3 - F1) / F3)``, t the median time per frame and F the counted FLOPs per frame on the
 sparse path at top-3 and top-1: 1.0 means every skipped FLOP saved its share of time; a build
-that skips nothing scores 0 (the dense rows show it). The spread comes from the same figure
-computed per round of blocks.
+that skips nothing scores 0 (the dense rows show it). Its 90% interval comes from bootstrap
+resamples of the timed calls of both rows.
 """
 
 from __future__ import annotations
 
 import math
-import statistics
 import time
 from pathlib import Path
 
@@ -161,8 +160,6 @@ def _row(key, stream, cfg, params, flops, peak, block: int, part: str) -> dict:
     achieved = g_exec * 1e3 / ms_frame if ms_frame > 0 else None
     per_expert = params["per_expert"]
     base = params["shared"] if part == "model" else params["head_shared"]
-    # per-round medians (rounds of `block` calls) for the spread of the efficiency figure
-    rounds = [statistics.median(times[i:i + block]) / batch for i in range(0, len(times), block)]
     return {
         "config": cfg.name, "part": part, "backend": backend, "execution": execution,
         "top_k": top_k, "batch_size": batch, "iterations": len(times),
@@ -176,8 +173,19 @@ def _row(key, stream, cfg, params, flops, peak, block: int, part: str) -> dict:
         "active_gflops_per_frame": round(g_active, 5),
         "achieved_gflops": round(achieved, 3) if achieved is not None else None,
         "efficiency_vs_peak": round(achieved / peak, 5) if achieved is not None and peak else None,
-        "_round_ms_per_frame": rounds,
+        "times_ms": [round(t * 1e3, 3) for t in times],
     }
+
+
+def _bootstrap_efficiency(ms1, ms3, flop_saving: float, n: int = 2000, seed: int = 0):
+    """5th and 95th percentiles of the efficiency over bootstrap resamples of both rows' calls
+    (median per resample, as the point estimate)."""
+    rng = np.random.default_rng(seed)
+    a, b = np.asarray(ms1, np.float64), np.asarray(ms3, np.float64)
+    m1 = np.median(a[rng.integers(0, len(a), (n, len(a)))], axis=1)
+    m3 = np.median(b[rng.integers(0, len(b), (n, len(b)))], axis=1)
+    eff = ((m3 - m1) / m3) / flop_saving
+    return float(np.percentile(eff, 5)), float(np.percentile(eff, 95))
 
 
 def sparse_efficiency(rows: list[dict]) -> list[dict]:
@@ -195,18 +203,14 @@ def sparse_efficiency(rows: list[dict]) -> list[dict]:
         flop_saving = (f3 - f1) / f3 if f3 else 0.0
         time_saving = (t3 - t1) / t3 if t3 else 0.0
         eff = time_saving / flop_saving if flop_saving > 0 else None
-        per_round = []
-        for a, b in zip(r1["_round_ms_per_frame"], r3["_round_ms_per_frame"]):
-            if flop_saving > 0 and b > 0:
-                per_round.append(((b - a) / b) / flop_saving)
         entry = {"part": part, "backend": backend, "execution": execution, "batch_size": batch,
                  "ms_per_frame_top1": t1, "ms_per_frame_top3": t3,
                  "gflops_per_frame_top1": f1, "gflops_per_frame_top3": f3,
                  "time_saving": round(time_saving, 4), "flop_saving": round(flop_saving, 4),
                  "efficiency": round(eff, 3) if eff is not None else None}
-        if len(per_round) >= 2:
-            entry["efficiency_rounds_min_max"] = [round(min(per_round), 3), round(max(per_round), 3)]
-            entry["rounds"] = len(per_round)
+        if flop_saving > 0 and len(r1["times_ms"]) >= 2 and len(r3["times_ms"]) >= 2:
+            lo, hi = _bootstrap_efficiency(r1["times_ms"], r3["times_ms"], flop_saving)
+            entry["efficiency_90ci"] = [round(lo, 3), round(hi, 3)]
         out.append(entry)
     return out
 
@@ -248,7 +252,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
             backends=("torch", "onnx"), executions=EXECUTIONS, top_ks=(1, 2, 3),
             batch_sizes=(1, 8), iters: int = 30, warmup: int = 3, block: int = 5,
             threads: int | None = None, device: str = "cpu", precision: str = "fp32",
-            head: bool = True, profile: bool = True, frames: int = 8, scenes: int | None = None,
+            parts=("model", "head"), profile: bool = True, frames: int = 8, scenes: int | None = None,
             workdir: str | Path = "runs/bench", note: str | None = None,
             max_seconds: float | None = None, log=print) -> dict:
     import torch
@@ -271,6 +275,10 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
         raise ValueError("--precision fp16/bf16 (autocast) needs --device cuda")
     if iters < 1 or warmup < 0 or block < 1 or frames < 1:
         raise ValueError("--iters and --block must be >= 1, --warmup >= 0, --frames >= 1")
+    parts = tuple(parts)
+    if not parts or any(p not in ("model", "head") for p in parts):
+        raise ValueError("--parts must list model and/or head")
+    full, head = "model" in parts, "head" in parts
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     threads = int(threads or available_cpus())
@@ -281,6 +289,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     machine = machine_info(threads, device)
     peak = gemm_peak(threads, device)
     log(f"GEMM peak: {peak['gflops']} GFLOP/s fp32 ({peak['threads']} threads)")
+    peak_before = peak["gflops"]
     params = parameter_report(cfg)
     model = load_model(ckpt, device)
     params.update(_head_params(model))
@@ -288,7 +297,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     cast = _precision_dtype(precision)
 
     planners, exports = {}, {}
-    for backend in backends:
+    for backend in (backends if full else ()):
         for execution in executions:
             if backend == "torch":
                 p = TorchPlanner(model, execution=execution, device=device)
@@ -300,7 +309,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                                                             cache_dir=workdir / "ort_cache")
     head_runners = {}
     if head:
-        from benchmarks.head import OrtHead, TorchHead, export_head
+        from benchmarks.head import HEAD_GRAPH_VERSION, OrtHead, TorchHead, export_head
         from prismad.checkpoint import weights_hash
 
         digest = weights_hash(ckpt)[:12]
@@ -310,7 +319,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                     ac = (lambda: torch.autocast(torch.device(device).type, dtype=cast)) if cast else None
                     head_runners[(backend, execution)] = TorchHead(model, execution, device, ac)
                 else:
-                    path = workdir / f"head_{digest}_{execution}.onnx"
+                    path = workdir / f"head{HEAD_GRAPH_VERSION}_{digest}_{execution}.onnx"
                     if not path.is_file():
                         log(f"exporting the {execution} planning head to {path} ...")
                         exports[f"head_{execution}"] = export_head(model, execution, path)
@@ -328,17 +337,20 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
         # (the sparse count is always needed: it gives the active FLOPs; the dense path runs
         # every expert on every row whatever K is, so it is counted once)
         for execution in ("sparse",) + (("dense",) if "dense" in executions else ()):
+            if not full:
+                break
             for k in (top_ks if execution == "sparse" else (max(top_ks),)):
                 inputs, _ = src.batch(0, batch, k)
-                total, parts, _ = model_flops(model, inputs, empty_state(cfg, batch), execution)
+                total, comps, _ = model_flops(model, inputs, empty_state(cfg, batch), execution)
                 for kk in (top_ks if execution == "dense" else (k,)):
                     flops[("model", execution, kk, batch)] = total / batch
-                flop_parts[f"{execution}/top{k}/b{batch}"] = {c: v / batch for c, v in parts.items()}
-        streams = {(b, e, k, batch): Stream(planners[(b, e)], src, batch, k)
-                   for b in backends for e in executions for k in top_ks}
-        _interleave(streams, iters, warmup, block, sync, log, f"model b{batch}", max_seconds)
-        for key, s in streams.items():
-            rows.append(_row(key, s, cfg, params, flops, peak["gflops"], block, "model"))
+                flop_parts[f"{execution}/top{k}/b{batch}"] = {c: v / batch for c, v in comps.items()}
+        if full:
+            streams = {(b, e, k, batch): Stream(planners[(b, e)], src, batch, k)
+                       for b in backends for e in executions for k in top_ks}
+            _interleave(streams, iters, warmup, block, sync, log, f"model b{batch}", max_seconds)
+            for key, s in streams.items():
+                rows.append(_row(key, s, cfg, params, flops, peak["gflops"], block, "model"))
 
         if head:
             from benchmarks.head import HEAD_INPUTS, PlanningHead, capture_perception
@@ -364,15 +376,21 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                 rows.append(_row(key, s, cfg, params, flops, peak["gflops"], block, "head"))
 
     prof = None
-    if profile:
+    if profile and full:
         inputs, _ = src.batch(0, 1, 3)
         prof = profile_top_ops(model, inputs, empty_state(cfg, 1))
         log("top operators (self time, one batch-1 top-3 forward): " + ", ".join(
             f"{o['op']} {o['share']:.0%}" for o in prof["top_ops"]))
 
+    # the peak again at the end: the best of both is the machine's peak, the pair shows drift
+    peak_after = gemm_peak(threads, device)["gflops"]
+    peak["gflops_start"], peak["gflops_end"] = peak_before, peak_after
+    if peak_after > peak_before:
+        peak["gflops"] = peak_after
+        for r in rows:
+            if r["achieved_gflops"] is not None:
+                r["efficiency_vs_peak"] = round(r["achieved_gflops"] / peak_after, 5)
     eff = sparse_efficiency(rows)
-    for r in rows:
-        r.pop("_round_ms_per_frame", None)
     report = {
         "benchmark": "fps",
         "config": cfg.name,
@@ -383,7 +401,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                      "top_k": list(top_ks), "batch_sizes": list(batch_sizes), "iters": iters,
                      "warmup": warmup, "block": block, "threads": threads, "device": device,
                      "precision": precision, "frames_per_lane": src.frames,
-                     "lanes": src.lanes, "head": head},
+                     "lanes": src.lanes, "parts": list(parts)},
         "note": note,
         "params": {k: params[k] for k in ("total", "shared", "per_expert", "head_shared",
                                           "head_total")},
@@ -415,7 +433,8 @@ def fps_markdown(report: dict) -> str:
         f"{', GPU ' + m['gpu'] if m.get('gpu') else ''}); torch {m['torch']}, onnxruntime "
         f"{m.get('onnxruntime')}; device {m['device']}, precision {report['settings']['precision']}",
         f"- Measured GEMM peak: {peak['gflops']} GFLOP/s fp32 (`torch.mm` {peak['best_size']}^2, "
-        f"{peak['threads']} threads)",
+        f"{peak['threads']} threads; {peak.get('gflops_start')} at the start, "
+        f"{peak.get('gflops_end')} at the end of the run)",
         f"- Checkpoint: `{report['checkpoint']['path']}` ({report['checkpoint']['source']})",
         f"- Load: 1-min load average {load.get('loadavg_1m')} at start, training job running: "
         f"{load.get('training_job_running')}, nice {load.get('nice')}",
@@ -460,14 +479,15 @@ def fps_markdown(report: dict) -> str:
                   "`((t3 - t1) / t3) / ((F3 - F1) / F3)`: the share of the ideal saving of "
                   "top-1 over top-3 that is realised (t: median ms per frame, F: counted "
                   "FLOPs per frame on the sparse path). 1.0: every skipped FLOP saved its time; "
-                  "0: nothing saved. Range: the same figure per round of blocks.", "",
+                  "0: nothing saved. Interval: 5th-95th percentile over bootstrap resamples of "
+                  "the timed calls.", "",
                   "| Part | Backend | Execution | Batch | ms/frame top-1 | ms/frame top-3 | time "
-                  "saved | FLOPs saved | efficiency | range over rounds |",
+                  "saved | FLOPs saved | efficiency | 90% interval |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for e in sorted(report["sparse_efficiency"],
                         key=lambda e: (e["part"] != "model", e["backend"], e["execution"] != "sparse",
                                        e["batch_size"])):
-            rng = e.get("efficiency_rounds_min_max")
+            rng = e.get("efficiency_90ci")
             lines.append(
                 f"| {e['part']} | {e['backend']} | {e['execution']} | {e['batch_size']} "
                 f"| {e['ms_per_frame_top1']:.3f} | {e['ms_per_frame_top3']:.3f} "

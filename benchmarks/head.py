@@ -30,6 +30,7 @@ HEAD_INPUTS = (
     "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
     "command", "ego_status", "top_k", "expert_mask",
 )
+HEAD_GRAPH_VERSION = 1  # bump when PlanningHead changes: cached exports are keyed by it
 HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores",
                 "route_motion", "route_plan", "expert_active", "expert_rows")
 
@@ -221,7 +222,7 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
                 if kind == "dynamo":
                     b = torch.export.Dim("B", min=1, max=1 << 16)
                     program = torch.onnx.export(
-                        head, args, dynamo=True, dynamic_shapes=(tuple({0: b} for _ in args),),
+                        head, args, dynamo=True, dynamic_shapes=tuple({0: b} for _ in args),
                         input_names=list(HEAD_INPUTS), output_names=list(HEAD_OUTPUTS),
                         opset_version=opset, optimize=True, verbose=False)
                     program.save(str(tmp))
@@ -231,11 +232,35 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
                                       input_names=list(HEAD_INPUTS),
                                       output_names=list(HEAD_OUTPUTS), dynamic_axes=axes,
                                       opset_version=opset, do_constant_folding=True)
+            check = _check_head_graph(tmp, model, execution)
             tmp.replace(out)
             return {"path": str(out), "exporter": kind, "export_s": round(time.perf_counter() - t0, 1),
-                    "fallback_errors": errors}
+                    "fallback_errors": errors, **check}
         except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
             errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
         finally:
             head.remove_hooks()
     raise RuntimeError("planning-head ONNX export failed: " + " | ".join(errors))
+
+
+def _check_head_graph(path: Path, model, execution: str) -> dict:
+    """ONNX Runtime vs PyTorch on a mixed-K batch, and a top-1 batch where geometry and intent
+    get 0 rows (sparse); raises if the graph fails or disagrees."""
+    ort_head = OrtHead(path, 1)
+    ex = example_head_inputs(model, 3)
+    want = TorchHead(model, execution).run(ex)
+    got = ort_head.run(ex)
+    diff = float(np.abs(want["plan"] - got["plan"]).max())
+    if not diff < 1e-3 or not np.array_equal(want["expert_rows"], got["expert_rows"]):
+        raise RuntimeError(f"exported head disagrees with PyTorch (plan diff {diff:.2e}, rows "
+                           f"{got['expert_rows'].tolist()} vs {want['expert_rows'].tolist()})")
+    ex["top_k"][:] = 1
+    try:
+        rows = ort_head.run(ex)["expert_rows"].tolist()
+    except Exception as exc:  # noqa: BLE001 - ORT raises its own types
+        raise RuntimeError(f"exported head fails when an expert gets 0 rows: "
+                           f"{str(exc).splitlines()[0][:200]}") from None
+    expect = [3, 0, 0] if execution == "sparse" else [3, 3, 3]
+    if rows != expect:
+        raise RuntimeError(f"expert_rows {rows} on a top-1 batch of 3, expected {expect}")
+    return {"parity_max_abs_diff_plan": diff, "top1_expert_rows": rows}

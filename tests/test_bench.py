@@ -71,10 +71,10 @@ def test_sparse_efficiency_formula():
     def row(k, ms, gf):
         return {"part": "model", "backend": "onnx", "execution": "sparse", "batch_size": 1,
                 "top_k": k, "ms_per_frame_p50": ms, "active_gflops_per_frame": gf,
-                "_round_ms_per_frame": [ms, ms]}
+                "times_ms": [ms, ms, ms]}
     (e,) = sparse_efficiency([row(1, 1.0, 1.0), row(3, 2.0, 3.0)])
     assert e["efficiency"] == pytest.approx((1 / 2) / (2 / 3), abs=1e-3)
-    assert e["efficiency_rounds_min_max"] == [e["efficiency"]] * 2
+    assert e["efficiency_90ci"] == [e["efficiency"]] * 2
 
 
 def test_planning_head_matches_the_model(xs_model, xs_cfg):
@@ -160,3 +160,35 @@ def test_bench_help_and_user_errors(capsys):
     assert main(["bench", "preprocess", "--config", "nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("prismad bench: error:") for line in err)
+
+
+def test_fps_onnx_head_smoke(ckpt, tmp_path):
+    """The ONNX Runtime path: the planning head exported (sparse), checked and timed."""
+    out = tmp_path / "fps.json"
+    rc = main(["bench", "fps", "--checkpoint", str(ckpt), "--backend", "onnx", "--execution",
+               "sparse", "--parts", "head", "--top-k", "1,3", "--batch-sizes", "2", "--iters",
+               "1", "--warmup", "0", "--frames", "1", "--threads", "1", "--no-profile",
+               "--workdir", str(tmp_path), "--json", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert rep["exports"]["head_sparse"]["top1_expert_rows"] == [3, 0, 0]
+    rows = {r["top_k"]: r for r in rep["rows"]}
+    assert set(rows) == {1, 3} and all(r["part"] == "head" and r["backend"] == "onnx"
+                                       for r in rows.values())
+    assert rows[1]["experts_executed_per_frame"] == 1.0  # from the graph's expert_rows output
+    assert rows[3]["experts_executed_per_frame"] == 3.0
+    assert rep["sparse_efficiency"][0]["backend"] == "onnx"
+
+
+@pytest.mark.skipif(not __import__("os").environ.get("PRISMAD_BENCH_ONNX"),
+                    reason="exports the whole model (minutes); set PRISMAD_BENCH_ONNX=1")
+def test_fps_onnx_model_smoke(ckpt, tmp_path):
+    out = tmp_path / "fps.json"
+    rc = main(["bench", "fps", "--checkpoint", str(ckpt), "--backend", "onnx", "--execution",
+               "sparse", "--parts", "model", "--top-k", "1,3", "--batch-sizes", "1", "--iters",
+               "1", "--warmup", "0", "--frames", "1", "--threads", "1", "--no-profile",
+               "--workdir", str(tmp_path), "--json", str(out)])
+    assert rc == 0
+    rows = {r["top_k"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows[1]["experts_executed_per_frame"] == 1.0
+    assert rows[3]["experts_executed_per_frame"] == 3.0
