@@ -98,7 +98,7 @@ def register(sub) -> None:
         "on fused outputs with noisy top-K gating. Writes OUT/stageN/ (safetensors + JSON "
         "config) and resumes from there with --resume.")
     p.add_argument("--config", default="tiny", help="preset (tiny, paper, xs) or config .json")
-    p.add_argument("--data", default="synthetic", help="'synthetic' or 'synthetic:CACHE_DIR' or 'nuscenes:ROOT'")
+    p.add_argument("--data", default="synthetic", help="'synthetic', 'synthetic:CACHE_DIR' or 'nuscenes:ROOT[@v1.0-mini|@v1.0-trainval]'")
     p.add_argument("--stage", default="all", help="1, 2, 3 or all")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1})")
