@@ -74,11 +74,12 @@ def model_flops(model, inputs: dict, state: dict, execution: str) -> tuple[int, 
 
 # -- planners with autocast (CUDA) --------------------------------------------------------------
 class AutocastPlanner:
-    """A TorchPlanner under ``torch.autocast`` (fp16/bf16); float outputs/state back to fp32."""
+    """A TorchPlanner's model under ``torch.autocast`` (fp16/bf16 on CUDA); float outputs and
+    state come back as float32 numpy, so the interface (and the state fed back) is unchanged."""
 
     def __init__(self, planner, dtype):
         self.planner, self.dtype = planner, dtype
-        self.backend, self.execution = planner.backend, planner.execution
+        self.backend, self.execution, self.cfg = planner.backend, planner.execution, planner.cfg
 
     def initial_state(self, batch):
         return self.planner.initial_state(batch)
@@ -90,11 +91,18 @@ class AutocastPlanner:
     def plan(self, inputs, state):
         import torch
 
-        with torch.autocast(self.planner.device.type, dtype=self.dtype):
-            out, new_state = self.planner.plan(inputs, state)
-        fix = lambda d: {k: v.astype(np.float32) if v.dtype in (np.float16,) else v  # noqa: E731
-                         for k, v in d.items()}
-        return fix(out), fix(new_state)
+        from prismad.interface import validate_batch
+
+        validate_batch(self.cfg, inputs, state)
+        dev = self.planner.device
+        t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
+        t_st = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
+        with torch.inference_mode(), torch.autocast(dev.type, dtype=self.dtype):
+            out, new_state, _ = self.planner.model(t_in, t_st, execution=self.execution)
+
+        def conv(d):
+            return {k: (v.float() if v.is_floating_point() else v).cpu().numpy() for k, v in d.items()}
+        return conv(out), conv(new_state)
 
 
 def _precision_dtype(precision: str):

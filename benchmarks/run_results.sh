@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Regenerate benchmarks/results/ on this machine (CPU). Run it on an otherwise idle machine:
+# the figures are ratios within one run, but contention still widens their intervals.
+#
+#   benchmarks/run_results.sh [TINY_CHECKPOINT]      (default: runs/tiny/stage3)
+#
+# PAPER=0 skips the paper config (its forward takes 10-20 s per frame on a 2-core CPU).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin}
+CKPT=${1:-runs/tiny/stage3}
+OUT=benchmarks/results
+WORK=${WORK:-runs/bench}
+NOTE=${NOTE:-}
+mkdir -p "$OUT"
+
+# 1. FPS per backend / execution / top-K / batch size, full model and planning head (tiny)
+"$BIN/prismad" bench fps --checkpoint "$CKPT" --backend torch,onnx --execution sparse,dense \
+    --top-k 1,2,3 --batch-sizes 1,8 --iters "${ITERS:-100}" --warmup 5 --block 5 \
+    --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
+    --json "$OUT/fps_tiny.json" --markdown "$OUT/fps_tiny.md" --plot "$OUT/fps_tiny.png"
+
+# 2. Decode + resize of six 1600x900 JPEGs per decoder
+"$BIN/prismad" bench preprocess --config tiny,paper --iters 30 \
+    --json "$OUT/preprocess.json" --markdown "$OUT/preprocess.md"
+
+# 3. The HTTP service (the shipped form: the tiny model exported to ONNX, sparse experts)
+ONNX=$("$BIN/python" -c "import sys; from prismad.checkpoint import weights_hash; \
+print('$WORK/model_' + weights_hash(sys.argv[1])[:12] + '_sparse.onnx')" "$CKPT")
+"$BIN/prismad" bench http --serve "$ONNX" --backend onnx --concurrency 1,4,16 --duration-s 20 \
+    --sequences 4 --frames 10 ${NOTE:+--note "$NOTE"} \
+    --json "$OUT/http_tiny.json" --markdown "$OUT/http_tiny.md"
+
+# 4. The paper config: the full model at batch 1, a few calls, PyTorch only (its ONNX export
+#    is tried separately, see the README of the results); the planning head alone under both
+#    backends at batch 1 and 8 (perception outputs of one rendered frame cached)
+if [ "${PAPER:-1}" != 0 ]; then
+    "$BIN/prismad" bench fps --config paper --backend torch --execution sparse,dense \
+        --parts model --top-k 1,2,3 --batch-sizes 1 --iters 3 --warmup 1 --block 1 --frames 2 \
+        --scenes 1 --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
+        --json "$OUT/fps_paper.json" --markdown "$OUT/fps_paper.md" --plot "$OUT/fps_paper.png"
+    "$BIN/prismad" bench fps --config paper --backend torch,onnx --execution sparse,dense \
+        --parts head --top-k 1,2,3 --batch-sizes 1,8 --iters 100 --warmup 5 --frames 1 \
+        --scenes 1 --no-profile --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
+        --json "$OUT/fps_paper_head.json" --markdown "$OUT/fps_paper_head.md" \
+        --plot "$OUT/fps_paper_head.png"
+fi
