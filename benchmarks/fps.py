@@ -457,6 +457,7 @@ def fps_markdown(report: dict) -> str:
               "execution path computes (dense: all three experts); `active` counts the experts "
               "that were executed on the sparse path.", ""]
     rows = report["rows"]
+    lines += _paper_form(report)
     for part, title in (("model", "Full model (six cameras in, plan out)"),
                         ("head", "Planning head alone (perception outputs cached)")):
         part_rows = [r for r in rows if r["part"] == part]
@@ -512,6 +513,34 @@ def fps_markdown(report: dict) -> str:
             lines.append(f"| `{o['op']}` | {o['self_cpu_ms']} | {o['share'] * 100:.1f}% | {o['calls']} |")
         lines.append("")
     return "\n".join(lines)
+
+
+# The paper's efficiency table (A100): total parameters and FPS at top-1/2/3.
+PAPER_TABLE = {1: (89.0, 6.4), 2: (101.0, 6.0), 3: (112.0, 5.5)}
+
+
+def _paper_form(report: dict) -> list[str]:
+    """Top-K | Params | FPS, batch 1, sparse execution, per backend (the paper's form)."""
+    sel = [r for r in report["rows"] if r["part"] == "model" and r["execution"] == "sparse"
+           and r["batch_size"] == 1]
+    if not sel:
+        return []
+    backends = list(dict.fromkeys(r["backend"] for r in sel))
+    head = "| Top-K | Params (active) | Experts executed / frame | " + " | ".join(
+        f"FPS {b}" for b in backends) + " | paper: Params | paper: FPS (A100) |"
+    lines = ["## In the paper's form (full model, batch 1, sparse execution)", "", head,
+             "|" + "---|" * (5 + len(backends))]
+    for k in sorted({r["top_k"] for r in sel}):
+        by_b = {r["backend"]: r for r in sel if r["top_k"] == k}
+        any_r = next(iter(by_b.values()))
+        paper = PAPER_TABLE.get(k, (None, None))
+        lines.append(f"| {k} | {_m(any_r['active_params'])} | {any_r['experts_executed_per_frame']:.2f} | "
+                     + " | ".join(f"{by_b[b]['fps']:.2f}" if b in by_b else "" for b in backends)
+                     + f" | {paper[0]}M | {paper[1]} |")
+    lines += ["", "Active parameters count the shared parts plus the experts executed per frame "
+              "(at top-2 the motion and planning heads may pick different second experts, so a "
+              "frame can execute all three).", ""]
+    return lines
 
 
 def fps_plot(report: dict, path: str | Path) -> None:

@@ -314,7 +314,7 @@ class LocalServer:
         cmd = [sys.executable, "-m", "prismad.cli", "serve", "--model", str(model),
                "--backend", backend, "--host", "127.0.0.1", "--port", str(self.port),
                "--max-batch-size", str(max_batch_size),
-               "--max-queue-delay-ms", str(max_queue_delay_ms), "--max-queue-size", "1024",
+               "--max-queue-delay-ms", str(max_queue_delay_ms),
                "--threads", str(threads), "--log-level", "warning"]
         self.cmd = cmd
         env = dict(os.environ)
