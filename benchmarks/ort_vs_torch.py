@@ -121,8 +121,9 @@ def main(argv=None) -> int:
             inputs["expert_mask"][:] = True
             # round robin over the planners, so load from elsewhere hits them all alike
             times = {key: [] for key in planners}
-            for key, planner in planners.items():
-                timed(planner, inputs, state, 0)
+            for key, planner in planners.items():  # warm-up
+                for _ in range(3):
+                    planner.plan(inputs, state)
             for _ in range(args.iters):
                 for key, planner in planners.items():
                     t0 = time.perf_counter()
