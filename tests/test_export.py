@@ -145,6 +145,21 @@ def test_parity_two_frames_with_state(ort_sparse, torch_sparse, xs_cfg):
     assert state_o["valid"].all()
 
 
+@pytest.mark.parametrize("batch", [1, 3, 8])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_parity_per_batch_size_and_k(ort_sparse, torch_sparse, xs_cfg, batch, k):
+    """DESIGN parity grid: the same expert_active first, then the value tolerances."""
+    inputs = np_batch(xs_cfg, batch, seed=100 + 10 * batch + k, top_k=[k] * batch)
+    state = ort_sparse.initial_state(batch)
+    ref, _ = torch_sparse.plan(inputs, state)
+    got, _ = ort_sparse.plan(inputs, state)
+    np.testing.assert_array_equal(ref["expert_active"], got["expert_active"])
+    assert_close(ref, got, f"batch {batch} top-{k}: ")
+    assert ort_sparse.expert_rows == torch_sparse.expert_rows
+    if k == 1:
+        assert ort_sparse.expert_rows == [batch, 0, 0]
+
+
 @pytest.mark.parametrize("batch", [1, 5])
 def test_dynamic_batch(ort_sparse, torch_sparse, xs_cfg, batch):
     inputs = np_batch(xs_cfg, batch, seed=20 + batch, top_k=[(i % 3) + 1 for i in range(batch)])
