@@ -240,9 +240,11 @@ def run(args) -> int:
         models.append(("server", f"server {args.url}", None, None))
 
     planners = {}
-    for name, _, path, k in models:  # load first: a bad path fails before minutes of simulation
+    for i, (name, label, path, k) in enumerate(models):  # load first: a bad path fails early
         if path is not None:
             planners[name] = load_planner(path, args.threads, k)
+            if planners[name].stage == 1 and name != "stage1":  # --checkpoint of a stage-1 model
+                models[i] = (name, LABELS["stage1"], path, k)
     if args.image_size == "auto":
         if planners:
             w = next(iter(planners.values())).cfg.image_width

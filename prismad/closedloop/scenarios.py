@@ -10,10 +10,10 @@ target first is re-drawn (the runner does that: :func:`prismad.closedloop.runner
 
 The base scenes were picked once by :func:`screen_base_scenes` — a fixed rule on the
 scene alone, never on any planner's behaviour: the first ``test`` scenes whose nominal
-no-reaction run hits the target, at >= 4 m/s, 2.5-6 s after the hand-over (so a planner
-has at least 1.5 s after the two priming steps), with the ego doing >= 6 m/s at the
-hand-over and no other actor hit first; side scenes also need a junction the route crosses
-straight, 15-60 m ahead. ``prismad closed-loop --list-scenes`` prints them.
+no-reaction run hits the target with the ego at >= 4 m/s (not waiting at a light), 2.5-6 s
+after the hand-over (so a planner has at least 1.5 s after the two priming steps), with the
+ego doing >= 6 m/s at the hand-over and no other actor hit first; side scenes also need a
+junction the route crosses straight, 15-60 m ahead. ``prismad closed-loop --list-scenes`` prints them.
 """
 
 from __future__ import annotations
@@ -90,15 +90,15 @@ class Scenario:
 
 
 # Produced by ``screen_base_scenes(category, 5, exclude=<the scenes of the categories before>)``
-# in the order stationary, frontal, side (so no scene serves two categories); fixed so that
-# every run of the benchmark uses the same scenes without re-screening.
+# in the order stationary, side, frontal (side scenes are the rarest; no scene serves two
+# categories); fixed so that every run of the benchmark uses the same scenes.
 BASE_SCENES: dict[str, list[BaseScene]] = {
     "stationary": [BaseScene("stationary", 4, 2, 43.7), BaseScene("stationary", 6, 2, 42.9),
                    BaseScene("stationary", 8, 2, 37.7), BaseScene("stationary", 11, 2, 31.0),
                    BaseScene("stationary", 21, 2, 28.6)],
-    "frontal": [BaseScene("frontal", 0, 2, 27.8), BaseScene("frontal", 7, 2, 25.0),
-                BaseScene("frontal", 12, 2, 32.4), BaseScene("frontal", 15, 2, 30.0),
-                BaseScene("frontal", 16, 2, 32.5)],
+    "frontal": [BaseScene("frontal", 25, 2, 40.7), BaseScene("frontal", 29, 2, 25.0),
+                BaseScene("frontal", 35, 2, 25.7), BaseScene("frontal", 36, 2, 40.2),
+                BaseScene("frontal", 46, 2, 35.3)],
     "side": [BaseScene("side", 45, 2, 42.7), BaseScene("side", 91, 2, 31.5),
              BaseScene("side", 113, 2, 38.0), BaseScene("side", 178, 2, 31.3),
              BaseScene("side", 197, 2, 33.1)],
@@ -181,11 +181,12 @@ def screen_base_scenes(category: str, n: int, first: int = 0, max_scenes: int = 
             d = _meeting_distance(v0)
         base = BaseScene(category, idx, start_sample, round(float(d), 1))
         res = run_episode(Episode(nominal(base)), NoReaction())
-        ok = (res["collided"] and res["collided_with_target"] and res["impact_speed"] >= 4.0
+        ok = (res["collided"] and res["collided_with_target"] and res["ego_speed_at_impact"] >= 4.0
               and 2.5 <= res["impact_time"] <= 6.0)
         if verbose:
             print(category, idx, f"v0={v0:.1f} d={d:.1f}", ok, {k: res[k] for k in (
-                "collided", "collided_with_target", "impact_speed", "impact_time")})
+                "collided", "collided_with_target", "impact_speed", "ego_speed_at_impact",
+                "impact_time")})
         if ok:
             found.append(base)
             if len(found) == n:
