@@ -245,3 +245,16 @@ def test_cli_end_to_end_and_errors(xs_checkpoint, tmp_path, capsys):
     assert all(len(line) < 300 for line in err.splitlines())
     assert main(["closed-loop", "--list-scenes", "--scenarios", "side"]) == 0
     assert "side" in capsys.readouterr().out
+
+
+def test_command_follows_the_logged_route_with_the_design_sign():
+    # a turning-split scene whose route turns right: STRAIGHT first, then RIGHT (0) before it
+    sc = Scenario("stationary", 0, "turning", 6, 80.0, 0.0, 0.0, 0.0, 0.0, run=0, attempt=0)
+    ep = R.Episode(sc).reset()
+    assert ep.sim.spec.ego_turn == "right"
+    commands = []
+    for k in range(240):  # 12 s along the log
+        if k % 10 == 0:
+            commands.append(ep.command())
+        ep.advance(ep.logged_state(ep.t + R.SUB_DT))
+    assert commands[0] == 2 and 0 in commands and 1 not in commands

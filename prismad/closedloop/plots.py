@@ -11,7 +11,7 @@ from prismad.geometry import box_corners_2d
 
 _MAP = {"divider": "#e0b060", "ped_crossing": "#90a8d8", "boundary": "#707070"}
 _COLOURS = {"target": "#d02020", "vehicle": "#5070b0", "other": "#909090", "ego": "#202020",
-            "plan": "#e07000", "path": "#20a040"}
+            "plan": "#e07000", "path": "#20a040", "detection": "#8040c0"}
 
 
 def _pick_steps(frames: list[dict], n: int) -> list[int]:
@@ -22,8 +22,9 @@ def _pick_steps(frames: list[dict], n: int) -> list[int]:
 
 
 def strip_figure(recorded: dict, path: str | Path, n_panels: int = 5, dpi: int = 72) -> Path:
-    """Top row: BEV in the ego frame at each chosen step (actors, the target in red, the plan
-    in orange, the ego's driven path in green); bottom row: the front camera as sent."""
+    """Top row: BEV in the ego frame at each chosen step (map, actors, the target in red, the
+    plan in orange, the ego's driven path in green, the planner's detections dashed); bottom
+    row: the front camera at that step (rendered at 480x270 for the picture)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,6 +57,13 @@ def strip_figure(recorded: dict, path: str | Path, n_panels: int = 5, dpi: int =
             colour = _COLOURS["target"] if is_target else _COLOURS["vehicle" if is_vehicle else "other"]
             ax.fill(-c[:, 1], c[:, 0], facecolor=colour, alpha=0.8 if is_target else 0.45,
                     edgecolor=colour, lw=0.8)
+        aux = f.get("aux") or {}
+        for obj, score in zip(aux.get("objects_in_bev", []), aux.get("object_scores", [])):
+            if score < 0.3 or len(obj) < 5:
+                continue
+            c = box_corners_2d(*obj[:5])  # the planner's detections, ego frame
+            c = np.concatenate([c, c[:1]])
+            ax.plot(-c[:, 1], c[:, 0], color=_COLOURS["detection"], lw=0.9, ls="--")
         ego = box_corners_2d(0.5, 0.0, 4.018, 1.85, 0.0)
         ax.fill(-ego[:, 1], ego[:, 0], color=_COLOURS["ego"])
         past = to_ego(driven[: i + 1], pose)
@@ -77,7 +85,7 @@ def strip_figure(recorded: dict, path: str | Path, n_panels: int = 5, dpi: int =
                f"hit at {res['impact_speed']:.1f} m/s (t = {res['impact_time']:.2f} s)")
     fig.suptitle(f"{recorded['policy']}: {sc['category']} {sc['scene_name']} run {sc['run']} "
                  f"- {outcome}, score {res['score']:.2f}.  red: target, orange: plan, "
-                 "green: driven path", fontsize=8)
+                 "green: driven path, dashed: the planner's detections", fontsize=8)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
