@@ -282,7 +282,9 @@ def run(args) -> int:
                 res = _evaluate_server(R, prepared, args.url, name, hw, args, log)
         except ServerError as exc:
             raise UserError(str(exc)) from None
-        recorded = res.pop("recorded") or recorded
+        rec = res.pop("recorded")
+        if rec is not None:
+            recorded = dict(rec, policy=label)
         entry = {"label": label, **res}
         if path is not None:
             entry.update(checkpoint=str(path), model_id=planners[name].model_id,
