@@ -331,8 +331,11 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                     if not path.is_file():
                         log(f"exporting the {execution} planning head to {path} ...")
                         exports[f"head_{execution}"] = export_head(model, execution, path)
-                    else:
-                        exports[f"head_{execution}"] = {"path": str(path), "reused": True}
+                    else:  # an earlier run's export: checked again (parity, 0 rows)
+                        from benchmarks.head import _check_head_graph
+
+                        exports[f"head_{execution}"] = {"path": str(path), "reused": True,
+                                                        **_check_head_graph(path, model, execution)}
                     head_runners[(backend, execution)] = OrtHead(path, threads)
 
     t0 = time.perf_counter()

@@ -31,16 +31,17 @@ print('$WORK/model_' + weights_hash(sys.argv[1])[:12] + '_sparse.onnx')" "$CKPT"
     --sequences 4 --frames 10 ${NOTE:+--note "$NOTE"} \
     --json "$OUT/http_tiny.json" --markdown "$OUT/http_tiny.md"
 
-# 4. The paper config: the full model at batch 1, a few calls, PyTorch only (its ONNX export
-#    is tried separately, see the README of the results); the planning head alone under both
-#    backends at batch 1 and 8 (perception outputs of one rendered frame cached)
+# 4. The paper config: the full model at batch 1, a few calls (each takes seconds); the planning
+#    head alone at batch 1 and 8 (perception outputs of one rendered frame cached). Its ONNX
+#    export takes ~4 min per execution mode on 2 cores (PAPER_BACKENDS=torch skips it).
 if [ "${PAPER:-1}" != 0 ]; then
-    "$BIN/prismad" bench fps --config paper --backend torch --execution sparse,dense \
+    "$BIN/prismad" bench fps --config paper --backend "${PAPER_BACKENDS:-torch,onnx}" \
+        --execution sparse,dense \
         --parts model --top-k 1,2,3 --batch-sizes 1 --iters 3 --warmup 1 --block 1 --frames 2 \
         --scenes 1 --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
         --json "$OUT/fps_paper.json" --markdown "$OUT/fps_paper.md" --plot "$OUT/fps_paper.png"
-    "$BIN/prismad" bench fps --config paper --backend torch,onnx --execution sparse,dense \
-        --parts head --top-k 1,2,3 --batch-sizes 1,8 --iters 100 --warmup 5 --frames 1 \
+    "$BIN/prismad" bench fps --config paper --backend "${PAPER_BACKENDS:-torch,onnx}" \
+        --execution sparse,dense --parts head --top-k 1,2,3 --batch-sizes 1,8 --iters 100 --warmup 5 --frames 1 \
         --scenes 1 --no-profile --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
         --json "$OUT/fps_paper_head.json" --markdown "$OUT/fps_paper_head.md" \
         --plot "$OUT/fps_paper_head.png"
