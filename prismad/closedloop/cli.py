@@ -198,6 +198,23 @@ def markdown_table(rows: list[dict], categories) -> str:
     return "\n".join(lines)
 
 
+def markdown_report(payload: dict) -> str:
+    """The table with a caption saying what was run (the --markdown file)."""
+    pr = payload["protocol"]
+    n_scenes = len(pr["base_scenes"])
+    models = [f"{r['label']}: {r['model_id']}" for r in payload["results"].values() if r.get("model_id")]
+    caption = (
+        f"Closed loop, NeuroNCAP protocol in the synthetic world: {n_scenes} base scenes "
+        f"({', '.join(pr['categories'])}) x {pr['runs_per_scene']} jittered runs, seed {pr['seed']}, "
+        f"{pr['duration_s']:g} s scenarios, {pr['step_s']:g} s steps ({pr['priming_steps']} priming), "
+        f"frames {pr['image_size'][0]}x{pr['image_size'][1]}. Score 0-5 (higher is better), "
+        "averaged over runs, then scenes, then categories; CR = collision rate (%).")
+    lines = [caption, "", payload["table_markdown"]]
+    if models:
+        lines += ["", "Models: " + "; ".join(models) + "."]
+    return "\n".join(lines) + "\n"
+
+
 # ------------------------------------------------------------------------------------------
 # command
 
@@ -319,7 +336,7 @@ def run(args) -> int:
     write_json(args.json, payload)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table + "\n")
+        Path(args.markdown).write_text(markdown_report(payload))
     return 0
 
 
