@@ -63,6 +63,18 @@ def other_load() -> dict:
                            timeout=5)
         pids = [p for p in r.stdout.split() if p.strip() and int(p) != os.getpid()]
         out["training_job_running"] = bool(pids)
+        r = subprocess.run(["pgrep", "-af", "prismad "], capture_output=True, text=True, timeout=5)
+        others = []
+        for line in r.stdout.splitlines():
+            pid, _, cmd = line.partition(" ")
+            words = cmd.split()
+            if int(pid) == os.getpid() or "prismad" not in cmd or "pgrep" in cmd:
+                continue
+            for i, w in enumerate(words):  # "prismad <subcommand>" only, no paths or arguments
+                if w.endswith("prismad") and i + 1 < len(words) and words[i + 1] != "bench":
+                    others.append("prismad " + words[i + 1])
+                    break
+        out["other_prismad_jobs"] = sorted(others)
     except (OSError, subprocess.SubprocessError, ValueError):
         pass
     out["nice"] = os.nice(0)

@@ -448,7 +448,9 @@ def fps_markdown(report: dict) -> str:
         f"{peak.get('gflops_end')} at the end of the run)",
         f"- Checkpoint: `{report['checkpoint']['path']}` ({report['checkpoint']['source']})",
         f"- Load: 1-min load average {load.get('loadavg_1m')} at start, training job running: "
-        f"{load.get('training_job_running')}, nice {load.get('nice')}",
+        f"{load.get('training_job_running')}, other jobs: "
+        f"{', '.join(load.get('other_prismad_jobs') or []) or 'none'}; nice {load.get('nice')}; "
+        f"load average at the end {m.get('load_after', {}).get('loadavg_1m')}",
         f"- {report['settings']['iters']} timed calls per row after {report['settings']['warmup']} "
         f"warm-up calls, interleaved in blocks of {report['settings']['block']}; "
         f"{report['settings']['lanes']} sequence lanes x {report['settings']['frames_per_lane']} "
