@@ -20,9 +20,18 @@ def _write(path, text: str) -> None:
 
 def _fps(args) -> int:
     from benchmarks.common import parse_choice_list, parse_int_list
-    from benchmarks.fps import BACKENDS, EXECUTIONS, fps_markdown, fps_plot, run_fps
+    from benchmarks.fps import BACKENDS, EXECUTIONS, fps_markdown, fps_plot, rederive, run_fps
     from prismad.cli import write_json
 
+    if args.from_json:  # re-render a saved report (figures recomputed from its raw calls)
+        report = rederive(json.loads(Path(args.from_json).read_text()))
+        text = fps_markdown(report)
+        print(text)
+        write_json(args.json, report)
+        _write(args.markdown, text + "\n")
+        if args.plot:
+            fps_plot(report, args.plot)
+        return 0
     report = run_fps(
         config=args.config, checkpoint=args.checkpoint,
         backends=tuple(parse_choice_list(args.backend, "--backend", BACKENDS)),
@@ -138,6 +147,8 @@ def register(sub) -> None:
                    help="stop the timed rounds of one batch size after this long")
     f.add_argument("--workdir", default="runs/bench", help="exports, caches, random checkpoints")
     f.add_argument("--note", default=None, help="free text stored in the report (e.g. load)")
+    f.add_argument("--from-json", metavar="PATH", help="measure nothing: re-render a saved "
+                   "report (Markdown, plot, JSON) from its raw calls")
     f.add_argument("--json", metavar="PATH", help="write the report as JSON")
     f.add_argument("--markdown", metavar="PATH", help="write the Markdown tables")
     f.add_argument("--plot", metavar="PATH", help="write a PNG plot of FPS vs top-K")

@@ -157,32 +157,54 @@ def _interleave(streams: dict, iters: int, warmup: int, block: int, sync, log, l
 
 def _row(key, stream, cfg, params, flops, peak, block: int, part: str) -> dict:
     backend, execution, top_k, batch = key
-    times = stream.times
-    fps = batch * len(times) / sum(times)
-    lat = latency_summary(times)
     executed = float(np.mean(stream.executed)) / batch
     active = float(np.mean(stream.active)) / batch
-    g_exec = flops[(part, execution, top_k, batch)] / 1e9
-    g_active = flops[(part, "sparse", top_k, batch)] / 1e9
-    ms_frame = lat["latency_ms_p50"] / batch
-    achieved = g_exec * 1e3 / ms_frame if ms_frame > 0 else None
     per_expert = params["per_expert"]
     base = params["shared"] if part == "model" else params["head_shared"]
-    return {
+    row = {
         "config": cfg.name, "part": part, "backend": backend, "execution": execution,
-        "top_k": top_k, "batch_size": batch, "iterations": len(times),
-        "fps": round(fps, 3), **lat, "ms_per_frame_p50": round(ms_frame, 4),
+        "top_k": top_k, "batch_size": batch,
         "total_params": params["total"] if part == "model" else params["head_total"],
         "active_params": int(round(base + per_expert * active)),
         "executed_params": int(round(base + per_expert * executed)),
         "experts_executed_per_frame": round(executed, 3),
         "experts_active_per_frame": round(active, 3),
-        "gflops_per_frame": round(g_exec, 5),
-        "active_gflops_per_frame": round(g_active, 5),
+        "gflops_per_frame": round(flops[(part, execution, top_k, batch)] / 1e9, 5),
+        "active_gflops_per_frame": round(flops[(part, "sparse", top_k, batch)] / 1e9, 5),
+        "times_ms": [round(t * 1e3, 3) for t in stream.times],
+    }
+    return derive_row(row, peak)
+
+
+def derive_row(row: dict, peak: float | None) -> dict:
+    """The timing figures of a row from its calls (``times_ms``): fps from the median call
+    (robust to a shared machine's spikes; ``fps_mean`` is calls / total time), latency
+    percentiles per call, achieved GFLOP/s and its share of the GEMM peak."""
+    times = [t / 1e3 for t in row["times_ms"]]
+    batch = row["batch_size"]
+    lat = latency_summary(times)
+    ms_frame = lat["latency_ms_p50"] / batch
+    achieved = row["gflops_per_frame"] * 1e3 / ms_frame if ms_frame > 0 else None
+    row.update({
+        "iterations": len(times),
+        "fps": round(batch * 1e3 / lat["latency_ms_p50"], 3),
+        "fps_mean": round(batch * len(times) / sum(times), 3),
+        **lat, "ms_per_frame_p50": round(ms_frame, 4),
         "achieved_gflops": round(achieved, 3) if achieved is not None else None,
         "efficiency_vs_peak": round(achieved / peak, 5) if achieved is not None and peak else None,
-        "times_ms": [round(t * 1e3, 3) for t in times],
-    }
+    })
+    times_ms = row.pop("times_ms")
+    row["times_ms"] = times_ms  # last: the raw calls after the figures in the JSON
+    return row
+
+
+def rederive(report: dict) -> dict:
+    """Recompute every derived figure of a saved report from its raw calls."""
+    peak = report["gemm_peak"]["gflops"]
+    for r in report["rows"]:
+        derive_row(r, peak)
+    report["sparse_efficiency"] = sparse_efficiency(report["rows"])
+    return report
 
 
 def _bootstrap_efficiency(ms1, ms3, flop_saving: float, n: int = 2000, seed: int = 0):
@@ -399,8 +421,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     if peak_after > peak_before:
         peak["gflops"] = peak_after
         for r in rows:
-            if r["achieved_gflops"] is not None:
-                r["efficiency_vs_peak"] = round(r["achieved_gflops"] / peak_after, 5)
+            derive_row(r, peak_after)
     eff = sparse_efficiency(rows)
     report = {
         "benchmark": "fps",
@@ -458,7 +479,9 @@ def fps_markdown(report: dict) -> str:
     ]
     if report.get("note"):
         lines.append(f"- Note: {report['note']}")
-    lines += ["", "FLOPs: " + report["flop_counter"] + ". `GFLOPs/frame` is what the row's "
+    lines += ["", "FPS: batch size / median call time (`fps_mean` in the JSON: calls / total "
+              "time, which a shared machine's spikes pull down). Latencies are per call (batch).",
+              "", "FLOPs: " + report["flop_counter"] + ". `GFLOPs/frame` is what the row's "
               "execution path computes (dense: all three experts); `active` counts the experts "
               "that were executed on the sparse path.", ""]
     rows = report["rows"]
