@@ -602,7 +602,8 @@ def fps_plot(report: dict, path: str | Path) -> None:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
     m = report["machine"]
-    fig.suptitle(f"PrismAD {report['config']}: FPS vs top-K ({m['cpu']}, {m['threads']} threads, "
+    threads = f"{m['threads']} thread" + ("s" if m["threads"] != 1 else "")
+    fig.suptitle(f"PrismAD {report['config']}: FPS vs top-K ({m['cpu']}, {threads}, "
                  f"{m['date_utc'][:10]})", fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
