@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import base64
 import json
-import threading
-import time
-from contextlib import contextmanager
 
 import cv2
 import numpy as np
@@ -82,23 +79,8 @@ def plan_direct(planner, rows: list[dict], timestamps=None, fresh_each=False):
     return outs
 
 
-@contextmanager
 def live_server(app):
     """A real uvicorn server on a free loopback port, in a thread."""
-    import uvicorn
+    from serving.loopback import loopback_server
 
-    config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    t0 = time.time()
-    while not server.started:
-        if time.time() - t0 > 30 or not thread.is_alive():
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.01)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(30)
+    return loopback_server(app, start_timeout_s=30.0)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -140,30 +139,16 @@ def load_planner(path: str | Path, threads: int = 0, top_k: int | None = None):
 @contextmanager
 def local_server(planner, threads: int = 0):
     """The serving app for ``planner`` on uvicorn, 127.0.0.1, a free port (in a thread)."""
-    import uvicorn
-
     from serving.app import create_app
     from serving.config import ServingConfig
+    from serving.loopback import loopback_server
 
     cfg = ServingConfig(model="<in-process>", threads=threads, max_batch_size=1,
                         max_queue_delay_ms=0.0, warmup=True, log_level="warning",
                         request_timeout_s=300.0, max_frame_body_mb=256.0).validate()
     app = create_app(cfg, planners=[planner])
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
-                                           lifespan="on", access_log=False))
-    thread = threading.Thread(target=server.run, name="prismad-closed-loop-server", daemon=True)
-    thread.start()
-    t0 = time.monotonic()
-    while not server.started:
-        if time.monotonic() - t0 > 60 or not thread.is_alive():
-            raise RuntimeError("the local planner server did not start")
-        time.sleep(0.02)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(30)
+    with loopback_server(app, name="prismad-closed-loop-server") as url:
+        yield url
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,0 +1,33 @@
+"""Run an app on uvicorn in a background thread, on a free loopback port.
+
+Used by ``prismad closed-loop --checkpoint`` (a local planner server) and by the tests that
+need a real HTTP server; it binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from contextlib import contextmanager
+
+
+@contextmanager
+def loopback_server(app, start_timeout_s: float = 60.0, name: str = "prismad-loopback"):
+    """Yield ``http://127.0.0.1:PORT`` while ``app`` is served; stop it on exit."""
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
+                                           lifespan="on", access_log=False))
+    thread = threading.Thread(target=server.run, name=name, daemon=True)
+    thread.start()
+    t0 = time.monotonic()
+    while not server.started:
+        if time.monotonic() - t0 > start_timeout_s or not thread.is_alive():
+            raise RuntimeError("the loopback server did not start")
+        time.sleep(0.01)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(30)
