@@ -105,7 +105,7 @@ def plots(model, data, rec, gt, args) -> list[str]:
     import torch
 
     from prismad.eval.plots import bev_figure
-    from prismad.train.trainer import collate
+    from prismad.train.trainer import collate, model_inputs
 
     out_dir = Path(args.plot)
     paths = []
@@ -126,9 +126,7 @@ def plots(model, data, rec, gt, args) -> list[str]:
             for f in range(frame + 1):
                 item = data[scene * fps + f]
                 batch = collate([item])
-                inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
-                inputs["top_k"] = torch.tensor([args.top_k])
-                inputs["expert_mask"] = torch.ones(1, 3, dtype=torch.bool)
+                inputs = model_inputs(batch, args.top_k)
                 state["valid"] = torch.tensor([f > 0])
                 out, state, _ = model(inputs, state)
         frame_np = data.targets(frame_idx)

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from prismad.config import EXPERT_NAMES
 from prismad.eval.metrics import OpenLoopMetrics, trajectory_collisions, valid_sample_mask
 from prismad.train.lanes import lane_schedule
-from prismad.train.trainer import collate
+from prismad.train.trainer import collate, model_inputs
 
 PLAN_STEPS = 6
 
@@ -45,10 +45,7 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
         batch = collate([dataset[s.index] for s in slots])
         st = {k: v[lane_idx] for k, v in state.items()}
         st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
-        b = len(slots)
-        inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
-        inputs["top_k"] = torch.full((b,), top_k, dtype=torch.long)
-        inputs["expert_mask"] = torch.tensor([mask] * b)
+        inputs = model_inputs(batch, top_k, mask)
         out, new_state, _ = model(inputs, st, execution=execution)
         rows_total += np.array(model.expert_rows)
         for k, v in new_state.items():

@@ -10,8 +10,6 @@ import torch
 from torch import nn
 
 from prismad.config import EXPERT_NAMES, ModelConfig
-from prismad.config import ModelConfig as _Cfg
-from prismad.interface import state_specs
 from prismad.model.backbone import build_image_encoder
 from prismad.model.experts import PlanningExpert
 from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
@@ -21,14 +19,12 @@ from prismad.model.perception import SparseHead
 from prismad.model.router import Router, check_routing_inputs, gate, top_k_active
 
 STAGES = (1, 2, 3)
-_STATE_NAMES = state_specs(_Cfg())  # names only; shapes differ per config
 
 
 class PrismAD(nn.Module):
     def __init__(self, cfg: ModelConfig, with_base_planner: bool = False):
         super().__init__()
         self.cfg = cfg.validate()
-        p = cfg.planner
         self.encoder = build_image_encoder(cfg)  # .backbone (ResNet) and .neck (FPN)
         self.det_head = SparseHead(cfg, "box")
         self.map_head = SparseHead(cfg, "polyline")
@@ -294,8 +290,7 @@ class PrismAD(nn.Module):
 def sanitize_state(state: dict, valid: torch.Tensor) -> dict:
     """Rows without a valid state see zeros (never their possibly-NaN contents)."""
     out = {}
-    for name in (s.name for s in _STATE_NAMES):
-        v = state[name]
+    for name, v in state.items():
         if name == "valid":
             out[name] = valid
             continue

@@ -81,6 +81,17 @@ def collate(items: list[dict]) -> dict:
     return out
 
 
+def model_inputs(batch: dict, top_k: int, expert_mask=(True, True, True)) -> dict:
+    """The model's DESIGN §4 inputs from a collated dataset batch, with routing for every row."""
+    from prismad.data.dataset import INPUT_KEYS
+
+    b = batch["images"].shape[0]
+    inputs = {k: batch[k] for k in INPUT_KEYS}
+    inputs["top_k"] = torch.full((b,), int(top_k), dtype=torch.long)
+    inputs["expert_mask"] = torch.tensor([list(expert_mask)] * b, dtype=torch.bool)
+    return inputs
+
+
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int) -> dict:
     """Named loss terms of one batch for the given stage."""
     terms = {}
@@ -205,10 +216,7 @@ class Trainer:
         batch = collate([self.data[s.index] for s in slots])
         state = {k: v[lanes] for k, v in self.lane_state.items()}
         state["valid"] = state["valid"] & ~torch.tensor([s.first for s in slots])
-        b = len(slots)
-        inputs = {k: batch[k] for k in ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
-        inputs["top_k"] = torch.full((b,), self.sc.train_top_k if self.sc.stage == 3 else 3, dtype=torch.long)
-        inputs["expert_mask"] = torch.ones(b, 3, dtype=torch.bool)
+        inputs = model_inputs(batch, self.sc.train_top_k if self.sc.stage == 3 else 3)
         self.model.train()
         fwd = self.ddp if self.ddp is not None else self.model
         out, new_state, aux = fwd(inputs, state)
