@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
@@ -40,6 +41,32 @@ def compute_anchors(model, dataset) -> dict:
         for c in range(cfg.num_det_classes)))}
 
 
+def _data_name(data: str) -> str:
+    """A file-name-safe name of a --data argument (for the perception cache)."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", data).strip("_")[-60:] or "data"
+
+
+def _head_trainer(args, cfg, train_set, out, sc, init):
+    """A trainer over cached perception outputs, with validation on cached val perception."""
+    from prismad.cli import UserError
+    from prismad.commands.data_access import open_split
+    from prismad.train.headtrain import HeadTrainer, head_val_callback
+
+    from prismad.checkpoint import load_state_dict, read_config
+
+    if sc.stage == 1:  # continue the base planner of a stage-1 checkpoint, with its config
+        if not any(k.startswith("base_planner.") for k in load_state_dict(init)):
+            raise UserError(f"{init}: not a stage-1 checkpoint (no base planner)")
+        cfg = read_config(init)
+    name = _data_name(args.data)
+    trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, cache_name=f"{name}-train",
+                          batch_size=args.batch_size)
+    if args.val_scenes:
+        val_set = open_split(args.data, "val", cfg, args.val_scenes)
+        trainer.val_fn = head_val_callback(trainer.model, val_set, f"{name}-val")
+    return trainer
+
+
 def _run(args) -> int:
     from prismad.cli import UserError, write_json
     from prismad.commands.data_access import open_split, val_callback
@@ -65,14 +92,20 @@ def _run(args) -> int:
         epochs = args.epochs if args.epochs is not None else defaults["epochs"][stage - 1]
         sc = StageConfig(stage=stage, epochs=epochs, lanes=lanes, lr=lr, weight_decay=args.weight_decay,
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
-                         max_steps=args.max_steps, checkpoint_every=args.checkpoint_every)
+                         max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
+                         freeze_perception=args.freeze_perception)
+        if stage == 1 and args.freeze_perception and init is None:
+            raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
-        if stage > 1 and not (init / "model.safetensors").is_file() and not init.is_file():
-            raise UserError(f"stage {stage} needs the stage-{stage - 1} checkpoint: {init} not found")
-        trainer = Trainer(cfg, train_set, out, sc, init_from=init if stage > 1 else None, val_fn=val_fn)
+        if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():
+            raise UserError(f"stage {stage} needs a stage-{max(stage - 1, 1)} checkpoint: {init} not found")
+        if args.freeze_perception:
+            trainer = _head_trainer(args, cfg, train_set, out, sc, init)
+        else:
+            trainer = Trainer(cfg, train_set, out, sc, init_from=init if stage > 1 else None, val_fn=val_fn)
         resumed = args.resume and trainer.try_resume()
-        if stage == 1 and not resumed:
+        if stage == 1 and not resumed and not args.freeze_perception:
             report["anchors"] = compute_anchors(trainer.model, train_set)
         t0 = time.time()
         result = trainer.fit()
@@ -116,6 +149,12 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
     p.add_argument("--threads", type=int, help="intra-op threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/stageN/train_state.pt")
+    p.add_argument("--freeze-perception", action="store_true",
+                   help="keep perception fixed and train the planner(s) or router alone on perception "
+                   "outputs cached once per split (exact, much faster); stage 1 then continues the base "
+                   "planner of --init")
+    p.add_argument("--batch-size", type=int, default=64,
+                   help="frames per step with --freeze-perception (default 64)")
     p.add_argument("--json", metavar="PATH", help="write the training report as JSON")
     p.set_defaults(func=_run)
 

@@ -117,36 +117,11 @@ class PrismAD(nn.Module):
                              prev2cur, dt, valid)
         ego_token = self.ego_encoder(feats, ego_status)
 
-        # 2. Semantic partition: X_e = [T_e; x_ego] for e in {interaction, geometry, intent}.
-        groups = self.partition(det, map_, ego_token, command, ego_status)
-
-        # 3. Shared queries: the top-A agents and the ego, with their perception-level history.
-        agents = self._select_agents(det)
-        expert_inputs = self._expert_inputs(agents, det, ego_token, st)
-
-        # 4. Router -> per-head top-K -> weights (stage 2: router off, all experts equal).
-        if self.stage >= 3:
-            logits, _ = self.router(ego_token, groups["det_tokens"], groups["map_tokens"], command, ego_status)
-            if self.fusion == "uniform":  # all logits equal: fixed tie-break order, equal weights
-                logits = torch.zeros_like(logits)
-            active_m = top_k_active(logits[:, :3], top_k, expert_mask)
-            active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
-            w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
-        elif self.stage == 2:  # router off: every expert on every row, equal weights
-            logits = None
-            active_m = active_p = torch.ones_like(expert_mask)
-            w_motion = w_plan = torch.full(expert_mask.shape, 1.0 / 3, device=valid.device)
-        else:  # stage 1: the single base planner stands in the interaction expert's place
-            logits = None
-            active_m = active_p = torch.zeros_like(expert_mask) | torch.tensor([True, False, False])
-            w_motion = w_plan = active_m.float()
-        executed = active_m | active_p
-
-        # 5. Experts: each runs only on the rows that activate it (sparse) or on all (dense).
-        if self.stage == 1:
-            fused, per_expert = self._run_base_planner(expert_inputs, groups)
-        else:
-            fused, per_expert = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan, execution)
+        # 2.-5. Partition, shared queries, router, experts (also run alone on cached perception).
+        plan_step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask, execution)
+        agents, fused, per_expert = plan_step["agents"], plan_step["fused"], plan_step["per_expert"]
+        w_motion, w_plan, executed = plan_step["route_motion"], plan_step["route_plan"], plan_step["executed"]
+        logits, active_m, active_p = plan_step["router_logits"], plan_step["active_motion"], plan_step["active_plan"]
 
         # 6. Decode the fused outputs to the interface.
         plan, plan_modes, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
@@ -178,6 +153,46 @@ class PrismAD(nn.Module):
             "ego_token": ego_token,
         }
         return outputs, new_state, aux
+
+    def plan_step(self, det: dict, map_: dict, ego_token, st: dict, command, ego_status, top_k, expert_mask,
+                  execution: str = "sparse") -> dict:
+        """Steps 2-5 of ``forward`` on perception outputs: partition, the shared queries, the
+        router (per stage) and the experts. Training with frozen perception runs this alone on
+        cached perception outputs (``prismad/train/headtrain.py``)."""
+        # 2. Semantic partition: X_e = [T_e; x_ego] for e in {interaction, geometry, intent}.
+        groups = self.partition(det, map_, ego_token, command, ego_status)
+
+        # 3. Shared queries: the top-A agents and the ego, with their perception-level history.
+        agents = self._select_agents(det)
+        expert_inputs = self._expert_inputs(agents, det, ego_token, st)
+
+        # 4. Router -> per-head top-K -> weights (stage 2: router off, all experts equal).
+        if self.stage >= 3:
+            logits, _ = self.router(ego_token, groups["det_tokens"], groups["map_tokens"], command, ego_status)
+            if self.fusion == "uniform":  # all logits equal: fixed tie-break order, equal weights
+                logits = torch.zeros_like(logits)
+            active_m = top_k_active(logits[:, :3], top_k, expert_mask)
+            active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
+            w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
+        elif self.stage == 2:  # router off: every expert on every row, equal weights
+            logits = None
+            active_m = active_p = torch.ones_like(expert_mask)
+            w_motion = w_plan = torch.full(expert_mask.shape, 1.0 / 3, device=expert_mask.device)
+        else:  # stage 1: the single base planner stands in the interaction expert's place
+            logits = None
+            active_m = active_p = torch.zeros_like(expert_mask) | torch.tensor([True, False, False])
+            w_motion = w_plan = active_m.float()
+        executed = active_m | active_p
+
+        # 5. Experts: each runs only on the rows that activate it (sparse) or on all (dense).
+        if self.stage == 1:
+            fused, per_expert = self._run_base_planner(expert_inputs, groups)
+        else:
+            fused, per_expert = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan, execution)
+
+        return {"agents": agents, "fused": fused, "per_expert": per_expert, "route_motion": w_motion,
+                "route_plan": w_plan, "executed": executed, "router_logits": logits,
+                "active_motion": active_m, "active_plan": active_p}
 
     def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution):
         b = executed.shape[0]

@@ -53,6 +53,7 @@ class StageConfig:
     noisy_gating: bool = True  # stage 3: False gives the "gating" ablation
     checkpoint_every: int = 200  # steps
     max_steps: int | None = None  # stop early (tests, smoke runs)
+    freeze_perception: bool = False  # stages 1-2: train the planner(s) alone (HeadTrainer)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -102,19 +103,27 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int) 
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
-    centre = out["agent_boxes"][..., :2]
-    args = (aux["agent_index"], centre, assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
+    terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
+                               aux["fused"], batch, stage))
+    return terms
+
+
+def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batch: dict, stage: int) -> dict:
+    """Motion, planning and ego-status terms: per planner in stages 1-2, on the fused outputs
+    in stage 3. ``det_assign`` [B, N]: the GT box matched to each detection instance, or -1."""
+    terms = {}
+    args = (agent_index, agent_centre, det_assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
             batch["gt_boxes"])
     plan_args = (batch["command"], batch["gt_ego_future"], batch["gt_ego_future_mask"])
     if stage in (1, 2):
         names = ["base"] if stage == 1 else list(EXPERT_NAMES)
-        for name, e in zip(names, aux["experts"]):
+        for name, e in zip(names, per_expert):
             parts = {**motion_loss(e["motion"], e["motion_score"], *args),
                      **plan_loss(e["plan"], e["plan_score"], *plan_args),
                      **status_loss(e["ego_status"], batch["gt_ego_status"])}
             terms.update({f"{name}/{k}": v for k, v in parts.items()})
     else:
-        f = aux["fused"]
+        f = fused
         terms.update({f"fused/{k}": v for k, v in motion_loss(f["motion"], f["motion_prob"], *args, probs=True).items()})
         terms.update({f"fused/{k}": v for k, v in plan_loss(f["plan"], f["plan_prob"], *plan_args, probs=True).items()})
     return terms
@@ -132,6 +141,9 @@ class Trainer:
         torch.manual_seed(sc.seed)
         self.model = self._build_model(model_cfg, init_from)
         self.model.set_stage(sc.stage)
+        if sc.freeze_perception:
+            for module in self.model.perception_modules():
+                module.requires_grad_(False)
         if sc.stage == 3:
             self.model.router.use_noise = sc.noisy_gating and self.model.router.noise is not None
             if self.model.router.noise is not None and not self.model.router.use_noise:
@@ -208,8 +220,12 @@ class Trainer:
             return sc.lr * (self.step + 1) / sc.warmup_steps
         return sc.lr * 0.5 * (1 + math.cos(math.pi * min(self.step / total, 1.0)))
 
+    def epoch_schedule(self, epoch: int) -> list:
+        """The steps of one epoch (each a list of lane slots), a pure function of the epoch."""
+        return lane_schedule(self.data.scene_frames, self.sc.lanes, self.sc.seed, epoch, self.rank, self.world)
+
     def _steps_per_epoch(self) -> int:
-        return len(lane_schedule(self.data.scene_frames, self.sc.lanes, self.sc.seed, 0, self.rank, self.world))
+        return len(self.epoch_schedule(0))
 
     def train_step(self, slots) -> dict:
         lanes = torch.tensor([s.lane for s in slots])
@@ -245,7 +261,7 @@ class Trainer:
         t0 = time.time()
         running: dict = {}
         while self.epoch < sc.epochs and self.step < stop:
-            schedule = lane_schedule(self.data.scene_frames, sc.lanes, sc.seed, self.epoch, self.rank, self.world)
+            schedule = self.epoch_schedule(self.epoch)
             while self.pos < len(schedule) and self.step < stop:
                 logs = self.train_step(schedule[self.pos])
                 self.pos += 1

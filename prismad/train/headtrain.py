@@ -1,0 +1,200 @@
+"""Planner training on cached perception outputs (``prismad train --freeze-perception``).
+
+With perception frozen, everything the planning step reads (detection and map instances, the
+ego token, and the perception-level history the temporal state carries) is a fixed function of
+a frame and the frames before it. :func:`cache_perception` computes it once per split, in
+sequence order with the state carried exactly as in training and serving; the planners are
+then trained on shuffled frames of that cache, at a small fraction of the cost of running the
+cameras through the backbone every step. Because the outputs are exactly those of the full
+model, a checkpoint trained this way is an ordinary checkpoint, and the head's validation
+figures are the full model's.
+
+Stage 3 freezes perception anyway (the paper), so it gains the same speed; stages 1 (continuing
+a trained base planner) and 2 (the experts) keep perception fixed only when asked: the paper
+does not say whether perception still trains in stage 2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from prismad.model.fusion import select_command
+from prismad.model.prismad import sanitize_state
+from prismad.train.lanes import lane_schedule
+from prismad.train.losses import detection_loss, weighted_total
+from prismad.train.trainer import Trainer, collate, model_inputs, planner_terms
+
+# What the planning step reads from perception, per frame.
+PERCEPTION_KEYS = (
+    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
+    "map_feature", "map_embed", "map_conf", "ego_token",
+    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
+    "det_assign",  # GT box matched to each detection instance (-1: none), for the motion loss
+)
+# What the planner losses and the metrics read from the targets, per frame.
+TARGET_KEYS = (
+    "command", "ego_status", "gt_ego_status", "gt_ego_future", "gt_ego_future_mask",
+    "gt_agent_future", "gt_agent_future_mask", "gt_boxes", "gt_labels",
+)
+CACHE_FORMAT = 1
+
+
+def perception_hash(model) -> str:
+    """sha256 over the perception modules' parameters and buffers (and the anchors the
+    planning step uses): a cache is valid for exactly these weights."""
+    h = hashlib.sha256(f"format{CACHE_FORMAT}".encode())
+    for module in model.perception_modules():
+        for name, t in sorted(module.state_dict().items()):
+            h.update(name.encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@torch.no_grad()
+def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> dict[str, torch.Tensor]:
+    """Run ``model`` over ``dataset`` in sequence order; per-frame perception outputs and targets."""
+    was_training = model.training
+    model.eval()
+    schedule = lane_schedule(dataset.scene_frames, lanes, seed=0, epoch=0, shuffle=False)
+    state = model.initial_state(lanes)
+    store: dict[str, torch.Tensor] = {}
+    n = len(dataset)
+    for slots in tqdm(schedule, desc="perception cache", disable=not progress, dynamic_ncols=True, leave=False):
+        lane_idx = torch.tensor([s.lane for s in slots])
+        batch = collate([dataset[s.index] for s in slots])
+        st = {k: v[lane_idx] for k, v in state.items()}
+        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
+        _, new_state, aux = model(model_inputs(batch, 3), st)
+        clean = sanitize_state(st, st["valid"])
+        det, map_ = aux["det"], aux["map"]
+        _, assign = detection_loss(det["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
+        rec = {
+            "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
+            "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
+            "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
+            "ego_token": aux["ego_token"], "agent_hist": clean["agent_hist"],
+            "agent_hist_mask": clean["agent_hist_mask"], "ego_hist": clean["ego_hist"],
+            "ego_hist_mask": clean["ego_hist_mask"], "det_assign": assign,
+        }
+        index = torch.tensor([s.index for s in slots])
+        for k, v in rec.items():
+            if k not in store:
+                store[k] = torch.zeros((n, *v.shape[1:]), dtype=v.dtype)
+            store[k][index] = v
+        for k, v in new_state.items():
+            state[k][lane_idx] = v
+    targets = dataset.all_targets()
+    for k in TARGET_KEYS:
+        store[k] = torch.as_tensor(np.asarray(targets[k]))
+    model.train(was_training)
+    return store
+
+
+def load_or_build_cache(model, dataset, name: str, cache_root: str | Path = "cache/perception",
+                        lanes: int = 32, progress: bool = True) -> dict[str, torch.Tensor]:
+    """The perception cache of ``dataset`` (named ``name``, e.g. ``synthetic-train-160``) for
+    the model's perception weights: loaded when it exists, built and saved otherwise."""
+    key = perception_hash(model)[:16]
+    path = Path(cache_root) / f"{name}-{len(dataset)}-{key}.pt"
+    if path.is_file():
+        cache = torch.load(path, map_location="cpu", weights_only=True)
+        if len(cache["command"]) == len(dataset):
+            return cache
+    cache = cache_perception(model, dataset, lanes=lanes, progress=progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(cache, tmp)
+    tmp.replace(path)
+    return cache
+
+
+def head_forward(model, frames: dict, top_k: int, execution: str = "sparse"):
+    """The planning step (``PrismAD.plan_step``) on a batch of cached frames."""
+    det = {"feature": frames["det_feature"], "embed": frames["det_embed"], "conf": frames["det_conf"],
+           "anchor": frames["det_anchor"], "logits": frames["det_logits"], "slot": frames["det_slot"]}
+    map_ = {"feature": frames["map_feature"], "embed": frames["map_embed"], "conf": frames["map_conf"]}
+    st = {k: frames[k] for k in ("agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask")}
+    b = frames["command"].shape[0]
+    top = torch.full((b,), int(top_k), dtype=torch.long)
+    mask = torch.ones((b, 3), dtype=torch.bool)
+    return model.plan_step(det, map_, frames["ego_token"], st, frames["command"], frames["ego_status"],
+                           top, mask, execution)
+
+
+def head_terms(model, frames: dict, stage: int, top_k: int) -> dict:
+    step = head_forward(model, frames, top_k)
+    agents = step["agents"]
+    return planner_terms(agents["index"], agents["anchor"][..., 0:2], frames["det_assign"],
+                         step["per_expert"], step["fused"], frames, stage)
+
+
+@torch.no_grad()
+def head_plans(model, cache: dict, top_k: int = 3, batch_size: int = 256) -> np.ndarray:
+    """The selected plan [N, S, 2] of every cached frame (the full model's, exactly)."""
+    was_training = model.training
+    model.eval()
+    n = len(cache["command"])
+    plans = []
+    for start in range(0, n, batch_size):
+        frames = {k: v[start:start + batch_size] for k, v in cache.items()}
+        step = head_forward(model, frames, top_k)
+        plan, _, _ = select_command(step["fused"]["plan"], step["fused"]["plan_prob"], frames["command"])
+        plans.append(plan.numpy())
+    model.train(was_training)
+    return np.concatenate(plans)
+
+
+def head_val_callback(model, dataset, name: str, progress: bool = True):
+    """model -> val L2/collision from the cached val perception (same weights as ``model``'s)."""
+    from prismad.eval.evaluate import ground_truth, score
+
+    cache = load_or_build_cache(model, dataset, name, progress=progress)
+    gt = ground_truth(dataset, np.arange(len(dataset)))
+
+    def run(m) -> dict:
+        s = score(head_plans(m, cache), gt)
+        return {"l2_avg": s["l2_avg"], "collision_avg": s["collision_avg"]}
+
+    return run
+
+
+class HeadTrainer(Trainer):
+    """:class:`Trainer` over shuffled cached frames; the planner(s) or the router train."""
+
+    def __init__(self, *args, cache_name: str, batch_size: int = 64, cache_root: str | Path = "cache/perception",
+                 **kw):
+        self.batch_size = batch_size
+        super().__init__(*args, **kw)
+        if self.world > 1:
+            raise ValueError("--freeze-perception trains on one process (it is fast enough)")
+        if self.sc.stage in (1, 2) and not self.sc.freeze_perception:
+            raise ValueError("HeadTrainer trains stages 1-2 only with frozen perception")
+        self.cache = load_or_build_cache(self.model, self.data, cache_name, cache_root, progress=self.progress)
+
+    def epoch_schedule(self, epoch: int) -> list:
+        n = len(self.cache["command"])
+        order = np.random.default_rng([self.sc.seed, epoch, 7]).permutation(n)
+        return [order[i:i + self.batch_size] for i in range(0, n - self.batch_size + 1, self.batch_size)]
+
+    def train_step(self, rows) -> dict:
+        index = torch.as_tensor(rows)
+        frames = {k: v[index] for k, v in self.cache.items()}
+        self.model.train()
+        for module in self.model.perception_modules():
+            module.eval()
+        top_k = self.sc.train_top_k if self.sc.stage == 3 else 3
+        terms = head_terms(self.model, frames, self.sc.stage, top_k)
+        loss = weighted_total(terms)
+        for g in self.optimizer.param_groups:
+            g["lr"] = self._lr()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.sc.grad_clip)
+        self.optimizer.step()
+        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
+                **{k: float(v.detach()) for k, v in terms.items()}}

@@ -1,0 +1,105 @@
+"""Planner training on cached perception (``--freeze-perception``): exact, and it trains only
+what it should."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from prismad.checkpoint import load_state_dict
+from prismad.config import get_config
+from prismad.data.dataset import WorldDataset
+from prismad.eval.evaluate import collect
+from prismad.model.prismad import PrismAD
+from prismad.train.headtrain import (
+    HeadTrainer,
+    cache_perception,
+    head_plans,
+    head_terms,
+    load_or_build_cache,
+    perception_hash,
+)
+from prismad.train.trainer import StageConfig, Trainer, collate, model_inputs, stage_losses
+
+
+@pytest.fixture(scope="module")
+def xs_set():
+    cfg = get_config("xs")
+    return WorldDataset("train", 2, cfg.image_height, cfg.image_width, keep_scenes=2)
+
+
+@pytest.fixture(scope="module")
+def stage1_ckpt(xs_set, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    Trainer(get_config("xs"), xs_set, out, StageConfig(stage=1, epochs=1, lanes=2, max_steps=2),
+            progress=False).fit()
+    return out / "stage1"
+
+
+def _stage3_model(seed: int = 0) -> PrismAD:
+    torch.manual_seed(seed)
+    model = PrismAD(get_config("xs")).eval()
+    with torch.no_grad():  # routing that differs between frames
+        for p in model.router.logits.parameters():
+            p.mul_(8.0)
+    return model
+
+
+def test_cached_head_gives_the_full_models_plans(xs_set):
+    """Cached perception + the planning step == the full model run in sequence (state carried)."""
+    model = _stage3_model()
+    cache = cache_perception(model, xs_set, lanes=2, progress=False)
+    assert len(cache["command"]) == len(xs_set)
+    for k in (1, 3):
+        full = collect(model, xs_set, top_k=k, lanes=3, progress=False)  # another lane count too
+        head = head_plans(model, cache, top_k=k, batch_size=7)
+        np.testing.assert_allclose(head, full["plan"], atol=1e-5, rtol=0)
+
+
+def test_head_loss_equals_the_full_models_planner_loss(xs_set, stage1_ckpt):
+    """The stage-2 planner terms from the cache equal those of the full forward pass."""
+    trainer = Trainer(get_config("xs"), xs_set, stage1_ckpt.parent, StageConfig(stage=2, lanes=2),
+                      init_from=stage1_ckpt, progress=False)
+    model = trainer.model.eval()  # eval: no router noise; nothing else differs in train mode
+    cache = cache_perception(model, xs_set, lanes=2, progress=False)
+    first = [xs_set.scene_frames[0][0], xs_set.scene_frames[1][0]]  # state reset: as a lane sees them
+    batch = collate([xs_set[i] for i in first])
+    st = model.initial_state(2)
+    with torch.no_grad():
+        out, _, aux = model(model_inputs(batch, 3), st)
+        full = stage_losses(model, out, aux, batch, 2)
+        frames = {k: v[torch.tensor(first)] for k, v in cache.items()}
+        head = head_terms(model, frames, stage=2, top_k=3)
+    assert set(head) == {k for k in full if "/" in k}
+    for k, v in head.items():
+        assert torch.allclose(v, full[k], atol=1e-5), (k, float(v), float(full[k]))
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+def test_head_training_changes_only_the_planners(xs_set, stage1_ckpt, tmp_path, stage):
+    sc = StageConfig(stage=stage, epochs=4, lr=3e-3, warmup_steps=1, freeze_perception=True)
+    trainer = HeadTrainer(get_config("xs"), xs_set, tmp_path, sc, init_from=stage1_ckpt,
+                          cache_name="xs", batch_size=16, cache_root=tmp_path / "pc", progress=False)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    h0 = perception_hash(trainer.model)
+    report = trainer.fit()
+    assert report["steps"] == 4 * (len(xs_set) // 16)
+    after = trainer.model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    prefix = ("base_planner.",) if stage == 1 else ("experts.",)
+    assert changed and all(k.startswith(prefix) for k in changed), sorted(changed)[:5]
+    assert perception_hash(trainer.model) == h0  # so the cache stays valid
+    saved = load_state_dict(tmp_path / f"stage{stage}")
+    assert all(torch.equal(saved[k], after[k]) for k in changed)
+    # the cache was written once and is found again for the same perception weights
+    files = list((tmp_path / "pc").glob("xs-*.pt"))
+    assert len(files) == 1
+    again = load_or_build_cache(trainer.model, xs_set, "xs", tmp_path / "pc", progress=False)
+    assert torch.equal(again["det_feature"], trainer.cache["det_feature"])
+
+
+def test_head_trainer_refuses_unfrozen_stages(xs_set, stage1_ckpt, tmp_path):
+    with pytest.raises(ValueError, match="frozen perception"):
+        HeadTrainer(get_config("xs"), xs_set, tmp_path, StageConfig(stage=2), init_from=stage1_ckpt,
+                    cache_name="xs", cache_root=tmp_path / "pc", progress=False)
