@@ -369,3 +369,44 @@ def test_trajectory_collisions_equal_all_pairs_sat():
     ref = (boxes_intersect(ego[:, None], boxes) & valid).any(1)
     assert 0 < ref.sum() < ref.size
     np.testing.assert_array_equal(got, ref)
+
+
+# -- perception quality ----------------------------------------------------------------------
+
+def test_average_precision_hand_computed():
+    from prismad.eval.perception_metrics import average_precision
+
+    # scores 0.9 TP, 0.8 FP, 0.7 TP; 2 GT -> P/R: (1, .5), (.5, .5), (.67, 1)
+    # monotone precision: 1 on (0, .5], .667 on (.5, 1] -> AP = .5 + .5 * 2/3
+    assert average_precision(np.array([0.9, 0.8, 0.7]), np.array([True, False, True]), 2) == pytest.approx(0.5 + 1 / 3)
+    assert average_precision(np.array([0.9]), np.array([True]), 1) == 1.0
+    assert average_precision(np.zeros(0), np.zeros(0, bool), 3) == 0.0
+    assert np.isnan(average_precision(np.array([0.5]), np.array([False]), 0))
+
+
+def test_detection_map_matches_by_class_distance_and_score():
+    from prismad.eval.perception_metrics import detection_map
+
+    gt = np.array([[10.0, 0.0], [20.0, 5.0]])
+    frame = {"gt": gt, "gt_label": np.array([0, 0]),
+             # a hit at 0.3 m, a duplicate of it with a lower score, one 3 m off, one of another class
+             "pred": np.array([[10.3, 0.0], [10.1, 0.0], [23.0, 5.0], [20.0, 5.0]]),
+             "pred_label": np.array([0, 0, 0, 1]), "pred_score": np.array([0.9, 0.5, 0.8, 0.99])}
+    res = detection_map([frame], num_classes=2)
+    assert set(res["per_class"]) == {0}  # class 1 has no GT: not averaged
+    ap = res["per_class"][0]["ap_by_threshold"]
+    # 0.5 m and 1 m: TP(0.9), FP(0.8), FP(0.5dup) -> AP 0.5; 4 m: TP, TP, FP -> 1.0; 2 m as 1 m
+    assert ap == [0.5, 0.5, 0.5, 1.0]
+    assert res["map"] == pytest.approx(0.625)
+
+
+def test_chamfer_distance_of_shifted_and_reversed_polylines():
+    from prismad.eval.perception_metrics import chamfer_distance, map_map
+
+    line = np.stack([np.linspace(0, 10, 20), np.zeros(20)], -1)
+    shifted = line + np.array([0.0, 0.7])
+    d = chamfer_distance(np.stack([shifted, line[::-1]]), line[None])
+    assert d[0, 0] == pytest.approx(0.7) and d[1, 0] == pytest.approx(0.0)
+    res = map_map([{"pred": shifted[None], "pred_label": np.array([0]), "pred_score": np.array([0.9]),
+                    "gt": line[None], "gt_label": np.array([0])}], num_classes=3)
+    assert res["per_class"][0]["ap_by_threshold"] == [0.0, 1.0, 1.0]  # 0.7 m: misses only at 0.5 m

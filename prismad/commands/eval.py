@@ -30,16 +30,17 @@ def evaluate(args) -> dict:
     from prismad.commands.data_access import open_split
     from prismad.commands.params import parameter_report
     from prismad.eval.baselines import blind_plans, train_blind_planner
-    from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, routing_summary,
-                                       score_all_subsets)
+    from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, perception_quality,
+                                       routing_summary, score_all_subsets)
 
     model = load_model(args.checkpoint)
     cfg = model.cfg
     model.fusion = args.fusion
     data = open_split(args.data, args.split, cfg, args.num_scenes)
     experts = args.experts.split(",") if args.experts else None
-    rec = collect(model, data, top_k=args.top_k, experts=experts, max_scenes=args.max_scenes)
+    rec = collect(model, data, top_k=args.top_k, experts=experts, max_scenes=args.max_scenes, perception=True)
     gt = ground_truth(data, rec["index"])
+    quality = perception_quality(rec.pop("instances"), data, rec["index"], cfg.detection.range_xy)
     result = {
         "checkpoint": str(args.checkpoint), "config": cfg.name, "split": args.split,
         "top_k": args.top_k, "experts": experts or list(EXPERT_NAMES), "fusion": args.fusion,
@@ -48,6 +49,7 @@ def evaluate(args) -> dict:
         "prismad": score_all_subsets(rec["plan"], gt),
         "routing": routing_summary(rec, gt),
         "expert_rows": rec["expert_rows"].tolist(),
+        "perception": quality,
     }
     if args.baselines:
         result["constant_velocity"] = score_all_subsets(constant_velocity_plans(gt), gt)
@@ -152,6 +154,17 @@ def markdown(result: dict) -> str:
             if key in result and result[key].get(subset)]
         if srows:
             parts.append(_markdown_table(f"Subset: {subset}", HEADER, srows))
+    q = result.get("perception")
+    if q:
+        det, mp = q["detection"], q["map"]
+        rows = [["detection (BEV centre distance, within ±%g m)" % det["range_m"], det["map"],
+                 " / ".join(f"{k} {v['ap']:.3f}" for k, v in det["per_class"].items())],
+                ["map (Chamfer distance)", mp["map"],
+                 " / ".join(f"{k} {v['ap']:.3f}" for k, v in mp["per_class"].items())]]
+        parts.append(_markdown_table(
+            "Perception quality (mAP over thresholds %s m and %s m)" % (
+                "/".join(f"{t:g}" for t in det["thresholds_m"]), "/".join(f"{t:g}" for t in mp["thresholds_m"])),
+            ["task", "mAP", "AP per class"], rows))
     ab = result.get("ablations")
     if ab:
         parts.append(_markdown_table("Ablation: semantic experts", ["experts", "L2 avg", "Col avg %", "frames colliding"],

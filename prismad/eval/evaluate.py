@@ -31,8 +31,10 @@ def _mask_from_names(names: list[str] | None) -> list[bool]:
 
 @torch.no_grad()
 def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, lanes: int = 8,
-            execution: str = "sparse", progress: bool = True, max_scenes: int | None = None) -> dict:
-    """Run ``model`` over ``dataset`` scene by scene; returns per-frame numpy arrays."""
+            execution: str = "sparse", progress: bool = True, max_scenes: int | None = None,
+            perception: bool = False) -> dict:
+    """Run ``model`` over ``dataset`` scene by scene; returns per-frame numpy arrays (and, with
+    ``perception``, every detection and map instance per frame under ``"instances"``)."""
     mask = _mask_from_names(experts)
     model.eval()
     scenes = dataset.scene_frames[:max_scenes] if max_scenes else dataset.scene_frames
@@ -40,14 +42,17 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
     state = model.initial_state(lanes)
     rec: dict[str, list] = {k: [] for k in ("index", "plan", "route_motion", "route_plan", "expert_active")}
     rows_total = np.zeros(3, dtype=np.int64)
+    instances: list[dict] = []
     for slots in tqdm(schedule, desc="eval", disable=not progress, dynamic_ncols=True, leave=False):
         lane_idx = torch.tensor([s.lane for s in slots])
         batch = collate([dataset[s.index] for s in slots])
         st = {k: v[lane_idx] for k, v in state.items()}
         st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
         inputs = model_inputs(batch, top_k, mask)
-        out, new_state, _ = model(inputs, st, execution=execution)
+        out, new_state, aux = model(inputs, st, execution=execution)
         rows_total += np.array(model.expert_rows)
+        if perception:
+            instances.extend(_instances(aux, len(slots)))
         for k, v in new_state.items():
             state[k][lane_idx] = v
         rec["index"].append(np.array([s.index for s in slots]))
@@ -57,7 +62,43 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
     order = np.argsort(result["index"], kind="stable")
     result = {k: v[order] for k, v in result.items()}
     result["expert_rows"] = rows_total
+    if perception:
+        result["instances"] = [instances[i] for i in order]
     return result
+
+
+def _instances(aux: dict, b: int) -> list[dict]:
+    """Every detection / map instance of a batch: BEV centres, polylines, labels, scores."""
+    det, map_ = aux["det"], aux["map"]
+    d_xy, d_lab, d_conf = det["anchor"][..., :2], det["logits"].argmax(-1), det["conf"]
+    m_pts = map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2)
+    m_lab, m_conf = map_["logits"].argmax(-1), map_["conf"]
+    return [{"det_xy": d_xy[i].numpy(), "det_label": d_lab[i].numpy(), "det_score": d_conf[i].numpy(),
+             "map_pts": m_pts[i].numpy(), "map_label": m_lab[i].numpy(), "map_score": m_conf[i].numpy()}
+            for i in range(b)]
+
+
+def perception_quality(instances: list[dict], dataset, indices, det_range: float) -> dict:
+    """Detection mAP (centre distance) and map mAP (Chamfer) over the frames ``indices``; boxes
+    (GT and predicted) count within ``det_range`` metres in x and y of the ego."""
+    from prismad.config import DET_CLASSES, MAP_CLASSES
+    from prismad.eval.perception_metrics import detection_map, map_map
+
+    det_frames, map_frames = [], []
+    for inst, idx in zip(instances, indices):
+        t = dataset.targets(int(idx))
+        valid = np.asarray(t["gt_labels"]) >= 0
+        gt_xy, gt_lab = np.asarray(t["gt_boxes"])[valid, :2], np.asarray(t["gt_labels"])[valid]
+        g_in = (np.abs(gt_xy) <= det_range).all(-1)
+        p_in = (np.abs(inst["det_xy"]) <= det_range).all(-1)
+        det_frames.append({"pred": inst["det_xy"][p_in], "pred_label": inst["det_label"][p_in],
+                           "pred_score": inst["det_score"][p_in], "gt": gt_xy[g_in], "gt_label": gt_lab[g_in]})
+        mvalid = np.asarray(t["gt_map_labels"]) >= 0
+        map_frames.append({"pred": inst["map_pts"], "pred_label": inst["map_label"], "pred_score": inst["map_score"],
+                           "gt": np.asarray(t["gt_map_polylines"])[mvalid],
+                           "gt_label": np.asarray(t["gt_map_labels"])[mvalid]})
+    return {"detection": {**detection_map(det_frames, len(DET_CLASSES), DET_CLASSES), "range_m": det_range},
+            "map": map_map(map_frames, len(MAP_CLASSES), MAP_CLASSES)}
 
 
 def ground_truth(dataset, indices) -> dict:

@@ -1,0 +1,107 @@
+"""Detection and online-mapping quality in brief: average precision by distance thresholds.
+
+- detection: nuScenes-style matching by BEV centre distance, per class, thresholds 0.5 / 1 / 2 /
+  4 m; mAP = mean over classes (with GT in the split) and thresholds;
+- map: MapTR-style matching by symmetric Chamfer distance between polylines (both resampled to
+  the same points), per class, thresholds 0.5 / 1.0 / 1.5 m.
+
+Predictions are matched greedily in order of decreasing score to the nearest unmatched GT of
+the same class within the threshold (one GT per prediction, one prediction per GT). AP is the
+area under the precision-recall curve with precision made monotone (all points, VOC 2010+).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+DET_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
+MAP_THRESHOLDS = (0.5, 1.0, 1.5)
+
+
+def average_precision(scores: np.ndarray, matched: np.ndarray, num_gt: int) -> float:
+    """AP of predictions with ``scores`` of which ``matched`` are true positives, ``num_gt`` GT."""
+    if num_gt == 0:
+        return float("nan")
+    if len(scores) == 0:
+        return 0.0
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    tp = np.asarray(matched, bool)[order].astype(np.float64)
+    ctp, cfp = np.cumsum(tp), np.cumsum(1.0 - tp)
+    recall = ctp / num_gt
+    precision = ctp / np.maximum(ctp + cfp, 1e-12)
+    # monotone envelope, then the area over the recall steps
+    mrec = np.concatenate([[0.0], recall])
+    mpre = np.concatenate([[0.0], precision])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    return float(np.sum((mrec[1:] - mrec[:-1]) * mpre[1:]))
+
+
+def _greedy_match(dist: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
+    """dist [P, G] -> true-positive flag per prediction (in the original order)."""
+    tp = np.zeros(dist.shape[0], bool)
+    if dist.shape[1] == 0:
+        return tp
+    taken = np.zeros(dist.shape[1], bool)
+    for p in np.argsort(-scores, kind="stable"):
+        d = np.where(taken, np.inf, dist[p])
+        g = int(np.argmin(d))
+        if d[g] <= threshold:
+            taken[g] = True
+            tp[p] = True
+    return tp
+
+
+def _mean_ap(frames: list[dict], num_classes: int, thresholds, distance) -> dict:
+    """frames: dicts with pred (geometry), pred_label, pred_score, gt, gt_label."""
+    per_class = {}
+    for c in range(num_classes):
+        num_gt = int(sum((f["gt_label"] == c).sum() for f in frames))
+        if num_gt == 0:
+            continue
+        aps = []
+        for t in thresholds:
+            all_scores, all_tp = [], []
+            for f in frames:
+                p, g = f["pred_label"] == c, f["gt_label"] == c
+                if not p.any():
+                    continue
+                scores = f["pred_score"][p]
+                tp = _greedy_match(distance(f["pred"][p], f["gt"][g]), scores, t)
+                all_scores.append(scores)
+                all_tp.append(tp)
+            scores = np.concatenate(all_scores) if all_scores else np.zeros(0)
+            tps = np.concatenate(all_tp) if all_tp else np.zeros(0, bool)
+            aps.append(average_precision(scores, tps, num_gt))
+        per_class[c] = {"ap": float(np.mean(aps)), "ap_by_threshold": [round(a, 4) for a in aps], "num_gt": num_gt}
+    m = float(np.mean([v["ap"] for v in per_class.values()])) if per_class else float("nan")
+    return {"map": round(m, 4), "thresholds_m": list(thresholds), "per_class": per_class}
+
+
+def centre_distance(pred_xy: np.ndarray, gt_xy: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(pred_xy[:, None, :2] - gt_xy[None, :, :2], axis=-1)
+
+
+def chamfer_distance(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """[P, N, 2] x [G, N', 2] -> [P, G] symmetric mean Chamfer distance (metres)."""
+    if len(pred) == 0 or len(gt) == 0:
+        return np.zeros((len(pred), len(gt)))
+    d = np.linalg.norm(pred[:, None, :, None] - gt[None, :, None], axis=-1)  # [P, G, N, N']
+    return 0.5 * (d.min(-1).mean(-1) + d.min(-2).mean(-1))
+
+
+def detection_map(frames: list[dict], num_classes: int, class_names=None) -> dict:
+    res = _mean_ap(frames, num_classes, DET_THRESHOLDS, centre_distance)
+    return _named(res, class_names)
+
+
+def map_map(frames: list[dict], num_classes: int, class_names=None) -> dict:
+    res = _mean_ap(frames, num_classes, MAP_THRESHOLDS, chamfer_distance)
+    return _named(res, class_names)
+
+
+def _named(res: dict, names) -> dict:
+    if names is not None:
+        res["per_class"] = {names[c]: {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
+                            for c, d in res["per_class"].items()}
+    return res
