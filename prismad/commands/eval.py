@@ -53,7 +53,7 @@ def evaluate(args) -> dict:
     }
     if args.baselines:
         result["constant_velocity"] = score_all_subsets(constant_velocity_plans(gt), gt)
-        train = open_split(args.data, "train", cfg, None)
+        train = open_split(args.data, "train", cfg, args.train_scenes)
         t = train.all_targets()
         blind = train_blind_planner(t["command"], t["ego_status"], t["gt_ego_future"], t["gt_ego_future_mask"])
         result["blind"] = score_all_subsets(blind_plans(blind, gt["command"], gt["ego_status"]), gt)
@@ -210,6 +210,8 @@ def register(sub) -> None:
     p.add_argument("--fusion", default="router", choices=("router", "uniform"),
                    help="router weights (as trained) or uniform weights over the top-K")
     p.add_argument("--baselines", action="store_true", help="add constant velocity, blind and stage-1 planners")
+    p.add_argument("--train-scenes", type=int,
+                   help="training scenes the blind baseline learns from (default: the whole train split)")
     p.add_argument("--stage1", help="stage-1 checkpoint for the single-planner baseline (default: ../stage1)")
     p.add_argument("--ablations", action="store_true", help="the expert / fusion / top-K ablation tables")
     p.add_argument("--gating-checkpoint", help="stage-3 checkpoint trained with --fusion gating, for the fusion table")
