@@ -103,9 +103,11 @@ def _run(args) -> int:
         if args.freeze_perception:
             trainer = _head_trainer(args, cfg, train_set, out, sc, init)
         else:
-            trainer = Trainer(cfg, train_set, out, sc, init_from=init if stage > 1 else None, val_fn=val_fn)
+            # stage 1 from --init: the weights that fit this config (e.g. another config's
+            # perception, without its ego-status layers), and that checkpoint's anchors
+            trainer = Trainer(cfg, train_set, out, sc, init_from=init, val_fn=val_fn)
         resumed = args.resume and trainer.try_resume()
-        if stage == 1 and not resumed and not args.freeze_perception:
+        if stage == 1 and not resumed and init is None:
             report["anchors"] = compute_anchors(trainer.model, train_set)
         t0 = time.time()
         result = trainer.fit()
@@ -134,7 +136,8 @@ def register(sub) -> None:
     p.add_argument("--data", default="synthetic", help="'synthetic', 'synthetic:CACHE_DIR' or 'nuscenes:ROOT[@v1.0-mini|@v1.0-trainval]'")
     p.add_argument("--stage", default="all", help="1, 2, 3 or all")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1})")
+    p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1}; stage 1: "
+                   "fresh, with k-means anchors, or the weights of --init that fit the config)")
     p.add_argument("--epochs", type=int, help="epochs per stage (default: the config's schedule)")
     p.add_argument("--lanes", type=int, help="batch size: scenes advanced in parallel (tiny: 32, else 8)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (paper 1e-4; tiny default 1e-3)")
