@@ -296,7 +296,8 @@ def ort_session_options(threads: int):
 
 
 def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print) -> tuple[Path, dict]:
-    """The ONNX export of ``checkpoint`` (reused when an earlier run exported the same weights)."""
+    """The ONNX export of ``checkpoint`` (reused when an earlier run exported the same weights
+    in the current form: a file without ``prismad.expert_gates`` predates the If per expert)."""
     from export.onnx_export import export_checkpoint
     from export.ort_planner import OrtPlanner
     from prismad.checkpoint import weights_hash
@@ -304,8 +305,9 @@ def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print) -
     digest = weights_hash(checkpoint)
     path = workdir / f"model_{digest[:12]}_{execution}.onnx"
     try:
-        OrtPlanner(path, weights_sha256=digest, execution=execution, cache=False)
-        return path, {"path": str(path), "export_s": None, "reused": True}
+        if "expert_gates" in OrtPlanner(path, weights_sha256=digest, execution=execution,
+                                        cache=False).metadata:
+            return path, {"path": str(path), "export_s": None, "reused": True}
     except (OSError, ValueError):
         pass
     log(f"exporting {execution} ONNX model to {path} ...")

@@ -4,7 +4,8 @@ run on cached perception outputs (perception excluded).
 :class:`PlanningHead` wraps a stage-3 :class:`~prismad.model.prismad.PrismAD` and calls the
 model's own parts (``partition``, ``_select_agents``, ``_expert_inputs``, ``router``,
 ``_run_experts``, ``select_command``) in the order of ``PrismAD.forward`` steps 2-6, so the
-experts run exactly as in the full model (sparse: each on the rows that activate it). Its
+experts run exactly as in the full model (sparse: each on the rows that activate it; in the
+dynamo ONNX export each inside an ``If``, see :mod:`export.onnx_export`). Its
 inputs are flat tensors (the perception outputs and state the head reads), so it can be
 exported to ONNX too and timed under ONNX Runtime.
 
@@ -30,7 +31,7 @@ HEAD_INPUTS = (
     "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
     "command", "ego_status", "top_k", "expert_mask",
 )
-HEAD_GRAPH_VERSION = 1  # bump when PlanningHead changes: cached exports are keyed by it
+HEAD_GRAPH_VERSION = 2  # bump when PlanningHead or its export changes: cached exports are keyed by it
 HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores",
                 "route_motion", "route_plan", "expert_active", "expert_rows")
 
@@ -46,47 +47,11 @@ class PlanningHead(nn.Module):
             raise ValueError("the planning head needs the stage-3 model (router on)")
         self.model = model
         self.execution = execution
-        self._rows: dict[int, torch.Tensor] = {}
-        self._handles: list = []
-
-    def attach(self) -> None:
-        """Count the rows each expert receives (forward attaches and removes by itself unless
-        attached beforehand, as for export: the full model's timing never pays for hooks)."""
-        if not self._handles:
-            self._handles = [ex.register_forward_hook(self._counter(e))
-                             for e, ex in enumerate(self.model.experts)]
-
-    def _counter(self, e: int):
-        def count(_module, _args, out):
-            # rows the expert produced = rows it received (a graph tensor in ONNX as well)
-            self._rows[e] = torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
-        return count
-
-    def remove_hooks(self) -> None:
-        for h in self._handles:
-            h.remove()
-        self._handles = []
 
     def forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
                 ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
-        own = not self._handles
-        if own:
-            self.attach()
-        try:
-            return self._forward(det_feature, det_embed, det_conf, det_anchor, det_logits,
-                                 det_slot, map_feature, map_embed, map_conf, ego_token,
-                                 agent_hist, agent_hist_mask, ego_hist, ego_hist_mask, command,
-                                 ego_status, top_k, expert_mask)
-        finally:
-            if own:
-                self.remove_hooks()
-
-    def _forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
-                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
-                 ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
         m = self.model
-        self._rows.clear()
         det = {"feature": det_feature, "embed": det_embed, "conf": det_conf,
                "anchor": det_anchor, "logits": det_logits, "slot": det_slot}
         map_ = {"feature": map_feature, "embed": map_embed, "conf": map_conf}
@@ -104,8 +69,10 @@ class PlanningHead(nn.Module):
         fused, _ = m._run_experts(expert_inputs, groups, executed, w_motion, w_plan,
                                   self.execution)
         plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
-        zero = torch.zeros((), dtype=torch.long, device=command.device)
-        rows = torch.stack([self._rows.get(e, zero) for e in range(len(m.experts))])
+        if m.exporting:  # graph tensors, counted inside each expert's sub-graph (its If)
+            rows = torch.stack(m.traced_expert_rows)
+        else:
+            rows = torch.tensor(m.expert_rows, dtype=torch.long, device=command.device)
         return (plan, plan_prob, fused["motion"], fused["motion_prob"], w_motion, w_plan,
                 executed, rows)
 
@@ -204,7 +171,9 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
     """The planning head to ONNX (dynamic batch; sparse or dense experts)."""
     import warnings
 
-    from export.onnx_export import _exporting
+    import onnx
+
+    from export.onnx_export import _exporting, label_expert_gates
 
     example = example_head_inputs(model)
     args = tuple(torch.from_numpy(example[k]) for k in HEAD_INPUTS)
@@ -215,9 +184,9 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
     tmp = out.with_name(out.name + ".tmp")
     for kind in ("dynamo", "legacy"):
         head = PlanningHead(model, execution).eval()
-        head.attach()
         try:
-            with _exporting(model), torch.no_grad(), warnings.catch_warnings():
+            with _exporting(model, cond_experts=kind == "dynamo"), torch.no_grad(), \
+                    warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 if kind == "dynamo":
                     b = torch.export.Dim("B", min=1, max=1 << 16)
@@ -225,7 +194,11 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
                         head, args, dynamo=True, dynamic_shapes=tuple({0: b} for _ in args),
                         input_names=list(HEAD_INPUTS), output_names=list(HEAD_OUTPUTS),
                         opset_version=opset, optimize=True, verbose=False)
-                    program.save(str(tmp))
+                    proto = program.model_proto
+                    gates = label_expert_gates(proto.graph)  # one If per expert (sparse)
+                    if execution == "sparse" and len(gates) != len(model.experts):
+                        raise RuntimeError(f"If nodes for experts {sorted(gates)}, expected one per expert")
+                    onnx.save(proto, str(tmp))
                 else:
                     axes = {n: {0: "B"} for n in list(HEAD_INPUTS) + list(HEAD_OUTPUTS[:-1])}
                     torch.onnx.export(head, args, str(tmp), dynamo=False,
@@ -238,14 +211,18 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
                     "fallback_errors": errors, **check}
         except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
             errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
-        finally:
-            head.remove_hooks()
     raise RuntimeError("planning-head ONNX export failed: " + " | ".join(errors))
 
 
 def _check_head_graph(path: Path, model, execution: str) -> dict:
     """ONNX Runtime vs PyTorch on a mixed-K batch, and a top-1 batch where geometry and intent
     get 0 rows (sparse); raises if the graph fails or disagrees."""
+    import onnx
+
+    from export.onnx_export import expert_of_node
+
+    graph = onnx.load(str(path)).graph
+    gates = sum(n.op_type == "If" and expert_of_node(n) is not None for n in graph.node)
     ort_head = OrtHead(path, 1)
     ex = example_head_inputs(model, 3)
     want = TorchHead(model, execution).run(ex)
@@ -263,4 +240,4 @@ def _check_head_graph(path: Path, model, execution: str) -> dict:
     expect = [3, 0, 0] if execution == "sparse" else [3, 3, 3]
     if rows != expect:
         raise RuntimeError(f"expert_rows {rows} on a top-1 batch of 3, expected {expect}")
-    return {"parity_max_abs_diff_plan": diff, "top1_expert_rows": rows}
+    return {"parity_max_abs_diff_plan": diff, "top1_expert_rows": rows, "expert_if_nodes": gates}

@@ -7,15 +7,21 @@ dynamic; the temporal state enters as ``state_*`` inputs and leaves as ``next_st
 
 Execution modes:
 
-- ``sparse`` (default): each expert runs on the rows that activate it only
-  (``NonZero -> Gather -> expert -> ScatterND/index_add``). An expert no row activates runs on
-  a 0-row tensor, which costs (almost) nothing; every op of the expert is checked to work with
-  0 rows under ONNX Runtime with all graph optimisations on (tests).
+- ``sparse`` (default): each expert runs on the rows that activate it only. With the dynamo
+  exporter every expert sits in an ``If`` (``torch.cond`` in the model) on "some row activates
+  it": the then-branch gathers the expert's rows (``NonZero -> Gather``), runs the expert and
+  adds its weighted outputs into the fused ones (``index_add``); the else-branch passes the
+  fused outputs through (4 ``Identity``). A skipped expert is one ``If`` node and its else-branch
+  instead of its whole sub-graph dispatched on 0-row tensors. The ``If`` nodes are named
+  ``expert_<name>_if`` and the nodes of their branches ``expert_<name>/then/...`` and
+  ``.../else/...``, with metadata ``prismad.expert`` (profiles map nodes to experts by it). The
+  legacy exporter cannot trace ``torch.cond``: its sparse graph runs skipped experts on 0-row
+  tensors (every op is checked to accept 0 rows under ONNX Runtime, all optimisations on).
 - ``dense``: every expert on every row, then weighted by the (exactly 0 for inactive) gates.
 
 Besides the interface outputs the graph has one extra output, ``expert_rows`` (int64 [3]): the
 rows each expert's sub-graph actually received in this call (counted from the expert's own
-output, so it shows skipping inside the graph). It is *not* part of
+output, inside its ``If`` branch: 0 from the else-branch, so it shows skipping inside the graph). It is *not* part of
 ``prismad.interface.output_specs`` (servers and KServe metadata ignore it); its name is listed
 in the metadata key ``prismad.extra_outputs``.
 
@@ -28,6 +34,8 @@ Metadata (``metadata_props``), all strings:
 ``prismad.input_conventions`` JSON: RGB uint8 0..255 (normalised inside), camera order,
                           command vocabulary, ego-status layout, units
 ``prismad.execution``     ``sparse`` or ``dense``
+``prismad.expert_gates``  how many experts sit in their own ``If`` (3 for a dynamo sparse
+                          export, 0 otherwise)
 ``prismad.weights_sha256`` sha256 of the checkpoint's weights file (the model id uses it)
 ``prismad.graph_sha256``  sha256 over the file's serialised content except the metadata
                           (graph with every weight, opsets, functions): tamper evidence
@@ -172,27 +180,17 @@ def _export_module(model, execution: str):
         def __init__(self):
             super().__init__()
             self.model = model
-            self._rows: dict[int, torch.Tensor] = {}
 
         def forward(self, *args):
-            self._rows.clear()
             inputs = dict(zip(in_names, args[: len(in_names)]))
             state = dict(zip(st_names, args[len(in_names):]))
             out, new_state, _ = self.model(inputs, state, execution=execution)
-            rows = torch.stack([self._rows[e] for e in range(len(self.model.experts))])
+            # rows each expert produced = rows it received, counted inside the graph (inside
+            # the expert's If in sparse mode), so ONNX reports what each sub-graph processed
+            rows = torch.stack(self.model.traced_expert_rows)
             return tuple(out[k] for k in out_names) + tuple(new_state[k] for k in st_names) + (rows,)
 
-    wrapper = PrismADGraph()
-
-    def hook(e):
-        def count(_module, _args, out):
-            # rows the expert produced = rows it received (a graph tensor: B and the row count
-            # are dynamic), so ONNX reports what each expert sub-graph really processed
-            wrapper._rows[e] = torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
-        return count
-
-    handles = [ex.register_forward_hook(hook(e)) for e, ex in enumerate(model.experts)]
-    return wrapper, handles
+    return PrismADGraph()
 
 
 def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
@@ -230,15 +228,17 @@ def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
 
 
 @contextmanager
-def _exporting(model):
-    was_exporting, was_training = model.exporting, model.training
-    model.exporting = True
+def _exporting(model, cond_experts: bool = False):
+    """Trace-friendly model for the duration of an export; ``cond_experts`` (the dynamo
+    exporter, sparse mode): each expert inside ``torch.cond``, an ONNX ``If`` per expert."""
+    saved = model.exporting, model.cond_experts, model.training
+    model.exporting, model.cond_experts = True, cond_experts
     model.eval()
     try:
         yield
     finally:
-        model.exporting = was_exporting
-        model.train(was_training)
+        model.exporting, model.cond_experts = saved[:2]
+        model.train(saved[2])
 
 
 def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):
@@ -254,9 +254,10 @@ def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: b
     errors = []
     order = {"auto": ("dynamo", "legacy"), "dynamo": ("dynamo",), "legacy": ("legacy",)}[exporter]
     for kind in order:
-        wrapper, handles = _export_module(model, execution)
+        wrapper = _export_module(model, execution)
         try:
-            with _exporting(model), torch.no_grad(), warnings.catch_warnings():
+            with _exporting(model, cond_experts=kind == "dynamo"), torch.no_grad(), \
+                    warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 if kind == "dynamo":
                     batch = torch.export.Dim("B", min=1, max=1 << 16)
@@ -275,9 +276,6 @@ def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: b
             return proto, kind, errors
         except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
             errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
-        finally:
-            for h in handles:
-                h.remove()
     raise RuntimeError("ONNX export failed: " + " | ".join(errors))
 
 
@@ -303,6 +301,11 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     proto, kind, fallback_errors = _to_onnx_proto(model, execution, int(opset), exporter, optimize)
     weights_sha256 = weights_sha256 or state_dict_sha256(model)
     _check_names(proto, cfg)
+    _strip_trace_metadata(proto.graph)
+    gates = label_expert_gates(proto.graph)
+    if kind == "dynamo" and execution == "sparse" and sorted(gates) != list(range(len(EXPERT_NAMES))):
+        raise RuntimeError(f"the sparse export has If nodes for experts {sorted(gates)}, "
+                           f"expected one per expert")
 
     import torch
 
@@ -317,9 +320,9 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "weights_sha256": weights_sha256,
         "model_id": f"prismad-{cfg.name}-{weights_sha256[:12]}",
         "exporter": kind,
+        "expert_gates": str(len(gates)),
         "torch_version": torch.__version__,
     }
-    _strip_trace_metadata(proto.graph)
     del proto.metadata_props[:]
     proto.producer_name = "prismad"
     proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
@@ -354,6 +357,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "graph_sha256": digest,
         "interface_version": INTERFACE_VERSION,
         "nodes": len(proto.graph.node),
+        "expert_if_nodes": len(gates),
     }
 
 
@@ -376,8 +380,51 @@ def _strip_trace_metadata(graph) -> None:
                 _strip_trace_metadata(g)
 
 
+EXPERT_META = META_PREFIX + "expert"
+
+
+def _expert_of_branch(graph) -> int | None:
+    """The expert whose weights a branch reads most (outer-scope names; the exporter shares
+    equal initializers, e.g. the zero biases of a fresh model, so a few may name another)."""
+    produced = {o for n in graph.node for o in n.output} | {i.name for i in graph.initializer}
+    outer = {name for n in graph.node for name in n.input if name and name not in produced}
+    counts = [sum(f"experts.{e}." in name for name in outer) for e in range(len(EXPERT_NAMES))]
+    best = max(counts)
+    return counts.index(best) if best and counts.count(best) == 1 else None
+
+
+def label_expert_gates(graph) -> dict[int, object]:
+    """Name each expert's ``If`` (``expert_<name>_if``) and every node of its branches
+    (``expert_<name>/then/<node>``, ``.../else/<node>``), and mark them all with the metadata
+    ``prismad.expert`` = the expert's index. The expert is the one whose weights the
+    then-branch reads. Node names become unique across the sub-graphs (the exporter repeats
+    some), so ONNX Runtime's profile names each kernel unambiguously. Returns {expert: If node}."""
+    gates = {}
+    for node in graph.node:
+        if node.op_type != "If":
+            continue
+        branches = {a.name: a.g for a in node.attribute if a.HasField("g")}
+        e = _expert_of_branch(branches["then_branch"])
+        if e is None or e in gates:
+            continue
+        gates[e] = node
+        prefix = f"expert_{EXPERT_NAMES[e]}"
+        node.name = prefix + "_if"
+        for attr, sub in branches.items():
+            for inner in sub.node:
+                inner.name = f"{prefix}/{attr.split('_')[0]}/{inner.name}"
+        for n in [node] + [n for sub in branches.values() for n in sub.node]:
+            entry = n.metadata_props.add()
+            entry.key, entry.value = EXPERT_META, str(e)
+    return gates
+
+
 def expert_of_node(node) -> int | None:
-    """Which expert (0, 1, 2) a node of the exported graph belongs to, from its module scope."""
+    """Which expert (0, 1, 2) a node of the exported graph belongs to: the ``prismad.expert``
+    mark of an expert's ``If`` and its branches, else the module scope (graphs without If)."""
+    for p in node.metadata_props:
+        if p.key == EXPERT_META:
+            return int(p.value)
     for p in node.metadata_props:
         if p.key == "pkg.torch.onnx.name_scopes":
             for e in range(3):

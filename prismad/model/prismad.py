@@ -40,7 +40,13 @@ class PrismAD(nn.Module):
         self.stage = 3
         self.fusion = "router"  # or "uniform": equal weights over the top-K (ablation)
         self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
+        # set with ``exporting`` by the dynamo exporter: each sparse expert inside torch.cond,
+        # which becomes an ONNX ``If`` (the legacy TorchScript exporter cannot trace it)
+        self.cond_experts = False
         self.expert_rows = [0, 0, 0]  # rows each expert processed in the last forward
+        # while exporting: the same as graph tensors (int64 scalars), counted from each
+        # expert's own output, so the exported graph reports what its sub-graphs processed
+        self.traced_expert_rows: list[torch.Tensor] = []
 
     # -- training hooks ------------------------------------------------------------------
     def perception_modules(self) -> list[nn.Module]:
@@ -195,10 +201,13 @@ class PrismAD(nn.Module):
                 "active_motion": active_m, "active_plan": active_p}
 
     def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution):
+        if self.exporting and self.cond_experts and execution == "sparse" and self.stage != 2:
+            return self._run_experts_cond(expert_inputs, groups, executed, w_motion, w_plan)
         b = executed.shape[0]
         fused = None
         per_expert = []
         rows_run = []
+        self.traced_expert_rows = []
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
             x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
@@ -215,6 +224,8 @@ class PrismAD(nn.Module):
                     continue
                 out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
                 contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
+            if self.exporting:
+                self.traced_expert_rows.append(_rows_of(out))
             per_expert.append(out)
             if fused is None:
                 fused = empty_fused(b, out)
@@ -223,6 +234,42 @@ class PrismAD(nn.Module):
         if not self.exporting:
             self.expert_rows = [int(r) for r in rows_run]
         return fused, per_expert
+
+    def _run_experts_cond(self, expert_inputs, groups, executed, w_motion, w_plan):
+        """The sparse path for the ONNX export, each expert inside ``torch.cond(any row
+        activates it)`` -> an ONNX ``If``. Then: the sparse path's gather -> expert ->
+        index_add into the fused outputs; else: the fused outputs unchanged. A skipped expert
+        is one node instead of its whole sub-graph dispatched on 0-row tensors. The experts
+        add in the same order as in :meth:`_run_experts`, so the sums are the same."""
+        b = executed.shape[0]
+        m_anchor, p_anchor = expert_inputs["motion_anchor"], expert_inputs["plan_anchor"]
+        # zeros shaped like the fused outputs: motion [B, A, M, S, 2], plan [B, C, M, S, 2]
+        fused = empty_fused(b, {"motion": m_anchor, "motion_score": m_anchor[..., 0, 0],
+                                "plan": p_anchor[None], "plan_score": p_anchor[None, ..., 0, 0]})
+        fused = tuple(fused[k] for k in FUSED_KEYS)
+        self.traced_expert_rows = []
+        for e, expert in enumerate(self.experts):
+            tokens, token_pos = groups[EXPERT_NAMES[e]]
+            x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
+            keys = tuple(x)
+            n = len(FUSED_KEYS)
+
+            def run(active, wm, wp, *flat, expert=expert, keys=keys):
+                fused_in, xs = flat[:n], dict(zip(keys, flat[n:]))
+                rows = active.nonzero().squeeze(1)
+                out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in xs.items()})
+                contrib = expert_contribution(out, wm[rows], wp[rows])
+                return tuple(f.index_add(0, rows, contrib[k]) for f, k in zip(fused_in, FUSED_KEYS)) + (_rows_of(out),)
+
+            def skip(active, wm, wp, *flat):
+                # cond branches may not return their inputs: copies (ONNX: Identity)
+                return tuple(f.clone() for f in flat[:n]) + (torch.zeros((), dtype=torch.long, device=active.device),)
+
+            active = executed[:, e]
+            *fused, rows = torch.cond(active.any(), run, skip,
+                                      (active, w_motion[:, e], w_plan[:, e], *fused, *(x[k] for k in keys)))
+            self.traced_expert_rows.append(rows)
+        return dict(zip(FUSED_KEYS, fused)), [None] * len(self.experts)
 
     def _run_base_planner(self, expert_inputs, groups):
         """Stage 1: one planner over every group (the ego token once, at the end)."""
@@ -300,6 +347,11 @@ class PrismAD(nn.Module):
         state = empty_state(self.cfg, batch, backend="torch")
         dev = self.plan_anchors.device
         return {k: v.to(dev) for k, v in state.items()}
+
+
+def _rows_of(out: dict) -> torch.Tensor:
+    """Rows an expert produced (= rows it received), as an int64 graph scalar."""
+    return torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
 
 
 def sanitize_state(state: dict, valid: torch.Tensor) -> dict:
