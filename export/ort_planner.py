@@ -20,7 +20,10 @@ that others need when threads are shared, so it is on only when the thread budge
 available CPUs (override with ``spin_wait``). The optimised graph is cached beside the model
 as ``<model>.opt-<ort version>-<cpu key>-<graph hash>.onnx`` (or in ``cache_dir``) and loaded
 on the next start without re-optimising; a sidecar JSON holds its sha256 so a damaged cache is
-rebuilt, never trusted.
+rebuilt, never trusted. A cache is published only once ONNX Runtime has loaded it back: its
+saved graphs can name a value in an expert's ``If`` branch like one of the enclosing graph
+(fusions such as ``GatherSliceToSplitFusion`` name outputs per graph, e.g. ``split_output``),
+which a reload refuses as not SSA; such names are made unique first (with the onnx package).
 """
 
 from __future__ import annotations
@@ -242,10 +245,91 @@ def _cache_ok(path: Path) -> bool:
         return False
 
 
+def _graph_names(graph) -> set[str]:
+    """Values a graph defines itself: inputs, initializers, node outputs."""
+    return ({i.name for i in graph.input} | {i.name for i in graph.initializer}
+            | {o for n in graph.node for o in n.output if o})
+
+
+def _rename_refs(graph, rename: dict[str, str]) -> None:
+    """Rename uses of values (in nested graphs too, unless a nested graph defines them)."""
+    for n in graph.node:
+        n.input[:] = [rename.get(i, i) for i in n.input]
+        for a in n.attribute:
+            for g in ([a.g] if a.HasField("g") else []) + list(a.graphs):
+                inner = {k: v for k, v in rename.items() if k not in _graph_names(g)}
+                if inner:
+                    _rename_refs(g, inner)
+    for v in list(graph.output):
+        v.name = rename.get(v.name, v.name)
+
+
+def unshadow_subgraphs(graph, outer: frozenset = frozenset(), taken: set | None = None) -> int:
+    """Give every value a sub-graph defines that an enclosing scope defines too a fresh name
+    (ONNX wants names unique across nested scopes); returns how many were renamed."""
+    taken = set() if taken is None else taken
+    here = _graph_names(graph)
+    taken |= here
+    renamed = 0
+    clash = here & outer
+    if clash:
+        rename = {}
+        for name in sorted(clash):
+            i = 1
+            while f"{name}__{i}" in taken:
+                i += 1
+            rename[name] = f"{name}__{i}"
+            taken.add(rename[name])
+        for v in list(graph.input) + list(graph.value_info):
+            v.name = rename.get(v.name, v.name)
+        for t in graph.initializer:
+            t.name = rename.get(t.name, t.name)
+        for n in graph.node:
+            n.output[:] = [rename.get(o, o) for o in n.output]
+        _rename_refs(graph, rename)
+        renamed += len(rename)
+        here = _graph_names(graph)
+    for n in graph.node:
+        for a in n.attribute:
+            for g in ([a.g] if a.HasField("g") else []) + list(a.graphs):
+                renamed += unshadow_subgraphs(g, outer | here, taken)
+    return renamed
+
+
+def _loads(path: Path) -> bool:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.log_severity_level = 4
+    try:
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        return True
+    except Exception:  # noqa: BLE001 - ORT raises its own types
+        return False
+
+
+def _loadable_cache(tmp: Path) -> bool:
+    """Whether ONNX Runtime loads its own saved graph back, after renaming shadowed values."""
+    if _loads(tmp):
+        return True
+    try:
+        import onnx
+    except ImportError:
+        return False
+    model = onnx.load(str(tmp))
+    if not unshadow_subgraphs(model.graph):
+        return False
+    onnx.save(model, str(tmp))
+    return _loads(tmp)
+
+
 def _publish_cache(tmp: Path, final: Path) -> None:
     import onnxruntime as ort
 
     try:
+        if not _loadable_cache(tmp):
+            raise OSError("ONNX Runtime cannot load its saved graph back")
         digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
         side_tmp = tmp.with_name(tmp.name + ".json")
         side_tmp.write_text(json.dumps({"sha256": digest, "onnxruntime": ort.__version__,
