@@ -18,7 +18,7 @@ import onnx  # noqa: E402
 from export.onnx_export import export_checkpoint, graph_digest, read_metadata  # noqa: E402
 from export.ort_planner import OrtPlanner  # noqa: E402
 from prismad.checkpoint import save_checkpoint, weights_hash  # noqa: E402
-from prismad.config import ModelConfig, get_config  # noqa: E402
+from prismad.config import EXPERT_NAMES, ModelConfig, get_config  # noqa: E402
 from prismad.interface import INTERFACE_VERSION, input_names, output_names  # noqa: E402
 from prismad.planner import TorchPlanner  # noqa: E402
 from tests.conftest import make_inputs  # noqa: E402
@@ -332,41 +332,81 @@ def test_cli_export(xs_checkpoint, tmp_path):
         args.func(args)
 
 
-def test_profile_shows_idle_experts_on_zero_rows(exported, xs_cfg, tmp_path):
-    """ONNX Runtime's own profile (all optimisations on): on a top-1 batch every kernel of
-    the geometry and intent experts produced tensors with 0 rows, the interaction expert's did not."""
-    import onnxruntime as ort
-
+def test_sparse_graph_has_one_if_per_expert(exported):
+    """Each expert's whole sub-graph is the then-branch of its own If; the else-branch only
+    passes the fused outputs through; no node outside the If nodes reads an expert's weights.
+    The dense graph has no If."""
     from export.onnx_export import expert_of_node
 
     model = onnx.load(exported["sparse"]["path"])
-    owner = {n.name: expert_of_node(n) for n in model.graph.node}
-    assert {1, 2} <= set(owner.values())
+    gates = {expert_of_node(n): n for n in model.graph.node if n.op_type == "If"}
+    assert sorted(gates) == [0, 1, 2]
+    assert [gates[e].name for e in range(3)] == [f"expert_{n}_if" for n in EXPERT_NAMES]
+    assert exported["sparse"]["expert_if_nodes"] == 3
+    assert read_metadata(open(exported["sparse"]["path"], "rb").read())["prismad.expert_gates"] == "3"
+    sizes = set()
+    for e, gate in gates.items():
+        branches = {a.name: a.g for a in gate.attribute}
+        then, other = branches["then_branch"], branches["else_branch"]
+        sizes.add(len(then.node))
+        outer = {i for n in then.node for i in n.input} - {o for n in then.node for o in n.output}
+        assert any(f"experts.{e}." in name for name in outer), f"expert {e}'s If reads no weights of it"
+        assert {n.op_type for n in other.node} <= {"Identity", "Constant"}
+        assert len(then.output) == len(other.output) == 5  # 4 fused outputs + the row count
+    assert len(sizes) == 1 and sizes.pop() > 100  # the same, whole expert in each then-branch
+    for n in model.graph.node:
+        if n.op_type != "If":
+            assert expert_of_node(n) is None and not any("experts." in i for i in n.input), n.name
+    dense = onnx.load(exported["dense"]["path"])
+    assert not [n for n in dense.graph.node if n.op_type == "If"]
+    assert exported["dense"]["expert_if_nodes"] == 0
+
+
+def _kernels(path, feeds, tmp_path) -> list[dict]:
+    """ONNX Runtime's profile of one call (all optimisations on, 1 thread): its kernel events."""
+    import onnxruntime as ort
+
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.enable_profiling = True
     so.profile_file_prefix = str(tmp_path / "prof")
     so.intra_op_num_threads = 1
-    sess = ort.InferenceSession(exported["sparse"]["path"], so)
-    inputs = np_batch(xs_cfg, 3, seed=6, top_k=[1, 1, 1])
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    sess.run(None, feeds)
+    events = json.loads(open(sess.end_profiling()).read())
+    return [ev for ev in events if ev.get("cat") == "Node" and ev["name"].endswith("_kernel_time")]
+
+
+def test_profile_skipped_experts_never_run(exported, xs_cfg, tmp_path):
+    """ONNX Runtime's own profile: on a top-1 batch no kernel of the geometry or intent
+    expert runs (their If takes the else-branch: a few Identity copies), the interaction
+    expert's run on real rows; at top-3 all three then-branches run the same kernels."""
+    path = exported["sparse"]["path"]
     state = {"state_" + k: v for k, v in OrtPlanner.initial_state(
         type("P", (), {"cfg": xs_cfg})(), 3).items()}
-    sess.run(None, dict(inputs, **state))
-    events = json.loads(open(sess.end_profiling()).read())
-    rows = {0: [], 1: [], 2: []}
-    for ev in events:
-        if ev.get("cat") != "Node" or not ev["name"].endswith("_kernel_time"):
-            continue
-        e = owner.get(ev["name"][: -len("_kernel_time")])
-        if e is None:
-            continue
-        for out in ev["args"].get("output_type_shape", []):
-            shape = next(iter(out.values()))
-            if len(shape) >= 2:  # activations, not scalars or 1-d shape tensors
-                rows[e].append(shape[0])
-    assert rows[1] and rows[2] and rows[0]
-    matmul_like = [r for r in rows[0] if r]
-    assert matmul_like, "the interaction expert ran on real rows"
-    # Each idle expert ran kernels, and the per-row activations they produced were empty.
-    for e in (1, 2):
-        assert 0 in rows[e]
+    runs = {}
+    for k in (1, 3):
+        feeds = dict(np_batch(xs_cfg, 3, seed=6, top_k=[k] * 3), **state)
+        kernels = _kernels(path, feeds, tmp_path)
+        count = {(e, b): 0 for e in EXPERT_NAMES for b in ("then", "else")}
+        rows = []
+        for ev in kernels:
+            parts = ev["name"].split("/")
+            if len(parts) > 2 and parts[0].startswith("expert_"):
+                count[(parts[0][len("expert_"):], parts[1])] += 1
+                if parts[:2] == ["expert_interaction", "then"]:
+                    rows += [next(iter(o.values()))[0] for o in ev["args"].get("output_type_shape", [])
+                             if len(next(iter(o.values()))) >= 3]
+        runs[k] = (len(kernels), count, rows)
+    total1, top1, rows1 = runs[1]
+    total3, top3, _ = runs[3]
+    n_expert = top1[("interaction", "then")]
+    assert n_expert > 100 and top1[("interaction", "else")] == 0
+    assert 3 in rows1, "the interaction expert ran on the batch's rows"
+    for e in ("geometry", "intent"):
+        assert top1[(e, "then")] == 0, f"{e}: a kernel of the skipped expert ran"
+        assert 0 < top1[(e, "else")] <= 5
+        assert top3[(e, "then")] == n_expert and top3[(e, "else")] == 0
+    # and in all: top-1 ran at least two experts' kernels fewer than top-3 (some fused kernels
+    # inside the branches carry ONNX Runtime's own names, so count them as well)
+    assert total1 + 2 * (n_expert - 5) <= total3
