@@ -80,7 +80,7 @@ def test_head_loss_equals_the_full_models_planner_loss(xs_set, stage1_ckpt):
 def test_head_training_changes_only_the_planners(xs_set, stage1_ckpt, tmp_path, stage):
     sc = StageConfig(stage=stage, epochs=4, lr=3e-3, warmup_steps=1, freeze_perception=True)
     trainer = HeadTrainer(get_config("xs"), xs_set, tmp_path, sc, init_from=stage1_ckpt,
-                          cache_name="xs", batch_size=16, cache_root=tmp_path / "pc", progress=False)
+                          batch_size=16, cache_root=tmp_path / "pc", progress=False)
     before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     h0 = perception_hash(trainer.model)
     report = trainer.fit()
@@ -93,13 +93,29 @@ def test_head_training_changes_only_the_planners(xs_set, stage1_ckpt, tmp_path, 
     saved = load_state_dict(tmp_path / f"stage{stage}")
     assert all(torch.equal(saved[k], after[k]) for k in changed)
     # the cache was written once and is found again for the same perception weights
-    files = list((tmp_path / "pc").glob("xs-*.pt"))
+    files = list((tmp_path / "pc").glob("perception-*.pt"))
     assert len(files) == 1
-    again = load_or_build_cache(trainer.model, xs_set, "xs", tmp_path / "pc", progress=False)
+    again = load_or_build_cache(trainer.model, xs_set, tmp_path / "pc", progress=False)
     assert torch.equal(again["det_feature"], trainer.cache["det_feature"])
 
 
 def test_head_trainer_refuses_unfrozen_stages(xs_set, stage1_ckpt, tmp_path):
     with pytest.raises(ValueError, match="frozen perception"):
         HeadTrainer(get_config("xs"), xs_set, tmp_path, StageConfig(stage=2), init_from=stage1_ckpt,
-                    cache_name="xs", cache_root=tmp_path / "pc", progress=False)
+                    cache_root=tmp_path / "pc", progress=False)
+
+
+def test_train_cli_freeze_perception(xs_set, stage1_ckpt, tmp_path, capsys):
+    from prismad.cli import main
+
+    data = f"synthetic:{tmp_path / 'data'}"
+    base = ["train", "--config", "xs", "--data", data, "--num-scenes", "1", "--freeze-perception"]
+    assert main(base + ["--stage", "1", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "give --init" in err and "\n" not in err
+    rc = main(base + ["--stage", "2", "--init", str(stage1_ckpt), "--out", str(tmp_path / "b"),
+                      "--epochs", "1", "--batch-size", "8", "--val-scenes", "1"])
+    assert rc == 0
+    assert (tmp_path / "b" / "stage2" / "model.safetensors").is_file()
+    # the perception cache sits beside the dataset's cache
+    assert list((tmp_path / "data").rglob("perception-*.pt"))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 
@@ -41,11 +40,6 @@ def compute_anchors(model, dataset) -> dict:
         for c in range(cfg.num_det_classes)))}
 
 
-def _data_name(data: str) -> str:
-    """A file-name-safe name of a --data argument (for the perception cache)."""
-    return re.sub(r"[^A-Za-z0-9]+", "_", data).strip("_")[-60:] or "data"
-
-
 def _head_trainer(args, cfg, train_set, out, sc, init):
     """A trainer over cached perception outputs, with validation on cached val perception."""
     from prismad.cli import UserError
@@ -58,12 +52,10 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
         if not any(k.startswith("base_planner.") for k in load_state_dict(init)):
             raise UserError(f"{init}: not a stage-1 checkpoint (no base planner)")
         cfg = read_config(init)
-    name = _data_name(args.data)
-    trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, cache_name=f"{name}-train",
-                          batch_size=args.batch_size)
+    trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size)
     if args.val_scenes:
         val_set = open_split(args.data, "val", cfg, args.val_scenes)
-        trainer.val_fn = head_val_callback(trainer.model, val_set, f"{name}-val")
+        trainer.val_fn = head_val_callback(trainer.model, val_set)
     return trainer
 
 
@@ -78,6 +70,8 @@ def _run(args) -> int:
     if args.stage not in ("1", "2", "3", "all"):
         raise UserError("--stage must be 1, 2, 3 or all")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
+    if args.freeze_perception and stages[0] == 1 and not args.init:
+        raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
     defaults = TINY_DEFAULTS if cfg.name in ("tiny", "xs") else {"lr": 1e-4, "epochs": (24, 24, 5)}
     lr = args.lr if args.lr is not None else defaults["lr"]
     lanes = args.lanes or defaults.get("lanes", 8)
@@ -94,8 +88,6 @@ def _run(args) -> int:
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
                          freeze_perception=args.freeze_perception)
-        if stage == 1 and args.freeze_perception and init is None:
-            raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
         if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():

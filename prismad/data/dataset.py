@@ -262,6 +262,7 @@ class CachedWorldDataset(_SequenceDataset):
         if not meta_path.is_file():
             raise FileNotFoundError(meta_path)
         self.meta = json.loads(meta_path.read_text())
+        self.cache_dir = d  # derived caches (e.g. the perception cache of a frozen model) go here too
         if self.meta.get("version") != CACHE_VERSION:
             raise ValueError(f"{d}: cache version {self.meta.get('version')}, expected {CACHE_VERSION}")
         self.num_scenes = int(self.meta["num_scenes"])

@@ -42,6 +42,7 @@ TARGET_KEYS = (
     "gt_agent_future", "gt_agent_future_mask", "gt_boxes", "gt_labels",
 )
 CACHE_FORMAT = 1
+DEFAULT_CACHE_ROOT = Path("cache") / "perception"  # for datasets without a cache directory
 
 
 def perception_hash(model) -> str:
@@ -95,12 +96,14 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
     return store
 
 
-def load_or_build_cache(model, dataset, name: str, cache_root: str | Path = "cache/perception",
-                        lanes: int = 32, progress: bool = True) -> dict[str, torch.Tensor]:
-    """The perception cache of ``dataset`` (named ``name``, e.g. ``synthetic-train-160``) for
-    the model's perception weights: loaded when it exists, built and saved otherwise."""
+def load_or_build_cache(model, dataset, cache_root: str | Path | None = None, lanes: int = 32,
+                        progress: bool = True) -> dict[str, torch.Tensor]:
+    """The perception cache of ``dataset`` for the model's perception weights: loaded when it
+    exists, built and saved otherwise. It lives beside the dataset's own cache (or in
+    ``cache_root``, default ``cache/perception``), named by the weights' hash."""
     key = perception_hash(model)[:16]
-    path = Path(cache_root) / f"{name}-{len(dataset)}-{key}.pt"
+    root = cache_root or getattr(dataset, "cache_dir", None) or DEFAULT_CACHE_ROOT
+    path = Path(root) / f"perception-{len(dataset)}-{key}.pt"
     if path.is_file():
         cache = torch.load(path, map_location="cpu", weights_only=True)
         if len(cache["command"]) == len(dataset):
@@ -149,11 +152,11 @@ def head_plans(model, cache: dict, top_k: int = 3, batch_size: int = 256) -> np.
     return np.concatenate(plans)
 
 
-def head_val_callback(model, dataset, name: str, progress: bool = True):
+def head_val_callback(model, dataset, progress: bool = True):
     """model -> val L2/collision from the cached val perception (same weights as ``model``'s)."""
     from prismad.eval.evaluate import ground_truth, score
 
-    cache = load_or_build_cache(model, dataset, name, progress=progress)
+    cache = load_or_build_cache(model, dataset, progress=progress)
     gt = ground_truth(dataset, np.arange(len(dataset)))
 
     def run(m) -> dict:
@@ -166,15 +169,14 @@ def head_val_callback(model, dataset, name: str, progress: bool = True):
 class HeadTrainer(Trainer):
     """:class:`Trainer` over shuffled cached frames; the planner(s) or the router train."""
 
-    def __init__(self, *args, cache_name: str, batch_size: int = 64, cache_root: str | Path = "cache/perception",
-                 **kw):
+    def __init__(self, *args, batch_size: int = 64, cache_root: str | Path | None = None, **kw):
         self.batch_size = batch_size
         super().__init__(*args, **kw)
         if self.world > 1:
             raise ValueError("--freeze-perception trains on one process (it is fast enough)")
         if self.sc.stage in (1, 2) and not self.sc.freeze_perception:
             raise ValueError("HeadTrainer trains stages 1-2 only with frozen perception")
-        self.cache = load_or_build_cache(self.model, self.data, cache_name, cache_root, progress=self.progress)
+        self.cache = load_or_build_cache(self.model, self.data, cache_root, progress=self.progress)
 
     def epoch_schedule(self, epoch: int) -> list:
         n = len(self.cache["command"])
