@@ -72,7 +72,7 @@ def bev_figure(frame: dict, outputs: dict, path: str | Path, title: str = "") ->
     bar.bar(x - 0.2, outputs["route_motion"], 0.4, color=_EXPERT_COLOURS, alpha=0.55, label="motion")
     bar.bar(x + 0.2, outputs["route_plan"], 0.4, color=_EXPERT_COLOURS, label="planning")
     bar.set_xticks(x)
-    bar.set_xticklabels([n[:5] for n in EXPERT_NAMES], fontsize=8)
+    bar.set_xticklabels(list(EXPERT_NAMES), fontsize=7, rotation=15)
     bar.set_ylim(0, 1)
     bar.set_title("expert weights\n(light: motion, dark: plan)", fontsize=8)
     path = Path(path)
