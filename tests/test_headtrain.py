@@ -119,3 +119,22 @@ def test_train_cli_freeze_perception(xs_set, stage1_ckpt, tmp_path, capsys):
     assert (tmp_path / "b" / "stage2" / "model.safetensors").is_file()
     # the perception cache sits beside the dataset's cache
     assert list((tmp_path / "data").rglob("perception-*.pt"))
+
+
+def test_head_training_resumes_exactly(xs_set, stage1_ckpt, tmp_path):
+    def trainer(out, max_steps):
+        sc = StageConfig(stage=2, epochs=2, lr=2e-3, warmup_steps=1, freeze_perception=True,
+                         max_steps=max_steps, checkpoint_every=1000)
+        return HeadTrainer(get_config("xs"), xs_set, out, sc, init_from=stage1_ckpt, batch_size=16,
+                           cache_root=tmp_path / "pc", progress=False)
+
+    full = trainer(tmp_path / "full", 7)
+    full.fit()  # 5 steps per epoch: the resumed run crosses an epoch boundary
+    cut = trainer(tmp_path / "cut", 3)
+    cut.fit()
+    resumed = trainer(tmp_path / "cut", 7)
+    assert resumed.try_resume() and resumed.step == 3
+    resumed.fit()
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
