@@ -26,7 +26,7 @@ from tqdm import tqdm
 from prismad.model.fusion import select_command
 from prismad.model.prismad import sanitize_state
 from prismad.train.lanes import lane_schedule
-from prismad.train.losses import detection_loss, weighted_total
+from prismad.train.losses import detection_loss
 from prismad.train.trainer import Trainer, collate, model_inputs, planner_terms
 
 # What the planning step reads from perception, per frame.
@@ -190,13 +190,4 @@ class HeadTrainer(Trainer):
         for module in self.model.perception_modules():
             module.eval()
         top_k = self.sc.train_top_k if self.sc.stage == 3 else 3
-        terms = head_terms(self.model, frames, self.sc.stage, top_k)
-        loss = weighted_total(terms)
-        for g in self.optimizer.param_groups:
-            g["lr"] = self._lr()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.sc.grad_clip)
-        self.optimizer.step()
-        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
-                **{k: float(v.detach()) for k, v in terms.items()}}
+        return self.optimise(head_terms(self.model, frames, self.sc.stage, top_k))

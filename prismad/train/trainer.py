@@ -236,7 +236,13 @@ class Trainer:
         self.model.train()
         fwd = self.ddp if self.ddp is not None else self.model
         out, new_state, aux = fwd(inputs, state)
-        terms = stage_losses(self.model, out, aux, batch, self.sc.stage)
+        logs = self.optimise(stage_losses(self.model, out, aux, batch, self.sc.stage))
+        for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
+            self.lane_state[k][lanes] = v.detach()
+        return logs
+
+    def optimise(self, terms: dict) -> dict:
+        """One AdamW step on the weighted loss terms (scheduled LR, clipped gradients); the logs."""
         loss = weighted_total(terms)
         for g in self.optimizer.param_groups:
             g["lr"] = self._lr()
@@ -244,8 +250,6 @@ class Trainer:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.sc.grad_clip)
         self.optimizer.step()
-        for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
-            self.lane_state[k][lanes] = v.detach()
         return {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
                 **{k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in terms.items()}}
 
