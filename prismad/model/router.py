@@ -68,19 +68,21 @@ def top_k_active(logits: torch.Tensor, top_k: torch.Tensor, expert_mask: torch.T
     experts among geometry and intent; a tie goes to the earlier expert. K is clamped to the
     number of allowed experts.
     """
-    first = torch.tensor([True, False, False], device=expert_mask.device)
-    allowed = expert_mask | first  # interaction is always allowed (checked beforehand)
-    k_eff = torch.minimum(top_k, allowed.sum(1))
-    n_others = (k_eff - 1)[:, None]  # how many of geometry/intent to add
-    zg, zi = logits[:, GEOMETRY], logits[:, INTENT]
-    geo_first = zg >= zi  # tie-break: geometry (earlier) wins
-    rank_geo = (~geo_first & allowed[:, INTENT]).long()
-    rank_int = (geo_first & allowed[:, GEOMETRY]).long()
-    ranks = torch.stack([torch.zeros_like(rank_geo), rank_geo, rank_int], 1)
-    return allowed & ((ranks < n_others) | first)
+    # (written for few exported ops: the head-independent parts are shared by both heads'
+    # calls in the exported graph, and geometry and intent are decided together, as [B, 2])
+    allowed = expert_mask | _FIRST.to(expert_mask.device)  # interaction always allowed (checked beforehand)
+    n_others = torch.minimum(top_k[:, None], allowed.sum(1, keepdim=True)) - 1  # [B, 1]: 0, 1 or 2
+    geo_first = logits[:, GEOMETRY:GEOMETRY + 1] >= logits[:, INTENT:INTENT + 1]  # tie: geometry
+    # [geometry, intent]: an allowed rival ranks above it (its rank among the two, 0 or 1)
+    beaten = (geo_first == _BEATEN_IF_GEO_FIRST.to(geo_first.device)) & allowed[:, [INTENT, GEOMETRY]]
+    others = allowed[:, GEOMETRY:] & (beaten.long() < n_others)  # its rank among the others < K - 1
+    return torch.cat([allowed[:, :GEOMETRY], others], 1)
 
 
 def gate(logits: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """Softmax over the active experts; inactive weights are exactly 0 (Eq. 9)."""
-    masked = torch.where(active, logits, torch.full_like(logits, float("-inf")))
-    return masked.softmax(-1)
+    return torch.where(active, logits, float("-inf")).softmax(-1)
+
+
+_FIRST = torch.tensor([True, False, False])
+_BEATEN_IF_GEO_FIRST = torch.tensor([[False, True]])  # geometry is beaten iff not geo_first
