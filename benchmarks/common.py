@@ -297,16 +297,18 @@ def ort_session_options(threads: int):
 
 def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print) -> tuple[Path, dict]:
     """The ONNX export of ``checkpoint`` (reused when an earlier run exported the same weights
-    in the current form: a file without ``prismad.expert_gates`` predates the If per expert)."""
-    from export.onnx_export import export_checkpoint
+    in the current form: ``prismad.expert_gates`` says how many experts sit in an If, 2 in a
+    sparse export since the interaction expert runs in the main graph, 3 before that)."""
+    from export.onnx_export import GATED_EXPERTS, export_checkpoint
     from export.ort_planner import OrtPlanner
     from prismad.checkpoint import weights_hash
 
     digest = weights_hash(checkpoint)
     path = workdir / f"model_{digest[:12]}_{execution}.onnx"
+    gates = str(len(GATED_EXPERTS)) if execution == "sparse" else "0"
     try:
-        if "expert_gates" in OrtPlanner(path, weights_sha256=digest, execution=execution,
-                                        cache=False).metadata:
+        if OrtPlanner(path, weights_sha256=digest, execution=execution,
+                      cache=False).metadata.get("expert_gates") == gates:
             return path, {"path": str(path), "export_s": None, "reused": True}
     except (OSError, ValueError):
         pass

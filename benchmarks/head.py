@@ -5,7 +5,7 @@ run on cached perception outputs (perception excluded).
 model's own parts (``partition``, ``_select_agents``, ``_expert_inputs``, ``router``,
 ``_run_experts``, ``select_command``) in the order of ``PrismAD.forward`` steps 2-6, so the
 experts run exactly as in the full model (sparse: each on the rows that activate it; in the
-dynamo ONNX export each inside an ``If``, see :mod:`export.onnx_export`). Its
+dynamo ONNX export geometry and intent each inside an ``If``, see :mod:`export.onnx_export`). Its
 inputs are flat tensors (the perception outputs and state the head reads), so it can be
 exported to ONNX too and timed under ONNX Runtime.
 
@@ -31,7 +31,7 @@ HEAD_INPUTS = (
     "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
     "command", "ego_status", "top_k", "expert_mask",
 )
-HEAD_GRAPH_VERSION = 2  # bump when PlanningHead or its export changes: cached exports are keyed by it
+HEAD_GRAPH_VERSION = 3  # bump when PlanningHead or its export changes: cached exports are keyed by it
 HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores",
                 "route_motion", "route_plan", "expert_active", "expert_rows")
 
@@ -173,7 +173,7 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
 
     import onnx
 
-    from export.onnx_export import _exporting, label_expert_gates
+    from export.onnx_export import GATED_EXPERTS, _exporting, label_expert_gates
 
     example = example_head_inputs(model)
     args = tuple(torch.from_numpy(example[k]) for k in HEAD_INPUTS)
@@ -195,9 +195,9 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
                         input_names=list(HEAD_INPUTS), output_names=list(HEAD_OUTPUTS),
                         opset_version=opset, optimize=True, verbose=False)
                     proto = program.model_proto
-                    gates = label_expert_gates(proto.graph)  # one If per expert (sparse)
-                    if execution == "sparse" and len(gates) != len(model.experts):
-                        raise RuntimeError(f"If nodes for experts {sorted(gates)}, expected one per expert")
+                    gates = label_expert_gates(proto.graph)  # geometry and intent (sparse)
+                    if execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
+                        raise RuntimeError(f"If nodes for experts {sorted(gates)}, expected {list(GATED_EXPERTS)}")
                     onnx.save(proto, str(tmp))
                 else:
                     axes = {n: {0: "B"} for n in list(HEAD_INPUTS) + list(HEAD_OUTPUTS[:-1])}

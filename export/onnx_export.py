@@ -7,12 +7,14 @@ dynamic; the temporal state enters as ``state_*`` inputs and leaves as ``next_st
 
 Execution modes:
 
-- ``sparse`` (default): each expert runs on the rows that activate it only. With the dynamo
-  exporter every expert sits in an ``If`` (``torch.cond`` in the model) on "some row activates
-  it": the then-branch gathers the expert's rows (``NonZero -> Gather``), runs the expert and
-  adds its weighted outputs into the fused ones (``index_add``); the else-branch passes the
-  fused outputs through (4 ``Identity``). A skipped expert is one ``If`` node and its else-branch
-  instead of its whole sub-graph dispatched on 0-row tensors. The ``If`` nodes are named
+- ``sparse`` (default): each expert runs on the rows that activate it only. The interaction
+  expert is active on every row (DESIGN §1), so it runs in the main graph on all rows, and its
+  weighted outputs start the fused ones. With the dynamo exporter geometry and intent each sit
+  in an ``If`` (``torch.cond`` in the model) on "some row activates it": the then-branch gathers
+  the expert's rows (``NonZero -> Gather``), runs the expert and adds its weighted outputs into
+  the fused ones (``index_add``); the else-branch passes the fused outputs through (4
+  ``Identity``). A skipped expert is one ``If`` node and its else-branch instead of its whole
+  sub-graph dispatched on 0-row tensors. The ``If`` nodes are named
   ``expert_<name>_if`` and the nodes of their branches ``expert_<name>/then/...`` and
   ``.../else/...``, with metadata ``prismad.expert`` (profiles map nodes to experts by it). The
   legacy exporter cannot trace ``torch.cond``: its sparse graph runs skipped experts on 0-row
@@ -21,7 +23,8 @@ Execution modes:
 
 Besides the interface outputs the graph has one extra output, ``expert_rows`` (int64 [3]): the
 rows each expert's sub-graph actually received in this call (counted from the expert's own
-output, inside its ``If`` branch: 0 from the else-branch, so it shows skipping inside the graph). It is *not* part of
+output, inside its ``If`` branch: 0 from the else-branch, so it shows skipping inside the
+graph; the interaction expert's is the batch size). It is *not* part of
 ``prismad.interface.output_specs`` (servers and KServe metadata ignore it); its name is listed
 in the metadata key ``prismad.extra_outputs``.
 
@@ -34,8 +37,8 @@ Metadata (``metadata_props``), all strings:
 ``prismad.input_conventions`` JSON: RGB uint8 0..255 (normalised inside), camera order,
                           command vocabulary, ego-status layout, units
 ``prismad.execution``     ``sparse`` or ``dense``
-``prismad.expert_gates``  how many experts sit in their own ``If`` (3 for a dynamo sparse
-                          export, 0 otherwise)
+``prismad.expert_gates``  how many experts sit in their own ``If`` (2, geometry and intent,
+                          for a dynamo sparse export; 0 otherwise)
 ``prismad.weights_sha256`` sha256 of the checkpoint's weights file (the model id uses it)
 ``prismad.graph_sha256``  sha256 over the file's serialised content except the metadata
                           (graph with every weight, opsets, functions): tamper evidence
@@ -230,7 +233,7 @@ def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
 @contextmanager
 def _exporting(model, cond_experts: bool = False):
     """Trace-friendly model for the duration of an export; ``cond_experts`` (the dynamo
-    exporter, sparse mode): each expert inside ``torch.cond``, an ONNX ``If`` per expert."""
+    exporter, sparse mode): geometry and intent each inside ``torch.cond``, an ONNX ``If``."""
     saved = model.exporting, model.cond_experts, model.training
     model.exporting, model.cond_experts = True, cond_experts
     model.eval()
@@ -303,9 +306,9 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     _check_names(proto, cfg)
     _strip_trace_metadata(proto.graph)
     gates = label_expert_gates(proto.graph)
-    if kind == "dynamo" and execution == "sparse" and sorted(gates) != list(range(len(EXPERT_NAMES))):
+    if kind == "dynamo" and execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
         raise RuntimeError(f"the sparse export has If nodes for experts {sorted(gates)}, "
-                           f"expected one per expert")
+                           f"expected {list(GATED_EXPERTS)}")
 
     import torch
 
@@ -381,6 +384,9 @@ def _strip_trace_metadata(graph) -> None:
 
 
 EXPERT_META = META_PREFIX + "expert"
+# the experts a sparse export gates with an If: the interaction expert is active on every row
+# (prismad.model.router.top_k_active), so it runs in the main graph on all rows
+GATED_EXPERTS = (1, 2)
 
 
 def _expert_of_branch(graph) -> int | None:

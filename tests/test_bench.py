@@ -172,7 +172,7 @@ def test_fps_onnx_head_smoke(ckpt, tmp_path):
     assert rc == 0
     rep = json.loads(out.read_text())
     assert rep["exports"]["head_sparse"]["top1_expert_rows"] == [3, 0, 0]
-    assert rep["exports"]["head_sparse"]["expert_if_nodes"] == 3  # an If per expert
+    assert rep["exports"]["head_sparse"]["expert_if_nodes"] == 2  # geometry and intent
     rows = {r["top_k"]: r for r in rep["rows"]}
     assert set(rows) == {1, 3} and all(r["part"] == "head" and r["backend"] == "onnx"
                                        for r in rows.values())

@@ -332,18 +332,19 @@ def test_cli_export(xs_checkpoint, tmp_path):
         args.func(args)
 
 
-def test_sparse_graph_has_one_if_per_expert(exported):
-    """Each expert's whole sub-graph is the then-branch of its own If; the else-branch only
-    passes the fused outputs through; no node outside the If nodes reads an expert's weights.
-    The dense graph has no If."""
+def test_sparse_graph_gates_geometry_and_intent(exported):
+    """Geometry's and intent's whole sub-graphs are the then-branches of their own If; the
+    else-branch only passes the fused outputs through. The interaction expert (active on every
+    row) runs in the main graph; no other main-graph node reads an expert's weights. The dense
+    graph has no If."""
     from export.onnx_export import expert_of_node
 
     model = onnx.load(exported["sparse"]["path"])
     gates = {expert_of_node(n): n for n in model.graph.node if n.op_type == "If"}
-    assert sorted(gates) == [0, 1, 2]
-    assert [gates[e].name for e in range(3)] == [f"expert_{n}_if" for n in EXPERT_NAMES]
-    assert exported["sparse"]["expert_if_nodes"] == 3
-    assert read_metadata(open(exported["sparse"]["path"], "rb").read())["prismad.expert_gates"] == "3"
+    assert sorted(gates) == [1, 2]
+    assert [gates[e].name for e in (1, 2)] == [f"expert_{n}_if" for n in EXPERT_NAMES[1:]]
+    assert exported["sparse"]["expert_if_nodes"] == 2
+    assert read_metadata(open(exported["sparse"]["path"], "rb").read())["prismad.expert_gates"] == "2"
     sizes = set()
     for e, gate in gates.items():
         branches = {a.name: a.g for a in gate.attribute}
@@ -354,9 +355,13 @@ def test_sparse_graph_has_one_if_per_expert(exported):
         assert {n.op_type for n in other.node} <= {"Identity", "Constant"}
         assert len(then.output) == len(other.output) == 5  # 4 fused outputs + the row count
     assert len(sizes) == 1 and sizes.pop() > 100  # the same, whole expert in each then-branch
+    interaction = 0
     for n in model.graph.node:
         if n.op_type != "If":
-            assert expert_of_node(n) is None and not any("experts." in i for i in n.input), n.name
+            assert expert_of_node(n) in (None, 0), n.name
+            assert not any(f"experts.{e}." in i for i in n.input for e in (1, 2)), n.name
+            interaction += expert_of_node(n) == 0
+    assert interaction > 100  # the whole interaction expert, in the main graph
     dense = onnx.load(exported["dense"]["path"])
     assert not [n for n in dense.graph.node if n.op_type == "If"]
     assert exported["dense"]["expert_if_nodes"] == 0
@@ -379,8 +384,8 @@ def _kernels(path, feeds, tmp_path) -> list[dict]:
 
 def test_profile_skipped_experts_never_run(exported, xs_cfg, tmp_path):
     """ONNX Runtime's own profile: on a top-1 batch no kernel of the geometry or intent
-    expert runs (their If takes the else-branch: a few Identity copies), the interaction
-    expert's run on real rows; at top-3 all three then-branches run the same kernels."""
+    expert runs (their If takes the else-branch: a few Identity copies); at top-3 both
+    then-branches run the same kernels, on the batch's rows."""
     path = exported["sparse"]["path"]
     state = {"state_" + k: v for k, v in OrtPlanner.initial_state(
         type("P", (), {"cfg": xs_cfg})(), 3).items()}
@@ -388,21 +393,20 @@ def test_profile_skipped_experts_never_run(exported, xs_cfg, tmp_path):
     for k in (1, 3):
         feeds = dict(np_batch(xs_cfg, 3, seed=6, top_k=[k] * 3), **state)
         kernels = _kernels(path, feeds, tmp_path)
-        count = {(e, b): 0 for e in EXPERT_NAMES for b in ("then", "else")}
+        count = {(e, b): 0 for e in EXPERT_NAMES[1:] for b in ("then", "else")}
         rows = []
         for ev in kernels:
             parts = ev["name"].split("/")
             if len(parts) > 2 and parts[0].startswith("expert_"):
                 count[(parts[0][len("expert_"):], parts[1])] += 1
-                if parts[:2] == ["expert_interaction", "then"]:
+                if parts[:2] == ["expert_geometry", "then"]:
                     rows += [next(iter(o.values()))[0] for o in ev["args"].get("output_type_shape", [])
                              if len(next(iter(o.values()))) >= 3]
         runs[k] = (len(kernels), count, rows)
-    total1, top1, rows1 = runs[1]
-    total3, top3, _ = runs[3]
-    n_expert = top1[("interaction", "then")]
-    assert n_expert > 100 and top1[("interaction", "else")] == 0
-    assert 3 in rows1, "the interaction expert ran on the batch's rows"
+    total1, top1, _ = runs[1]
+    total3, top3, rows3 = runs[3]
+    n_expert = top3[("geometry", "then")]
+    assert n_expert > 100 and 3 in rows3, "the geometry expert ran on the batch's rows"
     for e in ("geometry", "intent"):
         assert top1[(e, "then")] == 0, f"{e}: a kernel of the skipped expert ran"
         assert 0 < top1[(e, "else")] <= 5

@@ -16,7 +16,7 @@ from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, s
 from prismad.model.layers import gather_rows, inverse_4x4
 from prismad.model.partition import EgoEncoder, SemanticPartition
 from prismad.model.perception import SparseHead
-from prismad.model.router import Router, check_routing_inputs, gate, top_k_active
+from prismad.model.router import INTERACTION, Router, check_routing_inputs, gate, top_k_active
 
 STAGES = (1, 2, 3)
 
@@ -40,7 +40,7 @@ class PrismAD(nn.Module):
         self.stage = 3
         self.fusion = "router"  # or "uniform": equal weights over the top-K (ablation)
         self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
-        # set with ``exporting`` by the dynamo exporter: each sparse expert inside torch.cond,
+        # set with ``exporting`` by the dynamo exporter: geometry and intent inside torch.cond,
         # which becomes an ONNX ``If`` (the legacy TorchScript exporter cannot trace it)
         self.cond_experts = False
         self.expert_rows = [0, 0, 0]  # rows each expert processed in the last forward
@@ -211,7 +211,9 @@ class PrismAD(nn.Module):
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
             x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
-            if execution == "dense" or self.stage == 2:
+            if execution == "dense" or self.stage == 2 or e == INTERACTION:
+                # the interaction expert is active on every row (top_k_active): its sparse
+                # rows are all rows, so it runs without the gather and the scatter
                 rows = None
                 out = expert(x)
                 contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
@@ -227,6 +229,9 @@ class PrismAD(nn.Module):
             if self.exporting:
                 self.traced_expert_rows.append(_rows_of(out))
             per_expert.append(out)
+            if fused is None and rows is None:  # the first expert on all rows: 0 + x is x
+                fused = contrib
+                continue
             if fused is None:
                 fused = empty_fused(b, out)
             for k in FUSED_KEYS:
@@ -236,23 +241,27 @@ class PrismAD(nn.Module):
         return fused, per_expert
 
     def _run_experts_cond(self, expert_inputs, groups, executed, w_motion, w_plan):
-        """The sparse path for the ONNX export, each expert inside ``torch.cond(any row
-        activates it)`` -> an ONNX ``If``. Then: the sparse path's gather -> expert ->
-        index_add into the fused outputs; else: the fused outputs unchanged. A skipped expert
-        is one node instead of its whole sub-graph dispatched on 0-row tensors. The experts
-        add in the same order as in :meth:`_run_experts`, so the sums are the same."""
-        b = executed.shape[0]
-        m_anchor, p_anchor = expert_inputs["motion_anchor"], expert_inputs["plan_anchor"]
-        # zeros shaped like the fused outputs: motion [B, A, M, S, 2], plan [B, C, M, S, 2]
-        fused = empty_fused(b, {"motion": m_anchor, "motion_score": m_anchor[..., 0, 0],
-                                "plan": p_anchor[None], "plan_score": p_anchor[None, ..., 0, 0]})
-        fused = tuple(fused[k] for k in FUSED_KEYS)
+        """The sparse path for the ONNX export. The interaction expert is active on every row
+        (``top_k_active``), so it runs on all rows in the main graph, and its weighted outputs
+        start the fused ones (no zeros, gather or scatter). Geometry and intent each sit inside
+        ``torch.cond(any row activates it)`` -> an ONNX ``If``. Then: the sparse path's gather
+        -> expert -> index_add into the fused outputs; else: the fused outputs unchanged. A
+        skipped expert is one node instead of its whole sub-graph dispatched on 0-row tensors.
+        The experts add in the same order as in :meth:`_run_experts`, so the sums are the same."""
+        n = len(FUSED_KEYS)
+        any_row = executed.any(0)  # [3]: does some row activate the expert
         self.traced_expert_rows = []
+        fused = None
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
             x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
+            if e == INTERACTION:
+                out = expert(x)
+                contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
+                fused = tuple(contrib[k] for k in FUSED_KEYS)
+                self.traced_expert_rows.append(_rows_of(out))
+                continue
             keys = tuple(x)
-            n = len(FUSED_KEYS)
 
             def run(active, wm, wp, *flat, expert=expert, keys=keys):
                 fused_in, xs = flat[:n], dict(zip(keys, flat[n:]))
@@ -265,9 +274,8 @@ class PrismAD(nn.Module):
                 # cond branches may not return their inputs: copies (ONNX: Identity)
                 return tuple(f.clone() for f in flat[:n]) + (torch.zeros((), dtype=torch.long, device=active.device),)
 
-            active = executed[:, e]
-            *fused, rows = torch.cond(active.any(), run, skip,
-                                      (active, w_motion[:, e], w_plan[:, e], *fused, *(x[k] for k in keys)))
+            *fused, rows = torch.cond(any_row[e], run, skip,
+                                      (executed[:, e], w_motion[:, e], w_plan[:, e], *fused, *(x[k] for k in keys)))
             self.traced_expert_rows.append(rows)
         return dict(zip(FUSED_KEYS, fused)), [None] * len(self.experts)
 
