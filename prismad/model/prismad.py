@@ -263,11 +263,13 @@ class PrismAD(nn.Module):
                 continue
             keys = tuple(x)
 
-            def run(active, wm, wp, *flat, expert=expert, keys=keys):
+            # the expert's column of the routing tensors is taken inside the branch: a skipped
+            # expert runs none of its ops
+            def run(active, wm, wp, *flat, e=e, expert=expert, keys=keys):
                 fused_in, xs = flat[:n], dict(zip(keys, flat[n:]))
-                rows = active.nonzero().squeeze(1)
+                rows = active[:, e].nonzero().squeeze(1)
                 out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in xs.items()})
-                contrib = expert_contribution(out, wm[rows], wp[rows])
+                contrib = expert_contribution(out, wm[rows, e], wp[rows, e])
                 return tuple(f.index_add(0, rows, contrib[k]) for f, k in zip(fused_in, FUSED_KEYS)) + (_rows_of(out),)
 
             def skip(active, wm, wp, *flat):
@@ -275,7 +277,7 @@ class PrismAD(nn.Module):
                 return tuple(f.clone() for f in flat[:n]) + (torch.zeros((), dtype=torch.long, device=active.device),)
 
             *fused, rows = torch.cond(any_row[e], run, skip,
-                                      (executed[:, e], w_motion[:, e], w_plan[:, e], *fused, *(x[k] for k in keys)))
+                                      (executed, w_motion, w_plan, *fused, *(x[k] for k in keys)))
             self.traced_expert_rows.append(rows)
         return dict(zip(FUSED_KEYS, fused)), [None] * len(self.experts)
 

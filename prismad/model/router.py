@@ -74,8 +74,9 @@ def top_k_active(logits: torch.Tensor, top_k: torch.Tensor, expert_mask: torch.T
     n_others = torch.minimum(top_k[:, None], allowed.sum(1, keepdim=True)) - 1  # [B, 1]: 0, 1 or 2
     geo_first = logits[:, GEOMETRY:GEOMETRY + 1] >= logits[:, INTENT:INTENT + 1]  # tie: geometry
     # [geometry, intent]: an allowed rival ranks above it (its rank among the two, 0 or 1)
-    beaten = (geo_first == _BEATEN_IF_GEO_FIRST.to(geo_first.device)) & allowed[:, [INTENT, GEOMETRY]]
-    others = allowed[:, GEOMETRY:] & (beaten.long() < n_others)  # its rank among the others < K - 1
+    allowed_others = allowed[:, GEOMETRY:]
+    beaten = (geo_first == _BEATEN_IF_GEO_FIRST.to(geo_first.device)) & allowed_others.flip(1)
+    others = allowed_others & (beaten.long() < n_others)  # its rank among the others < K - 1
     return torch.cat([allowed[:, :GEOMETRY], others], 1)
 
 
