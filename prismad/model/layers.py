@@ -59,9 +59,21 @@ class Attention(nn.Module):
         k = self.k_proj(k).view(n, ls, h, dh).transpose(1, 2)
         v = self.v_proj(value).view(n, ls, h, dh).transpose(1, 2)
         mask = None if key_mask is None else key_mask[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        out = _attend(q, k, v, mask)
         out = self.out_proj(out.transpose(1, 2).reshape(n, lq, self.inner))
         return self.value_out(out) if self.decoupled else out
+
+
+def _attend(q, k, v, mask):
+    """softmax(q k^T / sqrt(d), masked) v. ONNX exports write it out: the exporter's
+    ``scaled_dot_product_attention`` transposes the keys through ~10 shape ops (reshape to 3-d
+    and back, for any rank), one ``Transpose`` here; PyTorch keeps its fused kernel."""
+    if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    scores = (q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1)
+    if mask is not None:  # every row has a real key (Attention's contract): no empty softmax
+        scores = scores.masked_fill(~mask, float("-inf"))
+    return scores.softmax(-1) @ v
 
 
 class FFN(nn.Module):
