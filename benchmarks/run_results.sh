@@ -2,23 +2,27 @@
 # Regenerate benchmarks/results/ on this machine (CPU). Run it on an otherwise idle machine:
 # the figures are ratios within one run, but contention still widens their intervals.
 #
-#   benchmarks/run_results.sh [TINY_CHECKPOINT]      (default: runs/tiny/stage3)
+#   benchmarks/run_results.sh [TINY_CHECKPOINT]      (default: checkpoints/tiny/stage3, the shipped model)
 #
 # PAPER=0 skips the paper config (its forward takes 10-20 s per frame on a 2-core CPU).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
-CKPT=${1:-runs/tiny/stage3}
+CKPT=${1:-checkpoints/tiny/stage3}
 OUT=benchmarks/results
 WORK=${WORK:-runs/bench}
 NOTE=${NOTE:-}
 mkdir -p "$OUT"
 
-# 1. FPS per backend / execution / top-K / batch size, full model and planning head (tiny)
-"$BIN/prismad" bench fps --checkpoint "$CKPT" --backend torch,onnx --execution sparse,dense \
-    --top-k 1,2,3 --batch-sizes 1,8 --iters "${ITERS:-100}" --warmup 5 --block 5 \
-    --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
-    --json "$OUT/fps_tiny.json" --markdown "$OUT/fps_tiny.md" --plot "$OUT/fps_tiny.png"
+# 1. FPS per backend / execution / top-K / batch size, full model and planning head (tiny),
+#    on one thread (fps_tiny.*) and on two (fps_tiny_2threads.*)
+for THREADS in 1 2; do
+    NAME=fps_tiny$([ "$THREADS" = 1 ] || echo "_${THREADS}threads")
+    "$BIN/prismad" bench fps --checkpoint "$CKPT" --backend torch,onnx --execution sparse,dense \
+        --top-k 1,2,3 --batch-sizes 1,8 --iters "${ITERS:-100}" --warmup 5 --block 5 \
+        --threads "$THREADS" --workdir "$WORK" ${NOTE:+--note "$NOTE"} \
+        --json "$OUT/$NAME.json" --markdown "$OUT/$NAME.md" --plot "$OUT/$NAME.png"
+done
 
 # 2. Decode + resize of six 1600x900 JPEGs per decoder
 "$BIN/prismad" bench preprocess --config tiny,paper --iters 30 \
