@@ -7,8 +7,9 @@ What one run measures, all in one process so that comparisons are ratios within 
   frames of the synthetic world, the temporal state threaded across frames of each sequence
   lane (a fresh state when a lane wraps around); warm-up calls first, then timed calls in
   *interleaved blocks*: every (backend, execution, top-K) stream of one batch size gets
-  ``block`` consecutive calls per round, rounds repeat until each has ``iters`` calls, so a
-  drift in machine speed (other jobs, clocks) hits every row alike;
+  ``block`` consecutive calls per round, in a new (seeded) row order every round, rounds repeat
+  until each has ``iters`` calls, so a drift in machine speed (other jobs, clocks) and the cache
+  warm-up after a switch of row hit every row alike;
 - the planning head alone (partition, router, the experts, fusion; perception excluded) on
   perception outputs cached from the same frames (:mod:`benchmarks.head`), the same way;
 - FLOPs per frame counted with ``torch.utils.flop_counter.FlopCounterMode`` on the very
@@ -28,6 +29,7 @@ resamples of the timed calls of both rows.
 from __future__ import annotations
 
 import math
+import random
 import time
 from pathlib import Path
 
@@ -144,8 +146,13 @@ def _interleave(streams: dict, iters: int, warmup: int, block: int, sync, log, l
             s.step(record=False, sync=sync)
     rounds = math.ceil(iters / block)
     t_start = time.perf_counter()
+    # a new row order every round (seeded): a row's block starts with caches its predecessor
+    # left cold, and in a fixed order the same rows (e.g. each session's top-1) would always
+    # pay that warm-up
+    order, rng = list(streams.values()), random.Random(0)
     for r in range(rounds):
-        for s in streams.values():
+        rng.shuffle(order)
+        for s in order:
             for _ in range(min(block, iters - r * block)):
                 s.step(sync=sync)
         if max_seconds and time.perf_counter() - t_start > max_seconds and r + 1 < rounds:
