@@ -2,10 +2,10 @@
 run on cached perception outputs (perception excluded).
 
 :class:`PlanningHead` wraps a stage-3 :class:`~prismad.model.prismad.PrismAD` and calls the
-model's own parts (``partition``, ``_select_agents``, ``_expert_inputs``, ``router``,
-``_run_experts``, ``select_command``) in the order of ``PrismAD.forward`` steps 2-6, so the
-experts run exactly as in the full model (sparse: each on the rows that activate it; in the
-dynamo ONNX export geometry and intent each inside an ``If``, see :mod:`export.onnx_export`). Its
+model's own planning step (``PrismAD.plan_step``, steps 2-5 of ``forward``) and
+``select_command``, so the experts run exactly as in the full model (sparse: each on the rows
+that activate it; in the dynamo ONNX export geometry and intent each inside an ``If``, see
+:mod:`export.onnx_export`). Its
 inputs are flat tensors (the perception outputs and state the head reads), so it can be
 exported to ONNX too and timed under ONNX Runtime.
 
@@ -22,15 +22,9 @@ import torch
 from torch import nn
 
 from prismad.model.fusion import select_command
-from prismad.model.prismad import sanitize_state
-from prismad.model.router import gate, top_k_active
+from prismad.model.prismad import PERCEPTION_KEYS, perception_record, plan_step_from, sanitize_state
 
-HEAD_INPUTS = (
-    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
-    "map_feature", "map_embed", "map_conf", "ego_token",
-    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
-    "command", "ego_status", "top_k", "expert_mask",
-)
+HEAD_INPUTS = PERCEPTION_KEYS + ("command", "ego_status", "top_k", "expert_mask")
 HEAD_GRAPH_VERSION = 3  # bump when PlanningHead or its export changes: cached exports are keyed by it
 HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores",
                 "route_motion", "route_plan", "expert_active", "expert_rows")
@@ -52,22 +46,12 @@ class PlanningHead(nn.Module):
                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
                 ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
         m = self.model
-        det = {"feature": det_feature, "embed": det_embed, "conf": det_conf,
-               "anchor": det_anchor, "logits": det_logits, "slot": det_slot}
-        map_ = {"feature": map_feature, "embed": map_embed, "conf": map_conf}
-        st = {"agent_hist": agent_hist, "agent_hist_mask": agent_hist_mask,
-              "ego_hist": ego_hist, "ego_hist_mask": ego_hist_mask}
-        groups = m.partition(det, map_, ego_token, command, ego_status)
-        agents = m._select_agents(det)
-        expert_inputs = m._expert_inputs(agents, det, ego_token, st)
-        logits, _ = m.router(ego_token, groups["det_tokens"], groups["map_tokens"], command,
-                             ego_status)
-        active_m = top_k_active(logits[:, :3], top_k, expert_mask)
-        active_p = top_k_active(logits[:, 3:], top_k, expert_mask)
-        w_motion, w_plan = gate(logits[:, :3], active_m), gate(logits[:, 3:], active_p)
-        executed = active_m | active_p
-        fused, _ = m._run_experts(expert_inputs, groups, executed, w_motion, w_plan,
-                                  self.execution)
+        flat = dict(zip(PERCEPTION_KEYS, (det_feature, det_embed, det_conf, det_anchor, det_logits,
+                                          det_slot, map_feature, map_embed, map_conf, ego_token,
+                                          agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)))
+        step = plan_step_from(m, flat, command, ego_status, top_k, expert_mask, self.execution)
+        fused, w_motion, w_plan = step["fused"], step["route_motion"], step["route_plan"]
+        executed = step["executed"]
         plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
         if m.exporting:  # graph tensors, counted inside each expert's sub-graph (its If)
             rows = torch.stack(m.traced_expert_rows)
@@ -79,34 +63,13 @@ class PlanningHead(nn.Module):
 
 def capture_perception(model, inputs: dict, state: dict) -> dict:
     """Run the full model once (torch, numpy in) and return the head's inputs as numpy."""
-    caught = {}
-    hooks = [
-        model.det_head.register_forward_hook(lambda _m, _a, out: caught.__setitem__("det", out)),
-        model.map_head.register_forward_hook(lambda _m, _a, out: caught.__setitem__("map", out)),
-        model.ego_encoder.register_forward_hook(lambda _m, _a, out: caught.__setitem__("ego", out)),
-    ]
-    t_in = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in inputs.items()}
-    t_st = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in state.items()}
     dev = next(model.parameters()).device
-    t_in = {k: v.to(dev) for k, v in t_in.items()}
-    t_st = {k: v.to(dev) for k, v in t_st.items()}
-    try:
-        with torch.inference_mode():
-            _, new_state, _ = model(t_in, t_st, execution="sparse")
-            st = sanitize_state(t_st, t_st["valid"])
-    finally:
-        for h in hooks:
-            h.remove()
-    det, map_, ego = caught["det"], caught["map"], caught["ego"]
-    tensors = {
-        "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
-        "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
-        "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
-        "ego_token": ego, "agent_hist": st["agent_hist"], "agent_hist_mask": st["agent_hist_mask"],
-        "ego_hist": st["ego_hist"], "ego_hist_mask": st["ego_hist_mask"],
-        "command": t_in["command"], "ego_status": t_in["ego_status"], "top_k": t_in["top_k"],
-        "expert_mask": t_in["expert_mask"],
-    }
+    t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
+    t_st = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
+    with torch.inference_mode():
+        _, new_state, aux = model(t_in, t_st, execution="sparse")
+        tensors = perception_record(aux, sanitize_state(t_st, t_st["valid"]))
+    tensors.update({k: t_in[k] for k in ("command", "ego_status", "top_k", "expert_mask")})
     head_inputs = {k: v.detach().cpu().numpy().copy() for k, v in tensors.items()}
     return head_inputs, {k: v.cpu().numpy() for k, v in new_state.items()}
 

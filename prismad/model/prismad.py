@@ -364,6 +364,39 @@ def _rows_of(out: dict) -> torch.Tensor:
     return torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
 
 
+# The perception outputs and (sanitised) state the planning step reads, as flat tensors: what
+# training with frozen perception caches and what the planning-head benchmark feeds.
+PERCEPTION_KEYS = (
+    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
+    "map_feature", "map_embed", "map_conf", "ego_token",
+    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
+)
+
+
+def perception_record(aux: dict, state: dict) -> dict:
+    """``PERCEPTION_KEYS`` from a forward pass's ``aux`` and the sanitised state it read."""
+    det, map_ = aux["det"], aux["map"]
+    return {
+        "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
+        "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
+        "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
+        "ego_token": aux["ego_token"], "agent_hist": state["agent_hist"],
+        "agent_hist_mask": state["agent_hist_mask"], "ego_hist": state["ego_hist"],
+        "ego_hist_mask": state["ego_hist_mask"],
+    }
+
+
+def plan_step_from(model: PrismAD, flat: dict, command, ego_status, top_k, expert_mask,
+                   execution: str = "sparse") -> dict:
+    """:meth:`PrismAD.plan_step` on flat perception tensors (``PERCEPTION_KEYS``)."""
+    det = {"feature": flat["det_feature"], "embed": flat["det_embed"], "conf": flat["det_conf"],
+           "anchor": flat["det_anchor"], "logits": flat["det_logits"], "slot": flat["det_slot"]}
+    map_ = {"feature": flat["map_feature"], "embed": flat["map_embed"], "conf": flat["map_conf"]}
+    st = {k: flat[k] for k in ("agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask")}
+    return model.plan_step(det, map_, flat["ego_token"], st, command, ego_status, top_k, expert_mask,
+                           execution)
+
+
 def sanitize_state(state: dict, valid: torch.Tensor) -> dict:
     """Rows without a valid state see zeros (never their possibly-NaN contents)."""
     out = {}

@@ -24,18 +24,14 @@ import torch
 from tqdm import tqdm
 
 from prismad.model.fusion import select_command
-from prismad.model.prismad import sanitize_state
+from prismad.model.prismad import perception_record, plan_step_from, sanitize_state
 from prismad.train.lanes import lane_schedule
 from prismad.train.losses import detection_loss
 from prismad.train.trainer import Trainer, collate, model_inputs, planner_terms
 
-# What the planning step reads from perception, per frame.
-PERCEPTION_KEYS = (
-    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
-    "map_feature", "map_embed", "map_conf", "ego_token",
-    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
-    "det_assign",  # GT box matched to each detection instance (-1: none), for the motion loss
-)
+# Per frame, the cache holds PERCEPTION_KEYS (what the planning step reads from perception),
+# "det_assign" (the GT box matched to each detection instance, -1: none; for the motion loss)
+# and these targets.
 # What the planner losses and the metrics read from the targets, per frame.
 TARGET_KEYS = (
     "command", "ego_status", "gt_ego_status", "gt_ego_future", "gt_ego_future_mask",
@@ -71,17 +67,8 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
         st = {k: v[lane_idx] for k, v in state.items()}
         st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
         _, new_state, aux = model(model_inputs(batch, 3), st)
-        clean = sanitize_state(st, st["valid"])
-        det, map_ = aux["det"], aux["map"]
-        _, assign = detection_loss(det["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
-        rec = {
-            "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
-            "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
-            "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
-            "ego_token": aux["ego_token"], "agent_hist": clean["agent_hist"],
-            "agent_hist_mask": clean["agent_hist_mask"], "ego_hist": clean["ego_hist"],
-            "ego_hist_mask": clean["ego_hist_mask"], "det_assign": assign,
-        }
+        _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
+        rec = {**perception_record(aux, sanitize_state(st, st["valid"])), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
         for k, v in rec.items():
             if k not in store:
@@ -117,16 +104,11 @@ def load_or_build_cache(model, dataset, cache_root: str | Path | None = None, la
 
 
 def head_forward(model, frames: dict, top_k: int, execution: str = "sparse"):
-    """The planning step (``PrismAD.plan_step``) on a batch of cached frames."""
-    det = {"feature": frames["det_feature"], "embed": frames["det_embed"], "conf": frames["det_conf"],
-           "anchor": frames["det_anchor"], "logits": frames["det_logits"], "slot": frames["det_slot"]}
-    map_ = {"feature": frames["map_feature"], "embed": frames["map_embed"], "conf": frames["map_conf"]}
-    st = {k: frames[k] for k in ("agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask")}
+    """The planning step (``PrismAD.plan_step``) on a batch of cached frames, every expert allowed."""
     b = frames["command"].shape[0]
     top = torch.full((b,), int(top_k), dtype=torch.long)
     mask = torch.ones((b, 3), dtype=torch.bool)
-    return model.plan_step(det, map_, frames["ego_token"], st, frames["command"], frames["ego_status"],
-                           top, mask, execution)
+    return plan_step_from(model, frames, frames["command"], frames["ego_status"], top, mask, execution)
 
 
 def head_terms(model, frames: dict, stage: int, top_k: int) -> dict:
