@@ -30,6 +30,27 @@ def _mask_from_names(names: list[str] | None) -> list[bool]:
 
 
 @torch.no_grad()
+def run_sequences(model, dataset, top_k: int = 3, expert_mask=(True, True, True), lanes: int = 8,
+                  execution: str = "sparse", scenes: list[list[int]] | None = None, progress: bool = True,
+                  desc: str = "eval"):
+    """Run ``model`` over the scenes (default: all of ``dataset``'s) on sequence lanes, the
+    temporal state carried frame by frame (reset at each scene's first frame), as in serving.
+    Yields ``(slots, batch, state, out, aux)`` per step; ``state`` is what the step read."""
+    schedule = lane_schedule(dataset.scene_frames if scenes is None else scenes, lanes, seed=0, epoch=0,
+                             shuffle=False)
+    carried = model.initial_state(lanes)
+    for slots in tqdm(schedule, desc=desc, disable=not progress, dynamic_ncols=True, leave=False):
+        lane_idx = torch.tensor([s.lane for s in slots])
+        batch = collate([dataset[s.index] for s in slots])
+        st = {k: v[lane_idx] for k, v in carried.items()}
+        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
+        out, new_state, aux = model(model_inputs(batch, top_k, expert_mask), st, execution=execution)
+        for k, v in new_state.items():
+            carried[k][lane_idx] = v
+        yield slots, batch, st, out, aux
+
+
+@torch.no_grad()
 def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, lanes: int = 8,
             execution: str = "sparse", progress: bool = True, max_scenes: int | None = None,
             perception: bool = False) -> dict:
@@ -38,23 +59,13 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
     mask = _mask_from_names(experts)
     model.eval()
     scenes = dataset.scene_frames[:max_scenes] if max_scenes else dataset.scene_frames
-    schedule = lane_schedule(scenes, lanes, seed=0, epoch=0, shuffle=False)
-    state = model.initial_state(lanes)
     rec: dict[str, list] = {k: [] for k in ("index", "plan", "route_motion", "route_plan", "expert_active")}
     rows_total = np.zeros(3, dtype=np.int64)
     instances: list[dict] = []
-    for slots in tqdm(schedule, desc="eval", disable=not progress, dynamic_ncols=True, leave=False):
-        lane_idx = torch.tensor([s.lane for s in slots])
-        batch = collate([dataset[s.index] for s in slots])
-        st = {k: v[lane_idx] for k, v in state.items()}
-        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
-        inputs = model_inputs(batch, top_k, mask)
-        out, new_state, aux = model(inputs, st, execution=execution)
+    for slots, _, _, out, aux in run_sequences(model, dataset, top_k, mask, lanes, execution, scenes, progress):
         rows_total += np.array(model.expert_rows)
         if perception:
             instances.extend(_instances(aux, len(slots)))
-        for k, v in new_state.items():
-            state[k][lane_idx] = v
         rec["index"].append(np.array([s.index for s in slots]))
         for k in ("plan", "route_motion", "route_plan", "expert_active"):
             rec[k].append(out[k].numpy())

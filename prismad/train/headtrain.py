@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from prismad.eval.evaluate import ground_truth, run_sequences, score
 from prismad.model.fusion import select_command
 from prismad.model.prismad import perception_record, plan_step_from, sanitize_state
-from prismad.train.lanes import lane_schedule
 from prismad.train.losses import detection_loss
-from prismad.train.trainer import Trainer, collate, model_inputs, planner_terms
+from prismad.train.trainer import Trainer, planner_terms
 
 # Per frame, the cache holds PERCEPTION_KEYS (what the planning step reads from perception),
 # "det_assign" (the GT box matched to each detection instance, -1: none; for the motion loss)
@@ -42,8 +41,8 @@ DEFAULT_CACHE_ROOT = Path("cache") / "perception"  # for datasets without a cach
 
 
 def perception_hash(model) -> str:
-    """sha256 over the perception modules' parameters and buffers (and the anchors the
-    planning step uses): a cache is valid for exactly these weights."""
+    """sha256 over the perception modules' parameters and buffers: a cache is valid for exactly
+    these weights."""
     h = hashlib.sha256(f"format{CACHE_FORMAT}".encode())
     for module in model.perception_modules():
         for name, t in sorted(module.state_dict().items()):
@@ -57,16 +56,10 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
     """Run ``model`` over ``dataset`` in sequence order; per-frame perception outputs and targets."""
     was_training = model.training
     model.eval()
-    schedule = lane_schedule(dataset.scene_frames, lanes, seed=0, epoch=0, shuffle=False)
-    state = model.initial_state(lanes)
     store: dict[str, torch.Tensor] = {}
     n = len(dataset)
-    for slots in tqdm(schedule, desc="perception cache", disable=not progress, dynamic_ncols=True, leave=False):
-        lane_idx = torch.tensor([s.lane for s in slots])
-        batch = collate([dataset[s.index] for s in slots])
-        st = {k: v[lane_idx] for k, v in state.items()}
-        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
-        _, new_state, aux = model(model_inputs(batch, 3), st)
+    for slots, batch, st, _, aux in run_sequences(model, dataset, lanes=lanes, progress=progress,
+                                                  desc="perception cache"):
         _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
         rec = {**perception_record(aux, sanitize_state(st, st["valid"])), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
@@ -74,8 +67,6 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
             if k not in store:
                 store[k] = torch.zeros((n, *v.shape[1:]), dtype=v.dtype)
             store[k][index] = v
-        for k, v in new_state.items():
-            state[k][lane_idx] = v
     targets = dataset.all_targets()
     for k in TARGET_KEYS:
         store[k] = torch.as_tensor(np.asarray(targets[k]))
@@ -136,8 +127,6 @@ def head_plans(model, cache: dict, top_k: int = 3, batch_size: int = 256) -> np.
 
 def head_val_callback(model, dataset, progress: bool = True):
     """model -> val L2/collision from the cached val perception (same weights as ``model``'s)."""
-    from prismad.eval.evaluate import ground_truth, score
-
     cache = load_or_build_cache(model, dataset, progress=progress)
     gt = ground_truth(dataset, np.arange(len(dataset)))
 
