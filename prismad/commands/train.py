@@ -42,11 +42,10 @@ def compute_anchors(model, dataset) -> dict:
 
 def _head_trainer(args, cfg, train_set, out, sc, init):
     """A trainer over cached perception outputs, with validation on cached val perception."""
+    from prismad.checkpoint import load_state_dict, read_config
     from prismad.cli import UserError
     from prismad.commands.data_access import open_split
     from prismad.train.headtrain import HeadTrainer, head_val_callback
-
-    from prismad.checkpoint import load_state_dict, read_config
 
     if sc.stage == 1:  # continue the base planner of a stage-1 checkpoint, with its config
         if not any(k.startswith("base_planner.") for k in load_state_dict(init)):

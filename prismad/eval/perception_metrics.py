@@ -59,19 +59,17 @@ def _mean_ap(frames: list[dict], num_classes: int, thresholds, distance) -> dict
         num_gt = int(sum((f["gt_label"] == c).sum() for f in frames))
         if num_gt == 0:
             continue
+        # per frame with predictions of the class: their scores and distances to its GT
+        # (computed once, shared by every threshold)
+        pairs = []
+        for f in frames:
+            p, g = f["pred_label"] == c, f["gt_label"] == c
+            if p.any():
+                pairs.append((f["pred_score"][p], distance(f["pred"][p], f["gt"][g])))
+        scores = np.concatenate([s for s, _ in pairs]) if pairs else np.zeros(0)
         aps = []
         for t in thresholds:
-            all_scores, all_tp = [], []
-            for f in frames:
-                p, g = f["pred_label"] == c, f["gt_label"] == c
-                if not p.any():
-                    continue
-                scores = f["pred_score"][p]
-                tp = _greedy_match(distance(f["pred"][p], f["gt"][g]), scores, t)
-                all_scores.append(scores)
-                all_tp.append(tp)
-            scores = np.concatenate(all_scores) if all_scores else np.zeros(0)
-            tps = np.concatenate(all_tp) if all_tp else np.zeros(0, bool)
+            tps = np.concatenate([_greedy_match(d, s, t) for s, d in pairs]) if pairs else np.zeros(0, bool)
             aps.append(average_precision(scores, tps, num_gt))
         per_class[c] = {"ap": float(np.mean(aps)), "ap_by_threshold": [round(a, 4) for a in aps], "num_gt": num_gt}
     m = float(np.mean([v["ap"] for v in per_class.values()])) if per_class else float("nan")
