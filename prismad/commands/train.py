@@ -77,7 +77,8 @@ def _run(args) -> int:
     distributed = init_distributed()
     out = Path(args.out)
     train_set = open_split(args.data, "train", cfg, args.num_scenes)
-    val_fn = val_callback(args.data, cfg, args.val_scenes) if args.val_scenes else None
+    # (with --freeze-perception, validation runs on cached val perception instead: _head_trainer)
+    val_fn = val_callback(args.data, cfg, args.val_scenes) if args.val_scenes and not args.freeze_perception else None
     init = Path(args.init) if args.init else None
     report = {"config": cfg.name, "data": args.data, "lr": lr, "weight_decay": args.weight_decay,
               "lanes": lanes, "seed": args.seed, "stages": []}
