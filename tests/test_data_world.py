@@ -175,3 +175,41 @@ def test_preprocess_frame_intrinsics_and_pixels():
     wide = [np.full((100, 1600, 3), 9, np.uint8)] * 6
     o, _ = preprocess_frame(wide, k, t, 256, 704)
     assert (o[:, :200] == 0).all() and (o[:, -5:] == 9).all()
+
+
+def _truncated(scene, step: int):
+    """The scene as recorded up to (and including) 10 Hz step ``step``: every later row gone."""
+    import dataclasses
+
+    k = step // SAMPLE_EVERY
+    return dataclasses.replace(scene, ego=scene.ego[:step + 1].copy(), ego_steer=scene.ego_steer[:step + 1].copy(),
+                               ego_kappa=scene.ego_kappa[:step + 1].copy(),
+                               ego_interaction=scene.ego_interaction[:step + 1].copy(),
+                               ego_lead=scene.ego_lead[:step + 1].copy(), tracks=scene.tracks[:k + 1].copy(),
+                               signal=scene.signal[:k + 1].copy())
+
+
+def test_ego_status_is_causal():
+    from prismad.data.groundtruth import ego_status
+    from prismad.data.world import SIM_DT, WHEELBASE
+
+    scene = load_split_scene("turning", 0)  # turns: yaw rate and steering move
+    moved = 0
+    for f in range(0, 40, 3):
+        full = ego_status(scene, f)
+        cut = ego_status(_truncated(scene, f * SAMPLE_EVERY), f)
+        assert full.tobytes() == cut.tobytes(), f
+        # reference: backward differences of the recorded 10 Hz track
+        i = f * SAMPLE_EVERY
+        prev = scene.ego[i - 1] if i else scene.ego_prev
+        yaw_rate = math.remainder(scene.ego[i, 2] - prev[2], 2 * math.pi) / SIM_DT
+        assert full[5] == pytest.approx(yaw_rate, abs=1e-5)
+        assert full[1] == pytest.approx(scene.ego[i, 3] * yaw_rate, abs=1e-4)
+        assert full[0] == pytest.approx((scene.ego[i, 3] - prev[3]) / SIM_DT, abs=1e-4)
+        ds = math.hypot(*(scene.ego[i, :2] - prev[:2]))
+        if ds > 0.05:
+            assert full[9] == pytest.approx(math.atan(WHEELBASE * yaw_rate * SIM_DT / ds), abs=1e-5)
+        moved += abs(full[9]) > 0.02
+    assert moved >= 1  # the turn shows in the steering
+    # sample 0 uses the burn-in history (the ego was already moving)
+    assert scene.ego_prev is not None and math.hypot(*(scene.ego[0, :2] - scene.ego_prev[:2])) > 0.1

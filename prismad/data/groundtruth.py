@@ -15,7 +15,7 @@ import numpy as np
 from prismad.config import DET_CLASSES, MAP_CLASSES
 from prismad.data.cameras import default_rig
 from prismad.data.world import (EGO_FUTURE, FUTURE_SAMPLES, RECORD_STEPS, SAMPLE_EVERY, SIM_DT,
-                                WHEELBASE, CLASS_INDEX, Scene)
+                                CLASS_INDEX, Scene)
 from prismad.geometry import se2_matrix
 
 DET_RANGE = 55.0  # boxes kept within |x|, |y| <= 55 m (SparseDrive evaluates within 50 m)
@@ -130,19 +130,26 @@ def map_polylines(scene: Scene, pose, min_length: float = 1.0):
 
 
 def ego_status(scene: Scene, sample: int) -> np.ndarray:
-    """(10,) accel (3), rotation rate (3), velocity (3), steering (1), ego frame.
+    """(10,) accel (3), rotation rate (3), velocity (3), steering (1), ego frame; causal.
 
-    Acceleration: longitudinal from the speed change, lateral = v * yaw rate (centripetal,
-    positive to the left), vertical 0. Steering: road-wheel angle of a bicycle model with the
-    2.588 m wheelbase, from the path curvature (radians, positive left).
+    Only what the car knows at the frame's step i (rows <= i of the recording, and the last
+    burn-in step before step 0): yaw rate = backward difference (yaw[i] - yaw[i-1]) / 0.1 s;
+    longitudinal acceleration = the speed change over the last 0.1 s step (the simulator's
+    ``accel``, backward); lateral = v * yaw rate (centripetal, positive to the left);
+    vertical 0. Steering: the road-wheel angle the ego applied at step i (``scene.ego_steer``,
+    the backward curvature of its own driven track through a bicycle model with the 2.588 m
+    wheelbase, radians, positive left; held while stopped). A recording truncated right after
+    step i gives bit-identical values.
     """
     i = sample * SAMPLE_EVERY
     e = scene.ego
-    lo, hi = max(0, i - 1), min(RECORD_STEPS, i + 1)
-    yaw_rate = float(wrap(e[hi, 2] - e[lo, 2]) / ((hi - lo) * SIM_DT))
+    prev = e[i - 1] if i > 0 else scene.ego_prev
+    if prev is None:  # no history: no rotation
+        prev = e[i]
+    yaw_rate = float(wrap(e[i, 2] - prev[2]) / SIM_DT)
     v = float(e[i, 3])
     acc = float(e[i, 4])
-    steer = math.atan(WHEELBASE * float(scene.ego_kappa[i]))
+    steer = float(scene.ego_steer[i]) if scene.ego_steer is not None else 0.0
     return np.array([acc, v * yaw_rate, 0.0, 0.0, 0.0, yaw_rate, v, 0.0, 0.0, steer], np.float32)
 
 

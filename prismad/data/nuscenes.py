@@ -29,11 +29,13 @@ Conventions (DESIGN §2):
 - Ego status (10: accel 3, rotation rate 3, velocity 3, steering 1): from the CAN bus expansion
   when ``ROOT/can_bus`` has the scene (the last ``pose`` message at or before the sample: accel,
   rotation_rate, vel; steering = last ``steeranglefeedback`` value, the steering-wheel angle in
-  radians, as SparseDrive does). Otherwise from the LIDAR_TOP ego poses by finite differences
-  over the neighbouring sample_data (sweeps in the real data): velocity = central difference,
-  acceleration = difference of the two one-sided velocities, rotation rate = rotation vector of
-  R_prev^T R_next over the time between them, steering = bicycle-model road-wheel angle
-  atan(2.588 m * yaw rate / v) (0 below 1 m/s).
+  radians, as SparseDrive does). Otherwise from the LIDAR_TOP ego poses by backward finite
+  differences over the current and the two previous sample_data (sweeps in the real data; causal:
+  no later sweep is read): rotation rate = rotation vector of R_prev^T R_cur over the last step,
+  velocity = the last step's chord over its duration in the body frame at the step's midpoint,
+  acceleration = difference of the last two steps' mean velocities (centred at the previous
+  sweep, in its body frame; 0 without two previous sweeps), steering = bicycle-model road-wheel
+  angle atan(2.588 m * yaw rate / v) (0 below 1 m/s); all zeros on a scene's first sweep.
 - Map ground truth from the map expansion (NuScenesMap): ``divider`` = road_divider + lane_divider
   lines, ``ped_crossing`` = ped_crossing polygon outlines, ``boundary`` = outline (exterior and
   holes) of the union of road_segment and lane polygons; in the ego frame (yaw only), clipped to
@@ -324,10 +326,11 @@ class NuScenesConverter:
         return self._can_cache[scene_name]
 
     @staticmethod
-    def _last_before(msgs: list[dict], utime: int) -> dict:
+    def _last_before(msgs: list[dict], utime: int) -> dict | None:
+        """The last message at or before ``utime`` (None when every message is later)."""
         times = np.array([m["utime"] for m in msgs])
         i = int(np.searchsorted(times, utime, side="right")) - 1
-        return msgs[max(i, 0)]
+        return msgs[i] if i >= 0 else None
 
     def ego_status(self, scene_name: str, sample: dict) -> tuple[np.ndarray, str]:
         """(10,) ego status and its source ('can_bus' or 'poses')."""
@@ -335,7 +338,10 @@ class NuScenesConverter:
         if can is not None:
             pose_msgs, steer_msgs = can
             m = self._last_before(pose_msgs, sample["timestamp"])
-            steer = float(self._last_before(steer_msgs, sample["timestamp"])["value"]) if steer_msgs else 0.0
+            sm = self._last_before(steer_msgs, sample["timestamp"]) if steer_msgs else None
+            steer = float(sm["value"]) if sm is not None else 0.0
+            if m is None:  # the bus starts after this sample: nothing known yet (never a later message)
+                return np.array([0.0] * 9 + [steer], np.float32), "can_bus"
             return np.array([*m["accel"], *m["rotation_rate"], *m["vel"], steer], np.float32), "can_bus"
         return self.ego_status_from_poses(sample), "poses"
 
@@ -348,24 +354,25 @@ class NuScenesConverter:
             ep = self.nusc.get("ego_pose", rec["ego_pose_token"])
             return pose_matrix(ep["translation"], ep["rotation"]), int(rec["timestamp"])
 
+        # causal: the current and the two previous sweeps only (never ``next``)
         cur, t0 = pose_t(sd)
-        prev = pose_t(self.nusc.get("sample_data", sd["prev"])) if sd["prev"] else None
-        nxt = pose_t(self.nusc.get("sample_data", sd["next"])) if sd["next"] else None
-        r = cur[:3, :3]
-        a = prev or (cur, t0)
-        b = nxt or (cur, t0)
-        dt = (b[1] - a[1]) / 1e6
-        if dt <= 0:
+        prev_sd = self.nusc.get("sample_data", sd["prev"]) if sd["prev"] else None
+        prev = pose_t(prev_sd) if prev_sd else None
+        pprev = pose_t(self.nusc.get("sample_data", prev_sd["prev"])) if prev_sd and prev_sd["prev"] else None
+        if prev is None or t0 <= prev[1]:
             return np.zeros(10, np.float32)
-        vel = r.T @ (b[0][:3, 3] - a[0][:3, 3]) / dt
-        rot = Rotation.from_matrix(a[0][:3, :3].T @ b[0][:3, :3]).as_rotvec() / dt
+        dt1 = (t0 - prev[1]) / 1e6
+        rel = Rotation.from_matrix(prev[0][:3, :3].T @ cur[:3, :3]).as_rotvec()
+        rot = rel / dt1
+        # the chord of the last step, in the body frame at the step's midpoint
+        r_mid = prev[0][:3, :3] @ Rotation.from_rotvec(0.5 * rel).as_matrix()
+        vel = r_mid.T @ (cur[:3, 3] - prev[0][:3, 3]) / dt1
         acc = np.zeros(3)
-        if prev and nxt:
-            dt1, dt2 = (t0 - prev[1]) / 1e6, (nxt[1] - t0) / 1e6
-            if dt1 > 0 and dt2 > 0:
-                v1 = r.T @ (cur[:3, 3] - prev[0][:3, 3]) / dt1
-                v2 = r.T @ (nxt[0][:3, 3] - cur[:3, 3]) / dt2
-                acc = (v2 - v1) / ((dt1 + dt2) / 2)
+        if pprev is not None and prev[1] > pprev[1]:
+            dt0 = (prev[1] - pprev[1]) / 1e6
+            v1 = (cur[:3, 3] - prev[0][:3, 3]) / dt1  # world-frame mean velocities of the two steps
+            v0 = (prev[0][:3, 3] - pprev[0][:3, 3]) / dt0
+            acc = prev[0][:3, :3].T @ (v1 - v0) / ((dt0 + dt1) / 2)  # centred at the previous sweep
         speed = float(vel[0])
         steer = math.atan(WHEELBASE * rot[2] / speed) if abs(speed) >= 1.0 else 0.0
         return np.array([*acc, *rot, *vel, steer], np.float32)

@@ -40,6 +40,7 @@ RECORD_STEPS = (RECORD_SAMPLES - 1) * SAMPLE_EVERY  # 255 steps of 0.1 s
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.6
 EGO_CENTER_OFFSET = 0.5  # box centre ahead of the rear axle
 WHEELBASE = 2.588
+STEER_MIN_DS = 0.02  # m per 0.1 s step: below, the ego stands still and its steering is held
 
 SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000, "turning": 30_000_000}
 TURNING_SCENES = 17
@@ -124,6 +125,8 @@ class World:
         self.ego = next(a for a in agents if a.is_ego)
         for a in agents:
             a.update_pose()
+        self.ego_steer = 0.0  # road-wheel angle the ego applied over the last step
+        self.ego_prev_row = self._ego_row()  # the ego row at the start of the last step
 
     # -- rules ------------------------------------------------------------------------
     def _green(self, arm: int) -> bool:
@@ -292,6 +295,7 @@ class World:
 
     def step(self, dt: float = SIM_DT) -> None:
         """Advance every actor by ``dt`` seconds (the external ego is left where it is)."""
+        before = self._ego_row()
         obs = self._obstacles()
         accels = self._idm_accels(obs)
         for i, a in enumerate(self.agents):
@@ -315,6 +319,23 @@ class World:
                     a.v = 0.0
                 a.update_pose()
         self.t += dt
+        self._track_ego_steer(before)
+
+    def _ego_row(self) -> tuple:
+        e = self.ego
+        return (e.x, e.y, e.yaw, e.v, e.accel)
+
+    def _track_ego_steer(self, before: tuple) -> None:
+        """The steering the ego applied over the step just taken (``before``: its row at the
+        start of the step): backward curvature of its driven track (bicycle model), held
+        while it (nearly) stands still."""
+        e = self.ego
+        px, py, pyaw = before[:3]
+        ds = math.hypot(e.x - px, e.y - py)
+        if ds >= STEER_MIN_DS:
+            dyaw = (e.yaw - pyaw + math.pi) % (2 * math.pi) - math.pi
+            self.ego_steer = math.atan(WHEELBASE * dyaw / ds)
+        self.ego_prev_row = before
 
     # -- queries ----------------------------------------------------------------------
     def boxes(self, include_ego: bool = False) -> dict[str, np.ndarray]:
@@ -522,8 +543,9 @@ def _random_rigid(rng) -> np.ndarray:
     return m
 
 
-def build_world(seed: int, force_turn: str | None = None) -> tuple[World, SceneSpec]:
-    """Lay out a scene from ``seed`` and return its world at the start of the burn-in."""
+def build_world(seed: int, force_turn: str | None = None, hazards: bool = True) -> tuple[World, SceneSpec]:
+    """Lay out a scene from ``seed`` and return its world at the start of the burn-in
+    (``hazards=False``: without the hazard manoeuvres)."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
     layout = "junction" if (force_turn is not None or rng.random() < 0.85) else "corridor"
     ego_speed = float(rng.uniform(7.5, 13.5))
@@ -668,9 +690,15 @@ class Scene:
     ego_interaction: np.ndarray
     signal: np.ndarray  # [RECORD_SAMPLES, 4] green flag per junction arm (all True: no junction)
     ego_lead: np.ndarray  # [RECORD_STEPS + 1] id of the ego's IDM lead actor (-1: none)
-    ego_kappa: np.ndarray  # [RECORD_STEPS + 1] path curvature at the ego
+    ego_kappa: np.ndarray  # [RECORD_STEPS + 1] planned-route curvature at the ego (look-ahead
+    # smoothed: not causal, not an input; ego status uses ``ego_steer``)
     timestamp0: int  # microseconds of sample 0
     appearance: dict
+    # [RECORD_STEPS + 1] road-wheel angle (rad, + left) the ego applied at each step: the
+    # backward curvature of its own driven track, atan(WHEELBASE * dyaw / ds) over the last
+    # 0.1 s step, held while it moves less than STEER_MIN_DS (stopped)
+    ego_steer: np.ndarray = None
+    ego_prev: np.ndarray = None  # (5,) the ego row of the last burn-in step (history of step 0)
 
     @property
     def num_samples(self) -> int:
@@ -694,9 +722,10 @@ class Scene:
         return bool(self.spec.extras.get("turned_in_scene", False))
 
 
-def simulate_scene(seed: int, force_turn: str | None = None) -> Scene:
-    """Generate and simulate one scene (deterministic for ``seed``)."""
-    world, spec = build_world(seed, force_turn)
+def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = True) -> Scene:
+    """Generate and simulate one scene (deterministic for ``seed``); ``hazards=False``: the
+    traffic without the hazard manoeuvres (closed-loop base scenes)."""
+    world, spec = build_world(seed, force_turn, hazards=hazards)
     n_burn = int(round(BURN_IN / SIM_DT))
     for _ in range(n_burn):
         world.step(SIM_DT)
@@ -708,10 +737,13 @@ def simulate_scene(seed: int, force_turn: str | None = None) -> Scene:
     tracks = np.zeros((RECORD_SAMPLES, n, 5))
     signal = np.ones((RECORD_SAMPLES, 4), bool)
     ego = world.ego
+    steer_rec = np.zeros(RECORD_STEPS + 1)
+    ego_prev = np.array(world.ego_prev_row, np.float64)
     for step in range(RECORD_STEPS + 1):
         if step:
             world.step(SIM_DT)
         ego_rec[step] = (ego.x, ego.y, ego.yaw, ego.v, ego.accel)
+        steer_rec[step] = world.ego_steer
         inter[step] = ego.interaction_decel
         lead[step] = getattr(ego, "_lead", -1)
         kap[step] = float(ego.path.curv(ego.s))
@@ -733,7 +765,7 @@ def simulate_scene(seed: int, force_turn: str | None = None) -> Scene:
     return Scene(seed=int(seed), spec=spec, net=world.net, agents=world.agents, ego=ego_rec,
                  tracks=tracks, ego_interaction=inter, signal=signal, ego_lead=lead, ego_kappa=kap,
                  timestamp0=1_600_000_000_000_000 + int(seed) * 100_000_000,
-                 appearance=appearance_params(app_rng))
+                 appearance=appearance_params(app_rng), ego_steer=steer_rec, ego_prev=ego_prev)
 
 
 def appearance_params(rng: np.random.Generator) -> dict:

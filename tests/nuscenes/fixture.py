@@ -60,10 +60,10 @@ def cam_rotation(yaw_deg: float) -> np.ndarray:
     return np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
 
 
-def ego_track(scene: str) -> list[tuple[float, float, float]]:
+def ego_track(scene: str, n_samples: int = N_SAMPLES) -> list[tuple[float, float, float]]:
     """(x, y, yaw) of the ego at each sample."""
     out = []
-    for k in range(N_SAMPLES):
+    for k in range(n_samples):
         t = 0.5 * k
         if scene == "scene-0103":
             out.append((600.0, 1000.0 + SPEED * t, math.pi / 2))
@@ -75,8 +75,12 @@ def ego_track(scene: str) -> list[tuple[float, float, float]]:
     return out
 
 
-def build(root) -> Path:
+def build(root, n_samples: int = N_SAMPLES) -> Path:
+    """The fixture; ``n_samples`` < 10 records every scene only up to that many samples (a
+    recording truncated after sample ``n_samples - 1``: later sweeps, annotations and CAN
+    messages are dropped)."""
     root = Path(root)
+    N_SAMPLES = n_samples  # noqa: N806 (the module constant, shadowed for a truncated recording)
     tab = root / "v1.0-mini"
     tab.mkdir(parents=True, exist_ok=True)
     t: dict[str, list] = {k: [] for k in ("category", "attribute", "visibility", "instance", "sensor",
@@ -121,7 +125,7 @@ def build(root) -> Path:
         t["scene"].append({"token": scene, "log_token": "log0", "nbr_samples": N_SAMPLES,
                            "first_sample_token": stoks[0], "last_sample_token": stoks[-1],
                            "name": scene, "description": "fixture"})
-        for k, (x, y, yaw) in enumerate(ego_track(scene)):
+        for k, (x, y, yaw) in enumerate(ego_track(scene, N_SAMPLES)):
             ts = T0 + si * 100_000_000 + k * 500_000
             t["sample"].append({"token": stoks[k], "timestamp": ts, "scene_token": scene,
                                 "prev": stoks[k - 1] if k else "", "next": stoks[k + 1] if k + 1 < N_SAMPLES else ""})
@@ -155,7 +159,7 @@ def build(root) -> Path:
                 anns.setdefault("inst_animal", []).append(dict(
                     sample_token=stoks[k], translation=[603.0, 1005.0, 0.3], size=[0.3, 0.6, 0.5],
                     rotation=yaw_quat(0.0), num_lidar_pts=5, num_radar_pts=0, cat="cat_animal"))
-            for k in range(3):
+            for k in range(min(3, N_SAMPLES)):
                 anns.setdefault("inst_ped", []).append(dict(
                     sample_token=stoks[k], translation=[605.0, 1000.0 + k, 0.9], size=[0.6, 0.8, 1.8],
                     rotation=yaw_quat(math.pi / 2), num_lidar_pts=8, num_radar_pts=0, cat="cat_ped"))
@@ -174,7 +178,7 @@ def build(root) -> Path:
         (tab / f"{name}.json").write_text(json.dumps(rows))
 
     _write_map(root)
-    _write_can(root)
+    _write_can(root, T0 + 2 * 100_000_000 + (N_SAMPLES - 1) * 500_000)
     return root
 
 
@@ -214,13 +218,14 @@ def _write_map(root: Path) -> None:
     (d / "boston-seaport.json").write_text(json.dumps(m))
 
 
-def _write_can(root: Path) -> None:
+def _write_can(root: Path, until: int) -> None:
     d = root / "can_bus"
     d.mkdir(exist_ok=True)
     base = T0 + 2 * 100_000_000
     pose = [{"utime": base + i * 20_000 - 10_000, "pos": [0.0, 0.0, 0.0], "orientation": [1.0, 0.0, 0.0, 0.0],
              "accel": list(CAN_ACC), "rotation_rate": list(CAN_ROT), "vel": list(CAN_VEL)}
-            for i in range(300)]
-    steer = [{"utime": base + i * 10_000 - 5_000, "value": CAN_STEER} for i in range(600)]
+            for i in range(300) if base + i * 20_000 - 10_000 <= until]
+    steer = [{"utime": base + i * 10_000 - 5_000, "value": CAN_STEER} for i in range(600)
+             if base + i * 10_000 - 5_000 <= until]
     (d / "scene-0916_pose.json").write_text(json.dumps(pose))
     (d / "scene-0916_steeranglefeedback.json").write_text(json.dumps(steer))

@@ -121,15 +121,37 @@ def test_ego_status_from_can_bus_and_from_poses(converter):
     status, src = converter.ego_status("scene-0103", converter.scene_samples("scene-0103")[3])
     assert src == "poses"
     np.testing.assert_allclose(status, [0, 0, 0, 0, 0, 0, 5.0, 0, 0, 0], atol=1e-5)
-    # finite differences on the left-turn arc (R = 10 m, w = 0.5 rad/s), neighbours 0.5 s away:
-    # velocity = chord over 1 s = 2 R sin(0.25); acceleration = difference of the two 0.5 s chords
+    # backward differences on the left-turn arc (R = 10 m, w = 0.5 rad/s), sweeps 0.5 s apart:
+    # velocity = the last 0.5 s chord over 0.5 s (in the body frame at the step's midpoint);
+    # acceleration = difference of the last two 0.5 s chords, centred at the previous sweep
     s = converter.ego_status_from_poses(converter.scene_samples("scene-0916")[3])
-    v = 2 * 10 * math.sin(0.25)
     v_half = 2 * 10 * math.sin(0.125) / 0.5
-    np.testing.assert_allclose(s[6:9], [v, 0, 0], atol=1e-5)
+    np.testing.assert_allclose(s[6:9], [v_half, 0, 0], atol=1e-5)
     np.testing.assert_allclose(s[3:6], [0, 0, 0.5], atol=1e-6)
     np.testing.assert_allclose(s[0:3], [0, 2 * v_half * math.sin(0.125) / 0.5, 0], atol=1e-5)  # ~ v^2 / R
-    assert s[9] == pytest.approx(math.atan(2.588 * 0.5 / v), abs=1e-6)
+    assert s[9] == pytest.approx(math.atan(2.588 * 0.5 / v_half), abs=1e-6)
+    # a scene's first sweep knows nothing yet; the second has a velocity but no acceleration
+    assert not converter.ego_status_from_poses(converter.scene_samples("scene-0916")[0]).any()
+    s1 = converter.ego_status_from_poses(converter.scene_samples("scene-0916")[1])
+    np.testing.assert_allclose(s1[6], v_half, atol=1e-5)
+    assert not s1[0:3].any()
+
+
+@pytest.mark.parametrize("index", [1, 3, 6])
+def test_ego_status_is_causal(converter, tmp_path, index):
+    """A recording truncated right after sample ``index`` gives a bit-identical ego status
+    (pose fallback and CAN bus alike)."""
+    from prismad.data.nuscenes import NuScenesConverter
+
+    cut = NuScenesConverter(fixture.build(tmp_path / "cut", n_samples=index + 1), "v1.0-mini")
+    assert len(cut.scene_samples("scene-0916")) == index + 1
+    for scene in ("scene-0103", "scene-0916", "scene-0061"):
+        full_sample, cut_sample = converter.scene_samples(scene)[index], cut.scene_samples(scene)[index]
+        a, b = converter.ego_status_from_poses(full_sample), cut.ego_status_from_poses(cut_sample)
+        assert a.tobytes() == b.tobytes(), scene
+        (a, sa), (b, sb) = converter.ego_status(scene, full_sample), cut.ego_status(scene, cut_sample)
+        assert sa == sb and a.tobytes() == b.tobytes(), scene
+        assert converter.frame(scene, index)["ego_status"].tobytes() == cut.frame(scene, index)["ego_status"].tobytes()
 
 
 def test_map_ground_truth(converter):
