@@ -194,7 +194,7 @@ def resolve_checkpoint(config: str | None, checkpoint: str | None, workdir: Path
     weights except through top-2 routing)."""
     import torch
 
-    from prismad.checkpoint import read_config, save_checkpoint, weights_path
+    from prismad.checkpoint import checkpoint_stage, read_config, save_checkpoint, weights_path
     from prismad.model.prismad import PrismAD
 
     if checkpoint:
@@ -206,7 +206,9 @@ def resolve_checkpoint(config: str | None, checkpoint: str | None, workdir: Path
         return Path(checkpoint), cfg, "checkpoint"
     cfg = get_config(config or "tiny")
     out = workdir / f"random_{cfg.name}"
-    if not weights_path(out).is_file() or read_config(out).to_dict() != cfg.to_dict():
+    # (re-saved when an older save recorded no training stage: load_model refuses those)
+    if (not weights_path(out).is_file() or read_config(out).to_dict() != cfg.to_dict()
+            or checkpoint_stage(out) is None):
         torch.manual_seed(0)
         save_checkpoint(PrismAD(cfg).eval(), out)
     return out, cfg, "random-init (seed 0)"

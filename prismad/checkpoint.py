@@ -1,8 +1,14 @@
 """Checkpoints: safetensors weights + a JSON config (never pickles).
 
 A checkpoint is a directory holding ``model.safetensors`` and ``config.json`` (and, from
-training, ``train_state.safetensors`` / ``meta.json``). The config JSON is also stored in the
-safetensors metadata, so the weights file alone is self-describing.
+training, ``train_state.safetensors`` / ``meta.json``). The config JSON and the training stage
+the weights come from are also stored in the safetensors metadata, so the weights file alone is
+self-describing.
+
+Only a stage-3 checkpoint is a complete PrismAD: a stage-2 checkpoint holds router weights that
+were never trained (stage 2 runs with the router off), and a stage-1 checkpoint holds a single
+base planner instead of the experts. :func:`load_model` accepts stage 3 only unless told
+otherwise.
 """
 
 from __future__ import annotations
@@ -19,6 +25,15 @@ from prismad.config import ModelConfig
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
+META = "meta.json"
+STAGE_NAMES = {1: "stage-1 (one base planner, no experts)",
+               2: "stage-2 (experts trained, router never trained)",
+               3: "stage-3"}
+
+
+class CheckpointStageError(ValueError):
+    """A checkpoint of a training stage the caller did not accept (a ``ValueError``: the CLI
+    prints it as one line)."""
 
 
 def weights_path(path: str | Path) -> Path:
@@ -27,12 +42,18 @@ def weights_path(path: str | Path) -> Path:
 
 
 def save_checkpoint(model, out_dir: str | Path, meta: dict | None = None) -> Path:
+    """``meta["stage"]`` (the trainer's) is the stage recorded; without it the stage the model
+    was loaded from (:func:`load_model`), else ``model.stage``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     config_json = model.cfg.to_json()
+    if meta is not None and "stage" in meta:
+        stage = int(meta["stage"])
+    else:
+        stage = getattr(model, "checkpoint_stage", None) or model.stage
     tmp = out / (WEIGHTS + ".tmp")
-    save_file(state, str(tmp), metadata={"config": config_json, "format": "prismad"})
+    save_file(state, str(tmp), metadata={"config": config_json, "format": "prismad", "stage": str(stage)})
     tmp.replace(out / WEIGHTS)  # atomic: an interrupted save never leaves half a file
     (out / CONFIG).write_text(config_json + "\n")
     if meta is not None:
@@ -63,17 +84,60 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return out
 
 
-def load_model(path: str | Path, device: str = "cpu"):
-    """The model of a checkpoint, in eval mode, router on (stage 3)."""
+def checkpoint_stage(path: str | Path) -> int | None:
+    """The training stage (1, 2, 3) a checkpoint was saved at: from the weights' metadata,
+    else the trainer's ``meta.json`` beside them, else 1 if it holds a base planner; ``None``
+    when nothing records it."""
+    wp = weights_path(path)
+    if not wp.is_file():
+        raise FileNotFoundError(2, "no checkpoint", str(wp))
+    with safe_open(str(wp), framework="pt") as f:
+        meta = f.metadata() or {}
+        has_base = any(k.startswith("base_planner.") for k in f.keys())
+    stage = meta.get("stage")
+    if stage is None and (wp.parent / META).is_file():
+        stage = json.loads((wp.parent / META).read_text()).get("stage")
+    if stage is None:
+        return 1 if has_base else None
+    stage = int(stage)
+    if stage not in STAGE_NAMES or (stage == 1) != has_base:
+        raise ValueError(f"{wp}: records stage {stage} but {'holds a' if has_base else 'has no'} base planner")
+    return stage
+
+
+def load_model(path: str | Path, device: str = "cpu", stages=(3,)):
+    """The model of a checkpoint, in eval mode.
+
+    ``stages``: the training stages accepted (default 3 only); any other raises
+    :class:`CheckpointStageError`, as does a checkpoint that records no stage. A stage-3 or
+    (accepted) stage-2 checkpoint loads as the mixture, router on (``model.stage`` 3; a
+    stage-2 router is untrained); a stage-1 one as its single base planner (``model.stage``
+    1). ``model.checkpoint_stage`` says which stage the weights come from."""
     from prismad.model.prismad import PrismAD
 
+    stages = tuple(int(s) for s in stages)
+    stage = checkpoint_stage(path)
+    if stage not in stages:
+        wanted = " or ".join(STAGE_NAMES[s].split(" ")[0] for s in stages)
+        what = "records no training stage" if stage is None else f"is a {STAGE_NAMES[stage]} checkpoint"
+        hint = ""
+        if stage == 2 and 2 not in stages:
+            hint = "; train stage 3 from it, or accept its untrained router explicitly (--allow-untrained-router)"
+        elif stage == 1:
+            hint = "; train stages 2-3 from it (--init), or use it as the stage-1 baseline (--stage1)"
+        elif stage is None:
+            hint = f" (no 'stage' in its metadata or a {META} beside it)"
+        raise CheckpointStageError(f"{weights_path(path)} {what}, not {wanted}{hint}")
     cfg = read_config(path)
-    model = PrismAD(cfg)
+    model = PrismAD(cfg, with_base_planner=stage == 1)
     sd = load_state_dict(path)
     missing, unexpected = model.load_state_dict(sd, strict=False)
     if missing or unexpected:
         raise ValueError(f"checkpoint does not match its config: missing {missing[:5]}, "
                          f"unexpected {unexpected[:5]}")
+    if stage == 1:
+        model.set_stage(1)
+    model.checkpoint_stage = stage
     return model.to(device).eval()
 
 

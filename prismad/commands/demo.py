@@ -21,6 +21,7 @@ def _run(args) -> int:
     ev = SimpleNamespace(checkpoint=ckpt, data="synthetic", split="val", num_scenes=args.scenes,
                          max_scenes=None, top_k=args.top_k, experts=None, fusion="router",
                          baselines=False, stage1=None, ablations=False, gating_checkpoint=None,
+                         allow_untrained_router=False,
                          plot=str(out / "plots"))
     result = evaluate(ev)
     print(markdown(result))

@@ -33,7 +33,8 @@ def evaluate(args) -> dict:
     from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, perception_quality,
                                        routing_summary, score_all_subsets)
 
-    model = load_model(args.checkpoint)
+    untrained_router = bool(getattr(args, "allow_untrained_router", False))
+    model = load_model(args.checkpoint, stages=(2, 3) if untrained_router else (3,))
     cfg = model.cfg
     model.fusion = args.fusion
     data = open_split(args.data, args.split, cfg, args.num_scenes)
@@ -43,6 +44,9 @@ def evaluate(args) -> dict:
     quality = perception_quality(rec.pop("instances"), data, rec["index"], cfg.detection.range_xy)
     result = {
         "checkpoint": str(args.checkpoint), "config": cfg.name, "split": args.split,
+        "checkpoint_stage": model.checkpoint_stage,
+        # a stage-2 checkpoint evaluated as the mixture: its router was never trained
+        "untrained_router": model.checkpoint_stage != 3,
         "top_k": args.top_k, "experts": experts or list(EXPERT_NAMES), "fusion": args.fusion,
         "frames": int(len(rec["plan"])),
         "must_slow_frames": int(gt["must_slow"].sum()), "turning_frames": int(gt["turning"].sum()),
@@ -59,12 +63,7 @@ def evaluate(args) -> dict:
         result["blind"] = score_all_subsets(blind_plans(blind, gt["command"], gt["ego_status"]), gt)
         stage1 = Path(args.stage1) if args.stage1 else Path(args.checkpoint).parent / "stage1"
         if (stage1 / "model.safetensors").is_file():
-            from prismad.checkpoint import load_state_dict, read_config
-            from prismad.model.prismad import PrismAD
-
-            base = PrismAD(read_config(stage1), with_base_planner=True)
-            base.load_state_dict(load_state_dict(stage1))
-            base.set_stage(1)
+            base = load_model(stage1, stages=(1,))  # its single base planner (model.stage 1)
             rec1 = collect(base, data, max_scenes=args.max_scenes)
             result["stage1_single_planner"] = score_all_subsets(rec1["plan"], gt)
     if args.ablations:
@@ -141,6 +140,9 @@ def plots(model, data, rec, gt, args) -> list[str]:
 
 def markdown(result: dict) -> str:
     parts = []
+    if result.get("untrained_router"):
+        parts.append(f"**A stage-{result['checkpoint_stage']} checkpoint with its untrained router "
+                     "(--allow-untrained-router): not a trained PrismAD.**\n")
     rows = []
     for key, name in (("prismad", "PrismAD"), ("stage1_single_planner", "stage-1 single planner"),
                       ("blind", "blind (command + ego status)"), ("constant_velocity", "constant velocity")):
@@ -201,6 +203,9 @@ def register(sub) -> None:
         "blind planner (command + ego status MLP) and the stage-1 single planner; --ablations "
         "the paper's expert / fusion / top-K tables.")
     p.add_argument("--checkpoint", required=True, help="checkpoint directory (stage 3)")
+    p.add_argument("--allow-untrained-router", action="store_true",
+                   help="accept a stage-2 checkpoint, evaluated as the mixture with its never-trained "
+                   "router (the JSON and the tables say so); otherwise only stage 3 is accepted")
     p.add_argument("--data", default="synthetic")
     p.add_argument("--split", default="val", choices=("val", "test", "turning", "train"))
     p.add_argument("--num-scenes", type=int, help="scenes in the split's cache (default: the split's size)")

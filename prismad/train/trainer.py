@@ -179,7 +179,8 @@ class Trainer:
                 raise ValueError(f"{init_from}: not a stage-1 checkpoint (no base planner)")
             model.init_experts_from_base()
             return model
-        return load_model(init_from)
+        # stage 3 trains the router of a stage-2 checkpoint (or continues a stage-3 one)
+        return load_model(init_from, stages=(2, 3))
 
     # -- resume ------------------------------------------------------------------------------
     def save(self) -> None:
