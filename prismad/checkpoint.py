@@ -3,7 +3,9 @@
 A checkpoint is a directory holding ``model.safetensors`` and ``config.json`` (and, from
 training, ``train_state.safetensors`` / ``meta.json``). The config JSON and the training stage
 the weights come from are also stored in the safetensors metadata, so the weights file alone is
-self-describing.
+self-describing. ``model.safetensors.sha256`` (``sha256sum`` format) holds the weights file's
+sha256: :func:`load_model` refuses a file that does not match it, and any unreadable (e.g.
+truncated) file, with a one-line ``ValueError``.
 
 Only a stage-3 checkpoint is a complete PrismAD: a stage-2 checkpoint holds router weights that
 were never trained (stage 2 runs with the router off), and a stage-1 checkpoint holds a single
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -26,6 +29,7 @@ from prismad.config import ModelConfig
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 META = "meta.json"
+DIGEST = WEIGHTS + ".sha256"
 STAGE_NAMES = {1: "stage-1 (one base planner, no experts)",
                2: "stage-2 (experts trained, router never trained)",
                3: "stage-3"}
@@ -54,7 +58,10 @@ def save_checkpoint(model, out_dir: str | Path, meta: dict | None = None) -> Pat
         stage = getattr(model, "checkpoint_stage", None) or model.stage
     tmp = out / (WEIGHTS + ".tmp")
     save_file(state, str(tmp), metadata={"config": config_json, "format": "prismad", "stage": str(stage)})
+    digest_tmp = out / (DIGEST + ".tmp")
+    digest_tmp.write_text(f"{weights_hash(tmp)}  {WEIGHTS}\n")
     tmp.replace(out / WEIGHTS)  # atomic: an interrupted save never leaves half a file
+    digest_tmp.replace(out / DIGEST)
     (out / CONFIG).write_text(config_json + "\n")
     if meta is not None:
         (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
@@ -65,7 +72,7 @@ def read_config(path: str | Path) -> ModelConfig:
     wp = weights_path(path)
     if not wp.is_file():
         raise FileNotFoundError(2, "no checkpoint", str(wp))
-    with safe_open(str(wp), framework="pt") as f:
+    with _readable(wp), safe_open(str(wp), framework="pt") as f:
         meta = f.metadata() or {}
     if "config" in meta:
         return ModelConfig.from_json(meta["config"])
@@ -78,10 +85,42 @@ def read_config(path: str | Path) -> ModelConfig:
 def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     wp = weights_path(path)
     out = {}
-    with safe_open(str(wp), framework="pt") as f:
+    with _readable(wp), safe_open(str(wp), framework="pt") as f:
         for k in f.keys():
             out[k] = f.get_tensor(k)
     return out
+
+
+@contextmanager
+def _readable(wp: Path):
+    """A file safetensors cannot read (truncated, not safetensors) -> one-line ValueError."""
+    try:
+        yield
+    except OSError:
+        raise
+    except Exception as exc:  # safetensors' SafetensorError, or torch on a bad dtype/shape
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise ValueError(f"{wp}: not a readable checkpoint ({reason}); truncated or "
+                         "damaged?") from None
+
+
+def verify_weights(path: str | Path) -> tuple[str, bool]:
+    """(sha256 of the weights file, whether a stored digest vouched for it).
+
+    Raises ``ValueError`` in one line if ``model.safetensors.sha256`` sits beside the weights
+    and names another hash (a flipped byte, a truncated or half-saved file).
+    """
+    wp = weights_path(path)
+    digest = weights_hash(wp)
+    stored = wp.with_name(wp.name + ".sha256")
+    if not stored.is_file():
+        return digest, False
+    want = (stored.read_text().split() or [""])[0].lower()
+    if want != digest:
+        raise ValueError(f"{wp}: sha256 {digest[:12]}... does not match {stored.name} "
+                         f"({want[:12]}...): the weights were edited, truncated or not saved "
+                         "completely")
+    return digest, True
 
 
 def checkpoint_stage(path: str | Path) -> int | None:
@@ -91,7 +130,7 @@ def checkpoint_stage(path: str | Path) -> int | None:
     wp = weights_path(path)
     if not wp.is_file():
         raise FileNotFoundError(2, "no checkpoint", str(wp))
-    with safe_open(str(wp), framework="pt") as f:
+    with _readable(wp), safe_open(str(wp), framework="pt") as f:
         meta = f.metadata() or {}
         has_base = any(k.startswith("base_planner.") for k in f.keys())
     stage = meta.get("stage")
@@ -116,6 +155,8 @@ def load_model(path: str | Path, device: str = "cpu", stages=(3,)):
     from prismad.model.prismad import PrismAD
 
     stages = tuple(int(s) for s in stages)
+    if weights_path(path).is_file():
+        verify_weights(path)
     stage = checkpoint_stage(path)
     if stage not in stages:
         wanted = " or ".join(STAGE_NAMES[s].split(" ")[0] for s in stages)
@@ -131,7 +172,11 @@ def load_model(path: str | Path, device: str = "cpu", stages=(3,)):
     cfg = read_config(path)
     model = PrismAD(cfg, with_base_planner=stage == 1)
     sd = load_state_dict(path)
-    missing, unexpected = model.load_state_dict(sd, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(sd, strict=False)
+    except RuntimeError as exc:  # a tensor of the wrong shape
+        raise ValueError(f"checkpoint does not match its config: "
+                         f"{str(exc).strip().splitlines()[-1][:200]}") from None
     if missing or unexpected:
         raise ValueError(f"checkpoint does not match its config: missing {missing[:5]}, "
                          f"unexpected {unexpected[:5]}")
