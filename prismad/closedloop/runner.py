@@ -48,10 +48,10 @@ MAX_REDRAWS = 30
 
 
 @lru_cache(maxsize=64)
-def _scene_record(split: str, index: int):
+def _scene_record(split: str, index: int, hazards: bool = True):
     """The recorded scene (its 26 s simulation is most of a reset's cost): shared by the
-    runs of a base scene; the simulator only reads it."""
-    return load_split_scene(split, index)
+    runs of a base scene; the simulator only reads it (and asks for it without hazards)."""
+    return load_split_scene(split, index, hazards=hazards)
 
 
 def _reset_sim(sim: ClosedLoopSim, split: str, scene: int, start_sample: int) -> None:

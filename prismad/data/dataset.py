@@ -11,7 +11,8 @@ cos yaw, vx, vy, vz), ``gt_labels`` [NMAX] (-1 pad), ``gt_instance_ids`` [NMAX] 
 ``gt_agent_future_yaw`` [NMAX, 12], ``gt_agent_future_mask`` [NMAX, 12], ``gt_map_polylines``
 [MMAX, 20, 2], ``gt_map_labels`` [MMAX] (-1 pad), ``gt_ego_future`` [6, 2],
 ``gt_ego_future_yaw`` [6], ``gt_ego_future_mask`` [6], ``gt_ego_status`` [10]; evaluation
-subset flags ``must_slow`` and ``turning`` (bool []).
+subset flags ``must_slow``, ``hazard`` and ``turning`` (bool []; see
+:func:`prismad.data.groundtruth.hazard_for_agent`).
 Future collision boxes of agent n at step t are (gt_agent_future[n, t], exp(gt_boxes[n, 3:5]),
 gt_agent_future_yaw[n, t]).
 
@@ -40,7 +41,7 @@ from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, load_split_scene
 
 NMAX = 96  # boxes per frame kept (nearest first)
 MMAX = 64  # map polylines per frame kept (nearest first)
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: causal ego status, hazards in the traffic, the hazard flag
 
 INPUT_KEYS = ("images", "ego2img", "command", "ego_status", "ego2world", "dt")
 
@@ -90,6 +91,7 @@ def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.
     t["gt_ego_status"] = gt["ego_status"].astype(np.float32)
     # evaluation subsets (DESIGN §3 figures are also reported on these frames)
     t["must_slow"] = np.bool_(gt["must_slow"])
+    t["hazard"] = np.bool_(gt.get("hazard", False))  # nuScenes: no manoeuvre labels, never
     t["turning"] = np.bool_(gt["turning"])
     return t
 

@@ -183,6 +183,29 @@ def must_slow_for_agent(scene: Scene, sample: int) -> bool:
     return bool((bound & braking).any())
 
 
+def hazard_for_agent(scene: Scene, sample: int) -> bool:
+    """The evaluation subset "hazard": the ego must react within 3 s to an agent whose
+    behaviour its own state at the frame does not predict.
+
+    Precisely: at some 10 Hz step j of the planning horizon (the frame's step i .. i + 30, as
+    :func:`must_slow_for_agent`) the ego brakes harder than 0.5 m/s^2, its IDM acceleration is
+    limited by at least 0.5 m/s^2 by an agent (not a rule), and that binding agent (the ego's
+    IDM lead at j) is in a hazard manoeuvre at j: a vehicle braking to a stop / standing
+    stopped or broken down in its lane, a pedestrian stepping out onto the road away from a
+    crossing, a vehicle cutting in or changing lanes, an oncoming vehicle drifting over the
+    centre line, each from the manoeuvre's start until 2 s after it ended
+    (``Scene.hazard``). The manoeuvre may start after the frame (within the 3 s): the ego's
+    state at t cannot foresee it, the cameras can show it (or its setting)."""
+    if scene.hazard is None:
+        return False
+    i = sample * SAMPLE_EVERY
+    j = min(i + EGO_FUTURE * SAMPLE_EVERY + 1, len(scene.ego))
+    lead = scene.ego_lead[i:j]
+    bound = (scene.ego_interaction[i:j] > SLOW_DECEL) & (lead >= 0) & (scene.ego[i:j, 4] < -SLOW_DECEL)
+    in_hazard = scene.hazard[np.arange(i, j), np.maximum(lead, 0)] > 0
+    return bool((bound & in_hazard).any())
+
+
 def frame_ground_truth(scene: Scene, sample: int) -> dict:
     """Everything known about one frame (numpy arrays; see the module docstring)."""
     pose = scene.ego_pose(sample)
@@ -226,6 +249,7 @@ def frame_ground_truth(scene: Scene, sample: int) -> dict:
         "scene_seed": scene.seed,
         "sample": sample,
         "must_slow": must_slow_for_agent(scene, sample),
+        "hazard": hazard_for_agent(scene, sample),
         "turning": bool(scene.ego_turns),
         "timestamp": np.int64(scene.timestamp(sample)),
         "ego2world": scene.ego2world(sample).astype(np.float32),
@@ -247,5 +271,5 @@ def frame_ground_truth(scene: Scene, sample: int) -> dict:
     }
 
 
-__all__ = ["frame_ground_truth", "command_from_future", "map_polylines", "ego_status",
+__all__ = ["frame_ground_truth", "command_from_future", "must_slow_for_agent", "hazard_for_agent", "map_polylines", "ego_status",
            "ego_future", "clip_polyline", "resample", "DET_CLASSES"]

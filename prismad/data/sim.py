@@ -56,12 +56,12 @@ class ClosedLoopSim:
         """Load a scene (by split/index, or an explicit world ``seed``), run its burn-in and
         ``start_sample`` samples with the ego on autopilot, then hand the ego over."""
         if seed is None:
-            rec = load_split_scene(split, scene)
+            rec = load_split_scene(split, scene, hazards=False)  # closed loop: the base traffic
             seed = rec.seed
             force = rec.spec.ego_turn if split == "turning" else None
         else:
             rec, force = None, None
-        world, spec = build_world(seed, force)
+        world, spec = build_world(seed, force, hazards=False)
         for _ in range(int(round(BURN_IN / SIM_DT)) + start_sample * SAMPLE_EVERY):
             world.step(SIM_DT)
         self.world, self.spec, self.seed = world, spec, int(seed)
@@ -153,7 +153,7 @@ class ClosedLoopSim:
         if rec is None:
             from prismad.data.world import simulate_scene
 
-            rec = simulate_scene(self.seed)
+            rec = simulate_scene(self.seed, hazards=False)
         i0 = self.start_sample * SAMPLE_EVERY
         return {"route": self.route, "xy_yaw": rec.ego[i0:, :3].copy(), "speed": rec.ego[i0:, 3].copy(),
                 "dt": SIM_DT}

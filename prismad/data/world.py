@@ -40,6 +40,8 @@ RECORD_STEPS = (RECORD_SAMPLES - 1) * SAMPLE_EVERY  # 255 steps of 0.1 s
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.6
 EGO_CENTER_OFFSET = 0.5  # box centre ahead of the rear axle
 WHEELBASE = 2.588
+HAZARD_KINDS = ("stop", "step_out", "cut_in", "lane_change", "drift")
+HAZARD_TAIL = 2.0  # s: an agent counts as hazardous this long after its manoeuvre ended
 STEER_MIN_DS = 0.02  # m per 0.1 s step: below, the ego stands still and its steering is held
 
 SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000, "turning": 30_000_000}
@@ -95,10 +97,34 @@ class Agent:
     is_ego: bool = False
     external: bool = False  # pose set from outside (closed-loop ego)
     interaction_decel: float = 0.0  # how much agents (not rules) reduced the IDM accel
+    # hazard manoeuvre (see :mod:`prismad.data.world` docstring): None or a dict with 'kind'
+    # ('stop', 'step_out', 'cut_in', 'lane_change', 'drift'), 'state' ('pending', 'active',
+    # 'done') and its parameters; ``lat`` / ``lat_slope``: lateral offset (m, + left) from the
+    # path and its derivative d lat / d s (lane changes, drifts)
+    man: dict | None = None
+    lat: float = 0.0
+    lat_slope: float = 0.0
+    hz_t0: float = math.inf  # start / end time of the hazard manoeuvre
+    hz_t1: float = math.inf
+
+    @property
+    def ground_speed(self) -> float:
+        """Speed along the actual motion (the path speed plus the lateral component)."""
+        return self.v * math.sqrt(1.0 + self.lat_slope * self.lat_slope)
+
+    def hazard_code(self, t: float) -> int:
+        """HAZARD_KINDS code (1-based) while the manoeuvre is ongoing or ended less than
+        HAZARD_TAIL s ago, else 0."""
+        if self.man is None or not self.hz_t0 <= t <= self.hz_t1 + HAZARD_TAIL:
+            return 0
+        return HAZARD_KINDS.index(self.man["kind"]) + 1
 
     def update_pose(self) -> None:
         if self.path is not None:
             x, y, h = self.path.pose(self.s)
+            if self.lat or self.lat_slope:
+                x, y = x - self.lat * math.sin(h), y + self.lat * math.cos(h)
+                h = h + math.atan(self.lat_slope)
             self.x, self.y, self.yaw = float(x), float(y), float(h)
             if self.s >= self.path.length - 0.05 and self.kind == "vehicle" and not self.is_ego:
                 self.alive = False
@@ -110,6 +136,12 @@ class Agent:
             return (self.x + EGO_CENTER_OFFSET * math.cos(self.yaw),
                     self.y + EGO_CENTER_OFFSET * math.sin(self.yaw))
         return self.x, self.y
+
+
+def _smooth(u: float) -> tuple[float, float]:
+    """Quintic smoothstep on [0, 1] and its derivative (zero slope and curvature at both ends)."""
+    u = min(max(u, 0.0), 1.0)
+    return u * u * u * (10 - 15 * u + 6 * u * u), 30 * u * u * (1 - u) * (1 - u)
 
 
 class World:
@@ -125,6 +157,7 @@ class World:
         self.ego = next(a for a in agents if a.is_ego)
         for a in agents:
             a.update_pose()
+        self.hazard_agents = [a for a in agents if a.man is not None]
         self.ego_steer = 0.0  # road-wheel angle the ego applied over the last step
         self.ego_prev_row = self._ego_row()  # the ego row at the start of the last step
 
@@ -177,7 +210,8 @@ class World:
             if not b.alive:
                 continue
             cx, cy = b.center
-            vx, vy = b.v * math.cos(b.yaw), b.v * math.sin(b.yaw)
+            gv = b.ground_speed
+            vx, vy = gv * math.cos(b.yaw), gv * math.sin(b.yaw)
             ped = 1.0 if b.kind == "ped" else 0.0
             rows.append((i, cx, cy, b.yaw, b.length, b.width, vx, vy, ped))
             if ped and b.v > 0.1:
@@ -296,6 +330,8 @@ class World:
     def step(self, dt: float = SIM_DT) -> None:
         """Advance every actor by ``dt`` seconds (the external ego is left where it is)."""
         before = self._ego_row()
+        if self.hazard_agents:
+            self._trigger_hazards()
         obs = self._obstacles()
         accels = self._idm_accels(obs)
         for i, a in enumerate(self.agents):
@@ -306,10 +342,15 @@ class World:
                     acc = 0.0
                 else:
                     acc = accels.get(i, 0.0)
+                m = a.man
+                if m is not None and m["kind"] == "stop" and m["state"] == "active":
+                    acc = self._stop_accel(a, m, dt)
                 v_new = max(0.0, a.v + acc * dt)
                 a.s += 0.5 * (a.v + v_new) * dt
                 a.accel = (v_new - a.v) / dt
                 a.v = v_new
+                if m is not None and m["state"] == "active" and m["kind"] in ("cut_in", "lane_change", "drift"):
+                    self._lateral(a, m)
                 a.update_pose()
             elif a.kind == "ped":
                 if self.t >= a.t_start and a.s < a.path.length:
@@ -317,6 +358,8 @@ class World:
                     a.s = min(a.path.length, a.s + a.v * dt)
                 else:
                     a.v = 0.0
+                if a.man is not None and a.man["state"] == "active" and a.s >= a.man["off_road_s"]:
+                    a.man["state"], a.hz_t1 = "done", self.t + dt  # back on the far kerb
                 a.update_pose()
         self.t += dt
         self._track_ego_steer(before)
@@ -337,6 +380,134 @@ class World:
             self.ego_steer = math.atan(WHEELBASE * dyaw / ds)
         self.ego_prev_row = before
 
+
+    # -- hazard manoeuvres ------------------------------------------------------------
+    def _ego_frame(self, a: Agent) -> tuple[float, float, float]:
+        """(ahead, left, relative yaw) of ``a``'s box centre in the ego's frame (box centre)."""
+        e = self.ego
+        ex, ey = e.center
+        c, s_ = math.cos(e.yaw), math.sin(e.yaw)
+        cx, cy = a.center
+        dx, dy = cx - ex, cy - ey
+        return c * dx + s_ * dy, -s_ * dx + c * dy, (a.yaw - e.yaw + math.pi) % (2 * math.pi) - math.pi
+
+    def _lane_free(self, me: Agent, path: Path, s_on: float, back: float, ahead: float,
+                   ignore_ego: bool) -> bool:
+        """No other vehicle on ``path`` within [s_on - back, s_on + ahead] (|lateral| < 2 m)."""
+        for b in self.agents:
+            if b is me or not b.alive or b.kind != "vehicle" or (ignore_ego and b.is_ego):
+                continue
+            if abs(b.x - me.x) > back + ahead + 20 or abs(b.y - me.y) > back + ahead + 20:
+                continue
+            sb, lb = path.project(b.center)
+            if abs(lb) < 2.0 and -back - 0.5 * b.length < sb - s_on < ahead + 0.5 * b.length:
+                return False
+        return True
+
+    def _trigger_hazards(self) -> None:
+        t, e = self.t, self.ego
+        for a in self.hazard_agents:
+            m = a.man
+            if m["state"] != "pending" or not a.alive:
+                continue
+            if t > m["t_hi"]:
+                m["state"] = "done"
+                continue
+            if t < m["t_lo"]:
+                continue
+            k = m["kind"]
+            go = False
+            if k == "stop":
+                go = t >= m["t_go"]
+            elif k == "step_out":
+                s_e = m["ego_s"] - e.s  # distance along the ego's route to the step-out point
+                go = 0.0 < s_e <= max(e.v, 3.0) * m["tta"] + 4.0
+            elif k == "cut_in":
+                if a.path is e.path or (a.arm_in >= 0 and a.exit_s > a.s > a.stop_s - m["length"] - 15.0):
+                    continue
+                s_on, lat = e.path.project(a.center)
+                gap = s_on - e.s - EGO_CENTER_OFFSET - 0.5 * a.length - 0.5 * EGO_LENGTH
+                rel = (a.yaw - e.yaw + math.pi) % (2 * math.pi) - math.pi
+                if (0.6 * LANE_WIDTH < abs(lat) < 1.4 * LANE_WIDTH and abs(rel) < 0.3
+                        and m["gap_lo"] <= gap <= m["gap_hi"] and a.v > 1.0
+                        and s_on + m["length"] + 10 < e.path.length
+                        and (a.arm_in < 0 or a.s < a.stop_s - m["length"] - 15.0 or a.s > a.exit_s)
+                        and self._lane_free(a, e.path, s_on, 0.0, 10.0 + a.v, ignore_ego=True)):
+                    go = True
+                    m["target"], m["target_kw"] = e.path, dict(stop_s=e.stop_s, exit_s=e.exit_s,
+                                                              arm_in=e.arm_in, turn=e.turn)
+            elif k == "lane_change":
+                if a.arm_in >= 0 and a.s <= a.exit_s + 5.0:
+                    continue
+                for tgt in m["targets"]:
+                    s_on, lat = tgt.project(a.center)
+                    if (0.6 * LANE_WIDTH < abs(lat) < 1.4 * LANE_WIDTH and s_on + m["length"] + 10 < tgt.length
+                            and self._lane_free(a, tgt, s_on, 8.0 + a.v, 12.0 + a.v, ignore_ego=False)):
+                        go = True
+                        m["target"], m["target_kw"] = tgt, dict(stop_s=math.inf, exit_s=-math.inf, arm_in=-1,
+                                                               turn="none")
+                        break
+            elif k == "drift":
+                ahead, left, rel = self._ego_frame(a)
+                go = (m["d_lo"] <= ahead <= m["d_hi"] and abs(left) < 2.0 * LANE_WIDTH
+                      and abs(abs(rel) - math.pi) < 0.35 and a.v > 2.0
+                      and (a.arm_in < 0 or a.s + m["length"] + 5.0 < a.stop_s or a.s > a.exit_s))
+            if go:
+                m["state"] = "active"
+                a.hz_t0 = t
+                if k == "step_out":
+                    a.t_start = t
+                if k in ("cut_in", "lane_change"):
+                    s_on, lat = m["target"].project(a.center)
+                    m["s0"], m["d0"], m["d1"] = a.s, a.lat, a.lat - lat
+                    m["length"] = max(a.v, 3.0) * m["duration"]
+                if k == "drift":
+                    m["s0"] = a.s
+
+    def _stop_accel(self, a: Agent, m: dict, dt: float) -> float:
+        """Brake at the manoeuvre's deceleration to a standstill, wait, then drive on (IDM)."""
+        if a.v > 1e-6:
+            m["t_stopped"] = self.t + dt
+            return -min(m["decel"], a.v / dt)
+        if self.t >= m["t_stopped"] + m["hold"]:
+            m["state"], a.hz_t1 = "done", self.t
+        return 0.0
+
+    def _lateral(self, a: Agent, m: dict) -> None:
+        """Lateral offset along the manoeuvre (a smooth quintic in arc length, so the yaw
+        follows the motion and a vehicle that stops mid-manoeuvre stops sideways too)."""
+        u = a.s - m["s0"]
+        if m["kind"] == "drift":
+            lr, lh, amp = m["ramp"], m["hold_len"], m["amp"]
+            if u < lr:
+                f, df = _smooth(u / lr)
+                a.lat, a.lat_slope = amp * f, amp * df / lr
+            elif u < lr + lh:
+                a.lat, a.lat_slope = amp, 0.0
+            elif u < 2 * lr + lh:
+                f, df = _smooth((u - lr - lh) / lr)
+                a.lat, a.lat_slope = amp * (1 - f), -amp * df / lr
+            else:
+                a.lat, a.lat_slope = 0.0, 0.0
+                m["state"], a.hz_t1 = "done", self.t
+            return
+        L = m["length"]
+        if u < L:
+            f, df = _smooth(u / L)
+            a.lat = m["d0"] + (m["d1"] - m["d0"]) * f
+            a.lat_slope = (m["d1"] - m["d0"]) * df / L
+            return
+        # done: continue on the target lane (offset by the tiny residual, no jump)
+        x, y, h = (float(v) for v in a.path.pose(a.s))
+        a.lat = m["d1"]
+        px, py = x - a.lat * math.sin(h), y + a.lat * math.cos(h)
+        tgt = m["target"]
+        s_on, lat = tgt.project((px, py))
+        a.path, a.s, a.lat, a.lat_slope = tgt, s_on, lat, 0.0
+        for k_, v_ in m["target_kw"].items():
+            setattr(a, k_, v_)
+        m["state"], a.hz_t1 = "done", self.t
+
     # -- queries ----------------------------------------------------------------------
     def boxes(self, include_ego: bool = False) -> dict[str, np.ndarray]:
         """Current boxes of alive actors: id, class index, centre, size, yaw, velocity."""
@@ -347,7 +518,7 @@ class World:
             "xy": np.array([a.center for a in sel], np.float64).reshape(-1, 2),
             "lwh": np.array([(a.length, a.width, a.height) for a in sel], np.float64).reshape(-1, 3),
             "yaw": np.array([a.yaw for a in sel], np.float64),
-            "vxy": np.array([(a.v * math.cos(a.yaw), a.v * math.sin(a.yaw)) for a in sel],
+            "vxy": np.array([(a.ground_speed * math.cos(a.yaw), a.ground_speed * math.sin(a.yaw)) for a in sel],
                             np.float64).reshape(-1, 2),
         }
         return out
@@ -647,10 +818,211 @@ def build_world(seed: int, force_turn: str | None = None, hazards: bool = True) 
         avoid = []
     _parked_and_works(b, net, rng, avoid)
     _pedestrians(b, net, rng, density, SCENE_SAMPLES / 2.0)
+    if hazards:  # their own random stream: the scene without them is the same as before
+        _hazards(b.agents, net, np.random.default_rng(np.random.SeedSequence([int(seed), 7])), ego,
+                 ego_speed, turn if layout == "junction" else None, lane)
     world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)))
     spec = SceneSpec(seed=int(seed), layout=layout, ego_turn=turn, n_main=n_main, n_cross=n_cross,
                      ego_speed=ego_speed, density=density)
     return world, spec
+
+
+# ------------------------------------------------------------------------------------
+# hazards (rates in the module docstring)
+
+P_STOP_LEAD = 0.35  # the ego's lead vehicle (if any) stops in the lane
+P_STOPPED_AHEAD = 0.12  # a vehicle already stands in the ego's lane ahead (double-parked, broken down)
+P_BROKEN_DOWN = 0.4  # a stopping vehicle stays (broken down); else it drives on after 3-10 s
+P_STOP_ANY = 0.03  # per other vehicle: stops somewhere in its lane
+P_STEP_OUT = 0.3  # a pedestrian steps out between parked cars ahead of the ego
+P_CUT_IN = 0.5  # per vehicle in a lane beside the ego's (at most 3 per scene): cuts in
+P_LANE_CHANGE = 0.15  # per vehicle on a multi-lane road: changes lanes
+P_CUT_IN_SPAWN = 0.5  # a faster car behind the ego in the lane beside it, that overtakes and cuts in
+P_DRIFT = 0.7  # per oncoming car in the lane at the centre line (at most 5): drifts over it
+
+
+def _lane_of(net: Network, pt, yaw: float):
+    """(road index, 'out' | 'in', lane index) of the lane a point with heading ``yaw`` is in."""
+    for k, road in enumerate(net.roads):
+        s_r, lat = road.ref.project(pt)
+        if not 0.0 < s_r < road.ref.length or not -road.half_right - 0.5 < lat < road.half_left + 0.5:
+            continue
+        h = float(road.ref.pose(s_r)[2])
+        d = (yaw - h + math.pi) % (2 * math.pi) - math.pi
+        if abs(d) < 0.6 and lat < 0:
+            li = int(-lat // LANE_WIDTH)
+            if li < road.n_out:
+                return k, "out", li
+        if abs(abs(d) - math.pi) < 0.6 and lat > 0:
+            li = int(lat // LANE_WIDTH)
+            if li < road.n_in:
+                return k, "in", li
+    return None
+
+
+def _hazards(agents: list[Agent], net: Network, rng, ego: Agent, ego_speed: float, junction_turn,
+             ego_lane: int) -> None:
+    """Attach hazard manoeuvres to the traffic (and add the actors some need)."""
+    hb = _Builder(rng)
+    hb.agents = agents
+    if rng.random() < P_CUT_IN_SPAWN:
+        _cut_in_spawn(hb, net, rng, ego, ego_speed, junction_turn, ego_lane)
+    lanes: dict = {}
+
+    def lane_path(k, d, li):
+        if (k, d, li) not in lanes:
+            lanes[(k, d, li)] = net.roads[k].lane(d, li)
+        return lanes[(k, d, li)]
+
+    # the lanes the ego drives: (road, direction, lane)
+    ego_lanes = []
+    for u in (0.0, 0.3, 0.6, 0.9):
+        q = ego.path.point(ego.s + u * (ego.path.length - ego.s))
+        h = float(ego.path.pose(ego.s + u * (ego.path.length - ego.s))[2])
+        lo = _lane_of(net, q, h)
+        if lo is not None and lo not in ego_lanes:
+            ego_lanes.append(lo)
+    vehicles = [a for a in agents if a.kind == "vehicle" and not a.is_ego]
+    where = {a.id: _lane_of(net, a.path.point(a.s), float(a.path.pose(a.s)[2])) for a in vehicles}
+    # stopped / breaking-down vehicles
+    lead = None
+    for a in vehicles:
+        if a.path is ego.path and a.s > ego.s and (lead is None or a.s < lead.s):
+            lead = a
+
+    def stop(a, t_go, decel):
+        hold = math.inf if rng.random() < P_BROKEN_DOWN else float(rng.uniform(3.0, 10.0))
+        a.man = dict(kind="stop", state="pending", t_lo=-BURN_IN, t_hi=math.inf, t_go=t_go,
+                     decel=decel, hold=hold, t_stopped=t_go)
+
+    if lead is not None and rng.random() < P_STOP_LEAD:
+        stop(lead, float(rng.uniform(0.5, 14.0)), float(rng.uniform(2.5, 5.0)))
+    if rng.random() < P_STOPPED_AHEAD:
+        s_v = ego.s + ego_speed * (BURN_IN + float(rng.uniform(3.0, 14.0)))
+        q = ego.path.point(s_v)
+        clear = all(np.hypot(*(np.array(b.center) - q)) > 12.0 for b in vehicles)
+        if s_v < ego.path.length - 30 and clear and (junction_turn is None or not
+                                                     ego.stop_s - 20 < s_v < ego.exit_s + 10):
+            a = hb.vehicle(_vehicle_class(rng, allow_cyclist=False), ego.path, s_v, ego_speed,
+                           stop_s=ego.stop_s, exit_s=ego.exit_s, arm_in=ego.arm_in, turn=ego.turn)
+            a.v = 0.0
+            stop(a, -BURN_IN, 4.0)
+    for a in vehicles:
+        if a.man is None and rng.random() < P_STOP_ANY:
+            stop(a, float(rng.uniform(-3.0, 17.0)), float(rng.uniform(2.5, 5.0)))
+    # cut-ins from the lanes beside the ego's, lane changes on multi-lane roads
+    beside = {(k, d, li + o) for k, d, li in ego_lanes for o in (-1, 1)}
+    n_cut = 0
+    for a in vehicles:
+        w = where[a.id]
+        if a.man is not None or w is None:
+            continue
+        if w in beside and n_cut < 3 and a.cls not in ("bicycle",) and rng.random() < P_CUT_IN:
+            dur = float(rng.uniform(2.0, 4.0))
+            a.man = dict(kind="cut_in", state="pending", t_lo=0.0, t_hi=17.0, duration=dur,
+                         length=max(a.v0, 3.0) * dur, gap_lo=float(rng.uniform(3.0, 8.0)),
+                         gap_hi=float(rng.uniform(12.0, 22.0)))
+            ahead, _ = ego.path.project(a.center)
+            if ahead > ego.s:  # ahead of the ego: slower, so the ego catches up
+                a.v0 = min(a.v0, ego_speed * float(rng.uniform(0.75, 0.95)))
+            else:  # behind: faster, it overtakes and cuts in in front of the ego
+                a.v0 = max(a.v0, ego_speed * float(rng.uniform(1.15, 1.4)))
+            n_cut += 1
+            continue
+        k, d, li = w
+        n_dir = net.roads[k].n_out if d == "out" else net.roads[k].n_in
+        if a.arm_in < 0 and n_dir > 1 and rng.random() < P_LANE_CHANGE:
+            targets = [lane_path(k, d, j) for j in (li - 1, li + 1) if 0 <= j < n_dir]
+            order = rng.permutation(len(targets))
+            t0 = float(rng.uniform(-4.0, 16.0))
+            dur = float(rng.uniform(2.5, 4.0))
+            a.man = dict(kind="lane_change", state="pending", t_lo=t0, t_hi=t0 + 4.0, duration=dur,
+                         length=max(a.v0, 3.0) * dur, targets=[targets[i] for i in order])
+    # oncoming cars drifting over the centre line (and back)
+    opposite = {(k, "in" if d == "out" else "out", 0) for k, d, _ in ego_lanes}
+    n_drift = 0
+    for a in vehicles:
+        if a.man is None and where[a.id] in opposite and a.cls == "car" and n_drift < 5 \
+                and rng.random() < P_DRIFT:
+            v = max(a.v0, 3.0)
+            ramp, hold = v * float(rng.uniform(1.2, 2.0)), v * float(rng.uniform(0.5, 2.0))
+            d_lo = float(rng.uniform(25.0, 45.0))
+            a.man = dict(kind="drift", state="pending", t_lo=-1.0, t_hi=17.0, amp=float(rng.uniform(1.1, 1.55)),
+                         ramp=ramp, hold_len=hold, length=2 * ramp + hold, d_lo=d_lo, d_hi=d_lo + 15.0)
+            n_drift += 1
+    # a pedestrian stepping out between parked cars, ahead of the ego (not at a crossing)
+    if rng.random() < P_STEP_OUT:
+        _step_out(hb, net, rng, ego, ego_speed, junction_turn)
+
+
+def _cut_in_spawn(hb: _Builder, net: Network, rng, ego: Agent, ego_speed: float, junction_turn,
+                  ego_lane: int) -> None:
+    """A car 10-30 m behind the ego in a lane beside it, 20-40 % faster: it overtakes and cuts
+    in (the cut-in manoeuvre is attached by :func:`_hazards`)."""
+    n = net.roads[0].n_out if junction_turn is None else net.roads[2].n_in
+    sides = [li for li in (ego_lane - 1, ego_lane + 1) if 0 <= li < n]
+    if not sides or (junction_turn is not None and junction_turn != "straight"):
+        return
+    li = sides[int(rng.integers(len(sides)))]
+    if junction_turn is None:
+        path, kw = net.roads[0].lane("out", li), {}
+    else:
+        path, ss, es = R.route_path(net, 2, li, 0, min(li, net.roads[0].n_out - 1))
+        kw = dict(stop_s=ss, exit_s=es, arm_in=2, turn="straight")
+    s_e, _ = path.project(ego.path.point(ego.s))
+    s_c = s_e - float(rng.uniform(10.0, 30.0))
+    q = path.point(s_c)
+    if s_c < 0 or any(np.hypot(*(np.array(a.center) - q)) < 10.0 for a in hb.agents if a.kind == "vehicle"):
+        return
+    a = hb.vehicle("car", path, s_c, ego_speed * float(rng.uniform(1.2, 1.4)), **kw)
+    a.v = min(a.v0, ego.v * 1.1)
+    dur = float(rng.uniform(2.0, 4.0))
+    a.man = dict(kind="cut_in", state="pending", t_lo=0.0, t_hi=17.0, duration=dur, length=a.v0 * dur,
+                 gap_lo=float(rng.uniform(3.0, 8.0)), gap_hi=float(rng.uniform(12.0, 22.0)))
+
+
+def _step_out(hb: _Builder, net: Network, rng, ego: Agent, ego_speed: float, junction_turn) -> None:
+    for _ in range(6):
+        s_p = ego.s + ego_speed * (BURN_IN + float(rng.uniform(2.0, 14.0)))
+        if s_p > ego.path.length - 30 or (junction_turn is not None and ego.stop_s - 15 < s_p < ego.exit_s + 20):
+            continue
+        q = ego.path.point(s_p)
+        if any(np.hypot(*(np.mean(c.polygon, 0) - q)) < 14.0 for c in net.crossings):
+            continue
+        lo = _lane_of(net, q, float(ego.path.pose(s_p)[2]))
+        if lo is None:
+            continue
+        road = net.roads[lo[0]]
+        s_r, _ = road.ref.project(q)
+        if not 12.0 < s_r < road.ref.length - 12.0:
+            continue
+        x, y, h = (float(v) for v in road.ref.pose(s_r))
+        nrm, fwd = np.array([-math.sin(h), math.cos(h)]), np.array([math.cos(h), math.sin(h)])
+        if road.shoulder_right > 0 or road.shoulder_left > 0:
+            side = -1.0 if road.shoulder_right > 0 and (road.shoulder_left <= 0 or rng.random() < 0.5) else 1.0
+        else:
+            side = -1.0 if rng.random() < 0.5 else 1.0
+        half_from = road.half_right if side < 0 else road.half_left
+        half_to = road.half_left if side < 0 else road.half_right
+        p0 = np.array([x, y]) + side * (half_from + 1.2) * nrm
+        p1 = np.array([x, y]) - side * (half_to + 1.2) * nrm
+        shoulder = road.shoulder_right if side < 0 else road.shoulder_left
+        if shoulder > 0:  # two parked cars with the gap the pedestrian comes through
+            centre = np.array([x, y]) + side * (half_from - 0.5 * shoulder) * nrm
+            for a in hb.agents:  # make room: parked actors on that spot go
+                if a.kind == "static" and np.hypot(*(np.array(a.center) - centre)) < 9.0:
+                    a.alive = False
+            for sgn in (-1.0, 1.0):
+                l_car = float(rng.uniform(4.0, 4.9))
+                c = centre + sgn * (0.5 * l_car + 0.6) * fwd
+                yaw = h if side < 0 else h + math.pi
+                car = hb.static("car", float(c[0]), float(c[1]), float(yaw + rng.normal(0, 0.03)))
+                car.length = l_car
+        path = Path(np.linspace(p0, p1, 24))
+        ped = hb.pedestrian(path, math.inf, float(rng.uniform(1.3, 1.9)))
+        ped.man = dict(kind="step_out", state="pending", t_lo=-1.0, t_hi=17.0, ego_s=s_p,
+                       tta=float(rng.uniform(2.0, 4.0)), off_road_s=path.length - 1.2)
+        return
 
 
 def _lead_vehicle(b: _Builder, occupied, rng, path: Path, ego_s: float, ego_speed: float, kw) -> None:
@@ -699,6 +1071,9 @@ class Scene:
     # 0.1 s step, held while it moves less than STEER_MIN_DS (stopped)
     ego_steer: np.ndarray = None
     ego_prev: np.ndarray = None  # (5,) the ego row of the last burn-in step (history of step 0)
+    # [RECORD_STEPS + 1, N] int8: per step and actor, 1 + HAZARD_KINDS index while the actor's
+    # hazard manoeuvre is ongoing (or ended < HAZARD_TAIL s ago), else 0
+    hazard: np.ndarray = None
 
     @property
     def num_samples(self) -> int:
@@ -738,12 +1113,15 @@ def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = Tru
     signal = np.ones((RECORD_SAMPLES, 4), bool)
     ego = world.ego
     steer_rec = np.zeros(RECORD_STEPS + 1)
+    hz = np.zeros((RECORD_STEPS + 1, n), np.int8)
     ego_prev = np.array(world.ego_prev_row, np.float64)
     for step in range(RECORD_STEPS + 1):
         if step:
             world.step(SIM_DT)
         ego_rec[step] = (ego.x, ego.y, ego.yaw, ego.v, ego.accel)
         steer_rec[step] = world.ego_steer
+        for a in world.hazard_agents:
+            hz[step, a.id] = a.hazard_code(world.t)
         inter[step] = ego.interaction_decel
         lead[step] = getattr(ego, "_lead", -1)
         kap[step] = float(ego.path.curv(ego.s))
@@ -751,7 +1129,7 @@ def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = Tru
             k = step // SAMPLE_EVERY
             for i, a in enumerate(world.agents):
                 cx, cy = a.center
-                tracks[k, i] = (cx, cy, a.yaw, a.v, 1.0 if a.alive else 0.0)
+                tracks[k, i] = (cx, cy, a.yaw, a.ground_speed, 1.0 if a.alive else 0.0)
             if world.net.junction is not None:
                 signal[k] = [world.net.junction.arm_green(arm, world.t) for arm in range(4)]
     # did the ego pass the junction's turn within the scene window?
@@ -761,11 +1139,16 @@ def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = Tru
         yaw = np.unwrap(ego_rec[: (SCENE_SAMPLES - 1 + EGO_FUTURE) * SAMPLE_EVERY + 1, 2])
         turned = bool(abs(yaw[-1] - yaw[0]) > math.radians(60))
     spec.extras["turned_in_scene"] = turned
+    # hazard manoeuvres that started within the 20 s of scene, by kind
+    started = [a.man["kind"] for a in world.hazard_agents if 0.0 <= a.hz_t0 < SCENE_SAMPLES / 2.0
+               or (a.hz_t0 < 0.0 and a.hz_t1 >= 0.0)]
+    spec.extras["hazards"] = {k: started.count(k) for k in HAZARD_KINDS}
     app_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
     return Scene(seed=int(seed), spec=spec, net=world.net, agents=world.agents, ego=ego_rec,
                  tracks=tracks, ego_interaction=inter, signal=signal, ego_lead=lead, ego_kappa=kap,
                  timestamp0=1_600_000_000_000_000 + int(seed) * 100_000_000,
-                 appearance=appearance_params(app_rng), ego_steer=steer_rec, ego_prev=ego_prev)
+                 appearance=appearance_params(app_rng), ego_steer=steer_rec, ego_prev=ego_prev,
+                 hazard=hz)
 
 
 def appearance_params(rng: np.random.Generator) -> dict:
@@ -798,16 +1181,16 @@ def scene_seed(split: str, index: int) -> int:
     return SPLIT_SEED_BASE[split] + int(index)
 
 
-def load_split_scene(split: str, index: int) -> Scene:
+def load_split_scene(split: str, index: int, hazards: bool = True) -> Scene:
     """Scene ``index`` of a split. The turning split holds whole scenes whose route turns
     left or right at a junction within the scene: candidate seeds are tried in order until
     one does (deterministic)."""
     if split != "turning":
-        return simulate_scene(scene_seed(split, index))
+        return simulate_scene(scene_seed(split, index), hazards=hazards)
     for attempt in range(20):
         seed = scene_seed(split, 0) + index * 100 + attempt
         turn = "left" if (index + attempt) % 2 == 0 else "right"
-        scene = simulate_scene(seed, force_turn=turn)
+        scene = simulate_scene(seed, force_turn=turn, hazards=hazards)
         if scene.ego_turns:
             return scene
     return scene

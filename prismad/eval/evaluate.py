@@ -118,7 +118,7 @@ def ground_truth(dataset, indices) -> dict:
             "gt_agent_future_mask", "gt_boxes", "gt_labels", "command", "ego_status")
     items = [dataset.targets(i) if hasattr(dataset, "targets") else dataset[i] for i in indices]
     out = {k: np.stack([np.asarray(it[k]) for it in items]) for k in keys}
-    for flag in ("must_slow", "turning"):
+    for flag in ("must_slow", "hazard", "turning"):
         out[flag] = np.array([bool(it.get(flag, False)) for it in items])
     return out
 
@@ -151,6 +151,7 @@ def score_all_subsets(plans: np.ndarray, gt: dict) -> dict:
     return {
         "all": score(plans, gt),
         "must_slow": score(plans, gt, gt["must_slow"]) if gt["must_slow"].any() else None,
+        "hazard": score(plans, gt, gt["hazard"]) if gt["hazard"].any() else None,
         "turning": score(plans, gt, gt["turning"]) if gt["turning"].any() else None,
     }
 
@@ -178,6 +179,7 @@ def routing_summary(records: dict, gt: dict) -> dict:
     return {
         "all": mean_w(np.ones(n, bool)),
         "must_slow": mean_w(gt["must_slow"]),
+        "hazard": mean_w(gt["hazard"]),
         "turning": mean_w(gt["turning"]),
         "command_left": mean_w(cmd == 1),
         "command_right": mean_w(cmd == 0),
