@@ -213,3 +213,85 @@ def test_ego_status_is_causal():
     assert moved >= 1  # the turn shows in the steering
     # sample 0 uses the burn-in history (the ego was already moving)
     assert scene.ego_prev is not None and math.hypot(*(scene.ego[0, :2] - scene.ego_prev[:2])) > 0.1
+
+
+@pytest.fixture(scope="module")
+def hazard_scenes():
+    return [load_split_scene("val", i) for i in range(8)]
+
+
+def test_hazard_flag_definition(hazard_scenes):
+    """hazard = within 3 s the ego brakes (< -0.5 m/s^2) for an agent binding its IDM that is in a
+    hazard manoeuvre; recomputed here by hand from the recorded arrays, and a subset of must-slow."""
+    from prismad.data.groundtruth import hazard_for_agent, must_slow_for_agent
+
+    flagged = 0
+    for sc in hazard_scenes:
+        for f in range(40):
+            h = hazard_for_agent(sc, f)
+            ref = False
+            for j in range(f * SAMPLE_EVERY, f * SAMPLE_EVERY + 31):
+                lead = int(sc.ego_lead[j])
+                if (lead >= 0 and sc.ego_interaction[j] > 0.5 and sc.ego[j, 4] < -0.5
+                        and sc.hazard[j, lead] > 0):
+                    ref = True
+            assert h == ref, (sc.seed, f)
+            assert not h or must_slow_for_agent(sc, f)
+            flagged += h
+    assert flagged > 0
+
+
+def test_hazards_off_and_deterministic():
+    a = simulate_scene(scene_seed("val", 2))
+    b = simulate_scene(scene_seed("val", 2))
+    assert np.array_equal(a.hazard, b.hazard) and np.array_equal(a.tracks, b.tracks)
+    off = simulate_scene(scene_seed("val", 2), hazards=False)
+    assert not off.hazard.any() and not any(a_.man for a_ in off.agents)
+    # the hazards come on top of the same layout: the first actors are the same ones
+    n = len(off.agents)
+    assert [(x.cls, x.length) for x in a.agents[:n]] == [(x.cls, x.length) for x in off.agents]
+
+
+def test_lane_change_is_smooth_and_yaw_follows_motion():
+    from prismad.data.world import HAZARD_KINDS, World, build_world
+
+    for i in range(40):
+        world, _ = build_world(scene_seed("val", i))
+        movers = [a for a in world.agents if a.man and a.man["kind"] in ("cut_in", "lane_change", "drift")]
+        if not movers:
+            continue
+        hist = {a.id: [] for a in movers}
+        for _ in range(250):
+            world.step(0.1)
+            for a in movers:
+                if a.alive:
+                    hist[a.id].append((a.x, a.y, a.yaw, a.ground_speed, a.man["state"]))
+        for a in movers:
+            h = hist[a.id]
+            active = [k for k, r in enumerate(h) if r[4] == "active"]
+            if len(active) < 10:
+                continue
+            xy = np.array([r[:2] for r in h])
+            step = np.diff(xy, axis=0)
+            moving = np.linalg.norm(step, axis=1) > 0.2
+            heading = np.arctan2(step[:, 1], step[:, 0])
+            yaw = np.array([r[2] for r in h])
+            mid = (yaw[1:] + yaw[:-1]) / 2
+            err = np.abs(np.remainder(heading - mid + np.pi, 2 * np.pi) - np.pi)[moving]
+            assert err.max() < 0.03, (i, a.id, a.man["kind"])  # the box points where it moves
+            speed = np.array([r[3] for r in h])
+            v_pos = np.linalg.norm(step, axis=1) / 0.1
+            assert np.abs(v_pos - (speed[1:] + speed[:-1]) / 2)[moving].max() < 0.25
+            assert np.abs(np.diff(yaw[active[0]:active[-1] + 2])).max() < 0.05  # smooth
+            return
+    pytest.fail("no lane change in 40 scenes")
+
+
+def test_hazard_flag_in_targets(hazard_scenes):
+    from prismad.data.dataset import frame_targets
+    from prismad.data.groundtruth import hazard_for_agent
+
+    sc = next(s for s in hazard_scenes if any(hazard_for_agent(s, f) for f in range(40)))
+    f = next(f for f in range(40) if hazard_for_agent(sc, f))
+    t = frame_targets(frame_ground_truth(sc, f))
+    assert t["hazard"].dtype == np.bool_ and bool(t["hazard"]) and bool(t["must_slow"])

@@ -3,7 +3,8 @@
     python -m prismad.data.stats --split val --num-scenes 50 --json stats.json
 
 Reports the share of LEFT / RIGHT / STRAIGHT commands, GT boxes per frame, how often the ego
-must slow for an agent, the share of scenes that turn at a junction, and the open-loop L2 /
+must slow for an agent, the hazard manoeuvres (started per scene, share of scenes with one, and
+the share of frames in the ``hazard`` evaluation subset), the share of scenes that turn at a junction, and the open-loop L2 /
 collision rate of the constant-velocity planner (DESIGN §3, via prismad.eval.metrics).
 
 "Must slow for an agent" (per frame): the ego's IDM acceleration with every agent in view is
@@ -37,7 +38,13 @@ def constant_velocity_plan(ego_status: np.ndarray) -> np.ndarray:
 def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
     from prismad.eval.metrics import plan_collision, plan_l2
 
+    from prismad.data.world import HAZARD_KINDS
+
     cmds, nboxes, slow_now, slow_3s, braking, stopped = [], [], [], [], [], []
+    must_slow, hazard = [], []
+    hz_started = {k: 0 for k in HAZARD_KINDS}
+    hz_scenes = {k: 0 for k in HAZARD_KINDS}
+    hz_frames_by_kind = {k: 0 for k in HAZARD_KINDS}
     preds, gts, masks, agents = [], [], [], []
     turned = 0
     it = range(num_scenes)
@@ -48,6 +55,9 @@ def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
     for s in it:
         scene = load_split_scene(split, s)
         turned += int(scene.ego_turns)
+        for k, c in scene.spec.extras.get("hazards", {}).items():
+            hz_started[k] += c
+            hz_scenes[k] += int(c > 0)
         inter = scene.ego_interaction
         agent_bound = (inter > SLOW_THRESHOLD) & (scene.ego_lead >= 0)
         for f in range(SCENE_SAMPLES):
@@ -59,6 +69,15 @@ def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
             slow_3s.append(bool(agent_bound[i:i + 6 * SAMPLE_EVERY + 1].any()))
             braking.append(bool(agent_bound[i] and scene.ego[i, 4] < -SLOW_THRESHOLD))
             stopped.append(bool(scene.ego[i, 3] < 0.5))
+            must_slow.append(bool(gt["must_slow"]))
+            hazard.append(bool(gt["hazard"]))
+            if gt["hazard"]:  # which manoeuvres the ego reacted to (a frame may count twice)
+                j = slice(i, i + 6 * SAMPLE_EVERY + 1)
+                lead = scene.ego_lead[j]
+                hit = agent_bound[j] & (scene.ego[j, 4] < -SLOW_THRESHOLD) & (lead >= 0)
+                codes = scene.hazard[np.arange(i, i + len(lead)), np.maximum(lead, 0)][hit]
+                for c in set(codes[codes > 0].tolist()):
+                    hz_frames_by_kind[HAZARD_KINDS[c - 1]] += 1
             preds.append(constant_velocity_plan(gt["ego_status"]))
             gts.append(gt["ego_future"])
             masks.append(gt["ego_future_mask"])
@@ -86,6 +105,13 @@ def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
         "slow_for_agent_within_3s_share": float(np.mean(slow_3s)),
         "braking_for_agent_share": float(np.mean(braking)),
         "ego_stopped_share": float(np.mean(stopped)),
+        "must_slow_share": float(np.mean(must_slow)),
+        "hazard_share": float(np.mean(hazard)),
+        "hazards": {
+            "started_per_scene": {k: v / max(num_scenes, 1) for k, v in hz_started.items()},
+            "scene_share": {k: v / max(num_scenes, 1) for k, v in hz_scenes.items()},
+            "hazard_frames_by_kind": hz_frames_by_kind,
+        },
         "turning_scene_share": turned / max(num_scenes, 1),
         "constant_velocity": {
             "l2_1s": l2["l2_1s"], "l2_2s": l2["l2_2s"], "l2_3s": l2["l2_3s"], "l2_avg": l2["l2_avg"],
@@ -94,6 +120,10 @@ def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
             "gt_collision_per_step": col["gt_collision_per_step"],
         },
         "definitions": {
+            "must_slow": "GT must_slow flag: within 3 s the ego brakes < -0.5 m/s^2 with an agent binding",
+            "hazard": "GT hazard flag: must_slow where the binding agent is in a hazard manoeuvre "
+                      "(prismad.data.groundtruth.hazard_for_agent)",
+            "hazards.started_per_scene": "manoeuvres started in the 20 s of scene (or ongoing at its start), per scene",
             "slow_for_agent": "IDM accel with agents >= 0.5 m/s^2 below rules-only accel, an agent binding",
             "boxes_per_frame": "GT boxes within |x|,|y| <= 55 m of the ego",
             "constant_velocity": "current speed straight ahead; DESIGN §3 running-mean L2 (m) and collision (%)",
