@@ -11,6 +11,32 @@ pedestrians, the ego), stops at red lights (unless it can no longer stop comfort
 when turning left, yields to oncoming traffic. Pedestrians cross during their walk phase (or
 at random times at mid-block crossings) and do not yield, so vehicles must.
 
+Hazards (``build_world(..., hazards=True)``, the default; drawn from their own random stream
+``SeedSequence([seed, 7])`` on top of the same layout, so ``hazards=False`` gives the scene as it
+was before they existed; closed loop builds its base scenes without them). Rates per scene or
+per vehicle (the constants ``P_*``), measured on val in README "The synthetic world":
+
+- stopped / broken-down vehicles: the ego's lead vehicle (when there is one) brakes at
+  2.5-5 m/s^2 to a stop in its lane with p = 0.35; a vehicle already stands in the ego's lane
+  3-14 s of driving ahead with p = 0.12; every other vehicle stops in its lane with p = 0.03.
+  A stopped vehicle stays (broken down) with p = 0.4, else drives on after 3-10 s.
+- a pedestrian steps out between two parked cars (from the kerb where the road has no
+  shoulder), 14+ m from any zebra crossing, on the ego's route with p = 0.3, when the ego is
+  2-4 s away, and crosses the road at 1.3-1.9 m/s.
+- cut-ins: a car 10-30 m behind the ego in a lane beside it, 20-40 % faster, with p = 0.5
+  (corridors and straight junction routes); vehicles already in the lanes beside the ego's cut
+  in with p = 0.5 each (at most 3). A cut-in starts when the gap ahead of the ego is 3-22 m
+  and takes 2-4 s. Other vehicles on multi-lane roads change lanes with p = 0.15 when the
+  target lane is free. Lane changes are a quintic lateral offset in arc length (the yaw
+  follows the motion), and switch the vehicle to the target lane at the end; followers react
+  as soon as its box enters their corridor.
+- oncoming cars in the lane at the centre line drift 1.35-1.6 m over it (ramp 1.2-2 s, hold
+  0.5-2 s, back) when 25-60 m ahead of the ego, p = 0.7 per such car (at most 5 per scene).
+
+Every vehicle's IDM, the ego's included, reacts to them (the GT future brakes or stops).
+``Scene.hazard`` records per step which actor is in a manoeuvre (the ``hazard`` evaluation
+subset, :func:`prismad.data.groundtruth.hazard_for_agent`).
+
 The world runs 5 s of burn-in, then records 26 s at 10 Hz: 20 s of scene (40 samples at
 2 Hz, nuScenes-like) plus 6 s so every sample has a complete 12-step agent and 6-step ego
 future. :class:`World` is also the stepping engine of closed loop (:mod:`prismad.data.sim`).
@@ -947,7 +973,7 @@ def _hazards(agents: list[Agent], net: Network, rng, ego: Agent, ego_speed: floa
             v = max(a.v0, 3.0)
             ramp, hold = v * float(rng.uniform(1.2, 2.0)), v * float(rng.uniform(0.5, 2.0))
             d_lo = float(rng.uniform(25.0, 45.0))
-            a.man = dict(kind="drift", state="pending", t_lo=-1.0, t_hi=17.0, amp=float(rng.uniform(1.1, 1.55)),
+            a.man = dict(kind="drift", state="pending", t_lo=-1.0, t_hi=17.0, amp=float(rng.uniform(1.35, 1.6)),
                          ramp=ramp, hold_len=hold, length=2 * ramp + hold, d_lo=d_lo, d_hi=d_lo + 15.0)
             n_drift += 1
     # a pedestrian stepping out between parked cars, ahead of the ego (not at a crossing)
