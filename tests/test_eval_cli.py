@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
+from prismad.checkpoint import load_model, save_checkpoint
 from prismad.cli import main
 from prismad.config import get_config
 from prismad.data.dataset import WorldDataset
@@ -21,19 +23,32 @@ def xs_run(tmp_path_factory):
         sc = StageConfig(stage=stage, epochs=1, lanes=2, max_steps=2)
         Trainer(cfg, data, out, sc, init_from=out / f"stage{stage - 1}" if stage > 1 else None,
                 progress=False).fit()
+    # a second stage-3 checkpoint for the fusion table's "gating" row: the same experts, a
+    # router that all but ignores geometry and intent (so its row must differ)
+    gating = load_model(out / "stage3")
+    with torch.no_grad():
+        last = gating.router.logits[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, -30.0, -30.0, 0.0, -30.0, -30.0]))
+    save_checkpoint(gating, out / "gating")
     return out
 
 
-def test_eval_writes_every_table(xs_run, tmp_path, capsys):
-    cache = tmp_path / "cache"
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def test_eval_writes_every_table(xs_run, cache, tmp_path, capsys):
     js = tmp_path / "eval.json"
     rc = main(["eval", "--checkpoint", str(xs_run / "stage3"), "--data", f"synthetic:{cache}",
                "--split", "val", "--num-scenes", "1", "--baselines", "--train-scenes", "1",
-               "--ablations", "--gating-checkpoint", str(xs_run / "stage3"), "--plot", str(tmp_path / "png"),
+               "--ablations", "--gating-checkpoint", str(xs_run / "gating"), "--plot", str(tmp_path / "png"),
                "--json", str(js)])
     assert rc == 0
     res = json.loads(js.read_text())
     assert res["frames"] == 40
+    assert res["checkpoint_stage"] == 3 and res["untrained_router"] is False
     for key in ("prismad", "constant_velocity", "blind", "stage1_single_planner"):
         assert res[key]["all"]["num_samples"] > 0, key
     assert 0.0 <= res["perception"]["detection"]["map"] <= 1.0
@@ -42,10 +57,37 @@ def test_eval_writes_every_table(xs_run, tmp_path, capsys):
     assert [r["experts"] for r in ab["experts"]][0] == ["interaction"]
     assert len(ab["fusion"]) == 3 and [r["top_k"] for r in ab["top_k"]] == [1, 2, 3]
     assert ab["top_k"][0]["experts_executed_per_frame"] == 1.0
+    # the fusion rows: "router" is the evaluated model at top-3 (the main table), "gating" the
+    # other checkpoint, scored here on its own
+    uniform, router, gating = ab["fusion"]
+    assert gating["fusion"].startswith("gating")
+    keys = ("l2_avg", "l2_3s", "collision_avg")
+    assert {k: router[k] for k in keys} == {k: res["prismad"]["all"][k] for k in keys}
+    from prismad.commands.data_access import open_split
+    from prismad.eval.evaluate import collect, ground_truth, score
+
+    data = open_split(f"synthetic:{cache}", "val", get_config("xs"), 1)
+    rec = collect(load_model(xs_run / "gating"), data, top_k=3, progress=False)
+    alone = score(rec["plan"], ground_truth(data, rec["index"]))
+    assert {k: gating[k] for k in keys} == {k: alone[k] for k in keys}
+    assert gating["l2_avg"] != router["l2_avg"]
     assert len(res["plots"]) >= 1 and all(p.endswith(".png") for p in res["plots"])
     md = js.with_suffix(".md").read_text()
-    assert "Ablation: top-K" in md and "Perception quality" in md
+    assert "Ablation: top-K" in md and "Perception quality" in md and "untrained router" not in md
     assert "PrismAD" in capsys.readouterr().out
+
+
+def test_eval_of_a_stage2_checkpoint_needs_the_flag_and_says_so(xs_run, cache, tmp_path, capsys):
+    args = ["eval", "--checkpoint", str(xs_run / "stage2"), "--data", f"synthetic:{cache}",
+            "--num-scenes", "1", "--json", str(tmp_path / "e.json")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "stage-2" in err and "--allow-untrained-router" in err
+    assert not (tmp_path / "e.json").exists()
+    assert main(args + ["--allow-untrained-router"]) == 0
+    res = json.loads((tmp_path / "e.json").read_text())
+    assert res["checkpoint_stage"] == 2 and res["untrained_router"] is True
+    assert "untrained router" in capsys.readouterr().out
 
 
 def test_eval_errors_are_one_line(xs_run, tmp_path, capsys):
