@@ -42,6 +42,9 @@ Metadata (``metadata_props``), all strings:
 ``prismad.weights_sha256`` sha256 of the checkpoint's weights file (the model id uses it)
 ``prismad.graph_sha256``  sha256 over the file's serialised content except the metadata
                           (graph with every weight, opsets, functions): tamper evidence
+``prismad.metadata_sha256`` sha256 over ``graph_sha256`` and every other ``prismad.*`` entry
+                          (key and value): the values that decide behaviour (config,
+                          execution, weights_sha256, model_id, interface, ...) are covered too
 ``prismad.model_id``      ``prismad-<config>-<weights_sha256[:12]>`` (as ``TorchPlanner``)
 ======================== ====================================================================
 """
@@ -121,6 +124,43 @@ def graph_digest(data: bytes | memoryview) -> str:
         if field != _METADATA_FIELD:
             h.update(buf[start:end])
     return h.hexdigest()
+
+
+_DIGEST_KEYS = ("graph_sha256", "metadata_sha256")
+
+
+def metadata_digest(meta: dict[str, str], graph_sha256: str) -> str:
+    """sha256 over the graph digest and every ``prismad.*`` metadata entry but the digests.
+
+    ``meta``: the file's metadata (keys with the ``prismad.`` prefix; other keys are ignored),
+    values as stored. Bound to the graph, so metadata moved from another export is refused.
+    """
+    entries = {k[len(META_PREFIX):]: v for k, v in meta.items() if k.startswith(META_PREFIX)}
+    for name in _DIGEST_KEYS:
+        entries.pop(name, None)
+    h = hashlib.sha256(f"prismad-metadata-v1|{graph_sha256}".encode())
+    for name in sorted(entries):
+        h.update(json.dumps([name, entries[name]], ensure_ascii=True).encode() + b"\n")
+    return h.hexdigest()
+
+
+def seal(proto, meta: dict[str, str]) -> tuple[bytes, str]:
+    """Set ``proto``'s metadata to ``meta`` (keys without prefix) plus both digests; return
+    (the serialised file, its graph digest)."""
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = META_PREFIX + k, v
+    digest = graph_digest(proto.SerializeToString())
+    for key, value in (("graph_sha256", digest),
+                       ("metadata_sha256", metadata_digest(
+                           {META_PREFIX + k: v for k, v in meta.items()}, digest))):
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = META_PREFIX + key, value
+    data = proto.SerializeToString()
+    if graph_digest(data) != digest:  # the metadata sits outside the hashed fields
+        raise RuntimeError("graph digest changed when the metadata was added")
+    return data, digest
 
 
 def read_metadata(data: bytes | memoryview) -> dict[str, str]:
@@ -326,19 +366,9 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "expert_gates": str(len(gates)),
         "torch_version": torch.__version__,
     }
-    del proto.metadata_props[:]
     proto.producer_name = "prismad"
     proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
-    for k, v in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = META_PREFIX + k, v
-    data = proto.SerializeToString()
-    digest = graph_digest(data)
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = META_PREFIX + "graph_sha256", digest
-    data = proto.SerializeToString()
-    if graph_digest(data) != digest:  # the metadata sits outside the hashed fields
-        raise RuntimeError("graph digest changed when the metadata was added")
+    data, digest = seal(proto, meta)
     onnx.checker.check_model(proto, full_check=True)
     zero_row_check(data, cfg, execution)
 

@@ -9,9 +9,11 @@ Swapping backends is one flag::
     outputs, state = planner.plan(inputs, state)           # numpy dicts, DESIGN §4 names
 
 On load the file is checked before a session is built: its metadata must name this interface
-version and (if given) the expected config, execution mode and weights hash, and a sha256 over
+version and (if given) the expected config, execution mode and weights hash, a sha256 over
 its serialised graph (every weight included, metadata excluded) must equal the one stored at
-export; a truncated or edited file is refused with a ``ValueError``.
+export, and a sha256 over that digest and every other ``prismad.*`` metadata value (config,
+execution, weights hash, model id, ...) must equal its stored one; a truncated or edited file
+is refused with a ``ValueError``.
 
 Session options: ``intra_op_num_threads`` = ``threads`` (default: the CPUs this process may
 use), one inter-op thread, sequential execution, graph optimisation level ALL. Spin-waiting
@@ -40,7 +42,8 @@ from prismad.config import EXPERT_NAMES, ModelConfig, get_config
 from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_specs, empty_state,
                                output_specs, state_specs, validate_batch)
 
-from export.onnx_export import EXTRA_OUTPUTS, META_PREFIX, graph_digest, read_metadata
+from export.onnx_export import (EXTRA_OUTPUTS, META_PREFIX, graph_digest, metadata_digest,
+                                read_metadata)
 
 
 def available_cpus() -> int:
@@ -201,6 +204,12 @@ def verify_model_bytes(data: bytes, where: str = "model", config: ModelConfig | 
     if meta["interface_version"] != INTERFACE_VERSION:
         raise ValueError(f"{where}: exported for interface version {meta['interface_version']}, "
                          f"this code speaks {INTERFACE_VERSION}; re-export it")
+    if "metadata_sha256" not in meta:
+        raise ValueError(f"{where}: exported without {META_PREFIX}metadata_sha256 (an older "
+                         "export, or its metadata was edited); re-export it")
+    if meta["metadata_sha256"] != metadata_digest(raw, digest):
+        raise ValueError(f"{where}: its metadata does not match the hash stored at export "
+                         "(metadata edited); re-export it")
     try:
         cfg = ModelConfig.from_json(meta["config"])
     except (ValueError, TypeError, KeyError) as exc:
