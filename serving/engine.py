@@ -23,6 +23,16 @@ Rules (Triton's dynamic batcher and sequence batcher, made explicit):
   ``sequence_idle_timeout_s``.
 - Backpressure: at most ``max_queue_size`` frames wait; beyond, :class:`Overloaded` at once.
   Every accepted frame is answered: a result, or an error (deadline, stale, model failure).
+- A frame's deadline runs from its arrival (``FrameRequest.arrival``: when the HTTP request
+  came in, so decoding counts), not from when it reached the queue.
+- One frame never stops the batcher: every step that touches one frame's data (its sequence
+  decision, stacking, the model call, the commit of its answer and state) fails only that
+  frame. A model answer that is not finite is that frame's error (422) and its state is not
+  kept. A worker thread that dies anyway is restarted by the supervisor (the janitor thread)
+  and counted; :meth:`Engine.health` says when a worker is dead or has been inside one model
+  call for longer than ``request_timeout_s`` (``/readyz`` answers 503 then).
+- The per-key cap on live sequences counts sequences with state, with frames queued or in a
+  batch, and frames still being decoded (:meth:`Engine.hold_sequence`, taken before decoding).
 """
 
 from __future__ import annotations
@@ -31,6 +41,7 @@ import asyncio
 import bisect
 import itertools
 import logging
+import math
 import threading
 import time
 import zlib
@@ -40,8 +51,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from prismad.interface import input_specs, validate_batch
-from serving.errors import (DeadlineExceeded, InvalidFrame, Overloaded, ServingError, StaleFrame,
-                            TooManySequences)
+from serving import limits
+from serving.errors import (ClientGone, DeadlineExceeded, InvalidFrame, Overloaded, ServingError,
+                            StaleFrame, TooManySequences, UnprocessableResult)
 
 log = logging.getLogger("prismad.serving.engine")
 
@@ -61,6 +73,8 @@ class FrameRequest:
     timestamp_us: int | None = None
     timeout_s: float | None = None  # at most the engine's request_timeout_s
     request_id: str = ""
+    arrival: float | None = None  # engine clock (time.monotonic) when the request arrived
+    hold: "SequenceHold | None" = None  # the sequence slot taken before decoding
 
     @property
     def sequence_key(self) -> tuple[str, str] | None:
@@ -103,6 +117,24 @@ class _Item:
         return (self.req.timestamp_us, self.id)
 
 
+def _retrieve(fut) -> None:
+    """Mark an abandoned answer's exception as seen (no 'never retrieved' warning)."""
+    if not fut.cancelled():
+        fut.exception()
+
+
+class SequenceHold:
+    """A sequence's slot under the per-key cap, held while its frame is decoded."""
+
+    def __init__(self, engine: "Engine | None", key):
+        self.engine, self.key = engine, key
+
+    def release(self) -> None:
+        engine, self.engine = self.engine, None
+        if engine is not None:
+            engine._release_hold(self.key)
+
+
 @dataclass
 class _Sequence:
     state: dict[str, np.ndarray]  # batch-1 arrays
@@ -116,6 +148,7 @@ class _NullMetrics:
     def observe_queue(self, seconds): pass
     def count_frame(self, outcome): pass
     def count_experts(self, names, active): pass
+    def count_restart(self, instance): pass
     def bind_engine(self, engine): pass
 
 
@@ -156,29 +189,37 @@ class Engine:
         self._busy: set[tuple] = set()  # sequences with a frame in a batch
         self._dropped_in_flight: set[tuple] = set()  # deleted while a frame ran
         self._sequences: dict[tuple, _Sequence] = {}
+        self._holds: dict[tuple, int] = {}  # sequences whose frames are being decoded
         self._ids = itertools.count()
-        self._threads: list[threading.Thread] = []
+        self._workers: list[threading.Thread | None] = [None] * len(planners)
+        self._janitor_thread: threading.Thread | None = None
+        self._in_hand: list[list[_Item]] = [[] for _ in planners]  # each worker's batch
+        self._busy_since: list[float | None] = [None] * len(planners)  # in a model call since
         self._accepting = False
         self._stopping = False
+        self.supervise_workers = True  # the janitor restarts dead workers (tests turn it off)
         self.calls = [0] * len(planners)  # planner calls per instance (tests, metrics)
+        self.restarts = [0] * len(planners)  # workers restarted after dying, per instance
         self.metrics.bind_engine(self)
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> "Engine":
         with self._cond:
-            if self._threads:
+            if self._janitor_thread is not None:
                 return self
             self._accepting, self._stopping = True, False
             for i in range(len(self.planners)):
-                t = threading.Thread(target=self._worker, args=(i,), name=f"prismad-batcher-{i}",
-                                     daemon=True)
-                t.start()
-                self._threads.append(t)
-            jt = threading.Thread(target=self._janitor, name="prismad-sequence-janitor",
-                                  daemon=True)
-            jt.start()
-            self._threads.append(jt)
+                self._start_worker(i)
+            self._janitor_thread = threading.Thread(
+                target=self._janitor, name="prismad-sequence-janitor", daemon=True)
+            self._janitor_thread.start()
         return self
+
+    def _start_worker(self, instance: int) -> None:
+        t = threading.Thread(target=self._worker, args=(instance,),
+                             name=f"prismad-batcher-{instance}", daemon=True)
+        self._workers[instance] = t
+        t.start()
 
     def stop(self, drain: bool = True, timeout: float | None = 30.0) -> None:
         """Stop accepting; with ``drain`` finish every queued frame, else fail them (503)."""
@@ -189,9 +230,49 @@ class Engine:
                     self._fail(item, Overloaded("the server is shutting down"))
             self._stopping = True
             self._cond.notify_all()
-        for t in self._threads:
-            t.join(timeout)
-        self._threads = []
+        for t in [*self._workers, self._janitor_thread]:
+            if t is not None:
+                t.join(timeout)
+        with self._cond:  # a worker that died while draining leaves nothing unanswered
+            for item in list(self._queue.values()):
+                self._fail(item, Overloaded("the server is shutting down"))
+        self._workers = [None] * len(self.planners)
+        self._janitor_thread = None
+
+    # -- supervision -------------------------------------------------------------------
+    def supervise(self) -> int:
+        """Restart dead worker threads (not while stopping); return how many were restarted."""
+        restarted = 0
+        with self._cond:
+            if self._stopping or self._janitor_thread is None:
+                return 0
+            for i, t in enumerate(self._workers):
+                if t is not None and not t.is_alive():
+                    log.error("batcher worker %d had died; restarting it", i)
+                    self.restarts[i] += 1
+                    self.metrics.count_restart(i)
+                    self._start_worker(i)
+                    restarted += 1
+        return restarted
+
+    def health(self) -> tuple[bool, str]:
+        """(healthy, reason): every worker alive and none inside one model call for longer
+        than ``request_timeout_s``; the janitor (deadlines, eviction, restarts) alive."""
+        if self._janitor_thread is None:
+            return False, "the engine is not running"
+        now = self.clock()
+        problems = []
+        for i, t in enumerate(self._workers):
+            if t is None or not t.is_alive():
+                problems.append(f"batcher {i} is not running")
+                continue
+            since = self._busy_since[i]
+            if since is not None and now - since > self.options.request_timeout_s:
+                problems.append(f"batcher {i} has been in one model call for {now - since:.1f} s "
+                                f"(over request_timeout_s {self.options.request_timeout_s:g})")
+        if not self._janitor_thread.is_alive():
+            problems.append("the sequence janitor is not running")
+        return (not problems), "; ".join(problems) or "ok"
 
     def warmup(self) -> None:
         """Run every instance at batch 1 and at max_batch_size (allocations, lazy init)."""
@@ -221,56 +302,142 @@ class Engine:
             a = batch[n]
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise InvalidFrame(f"{n}: contains NaN or infinity")
-        if req.sequence_id is not None:
-            if req.timestamp_us is None:
-                raise InvalidFrame("timestamp_us: required for a frame of a sequence")
-            if int(req.timestamp_us) < 0:
-                raise InvalidFrame("timestamp_us: must not be negative")
+        problem = limits.check_ego_status(batch["ego_status"][0])
+        if problem:
+            raise InvalidFrame(problem)
+        for n, bound in (("ego2world", limits.POSE_ABS_MAX), ("ego2img", limits.EGO2IMG_ABS_MAX)):
+            worst = float(np.abs(batch[n]).max(initial=0.0))
+            if worst > bound:
+                raise InvalidFrame(f"{n}: an entry of magnitude {worst:.3g} is outside the "
+                                   f"plausible range (at most {bound:g})")
+        ts = req.timestamp_us
+        if ts is not None:
+            if isinstance(ts, bool) or not isinstance(ts, (int, np.integer)):
+                raise InvalidFrame("timestamp_us: must be an integer (microseconds)")
+            if not 0 <= int(ts) <= limits.TIMESTAMP_US_MAX:
+                raise InvalidFrame(f"timestamp_us: must be between 0 and "
+                                   f"{limits.TIMESTAMP_US_MAX} (int64 microseconds)")
+        elif req.sequence_id is not None:
+            raise InvalidFrame("timestamp_us: required for a frame of a sequence")
+        if req.timeout_s is not None:
+            try:
+                ok = math.isfinite(float(req.timeout_s)) and float(req.timeout_s) > 0
+            except (OverflowError, TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise InvalidFrame("timeout: must be a positive number of at most "
+                                   f"{self.options.request_timeout_s:g} s")
 
-    def submit(self, req: FrameRequest) -> Future:
-        self.check_frame(req)
-        now = self.clock()
+    def timeout_of(self, req: FrameRequest) -> float:
+        """The frame's deadline in seconds from its arrival: at most ``request_timeout_s``."""
         timeout = self.options.request_timeout_s
         if req.timeout_s is not None:
             timeout = max(0.0, min(timeout, float(req.timeout_s)))
-        key = req.sequence_key
-        with self._cond:
-            if not self._accepting:
-                raise Overloaded("the server is not accepting frames (starting or shutting down)")
-            if len(self._queue) >= self.options.max_queue_size:
-                self.metrics.count_frame("rejected_queue_full")
-                raise Overloaded(f"queue full: {len(self._queue)} frames waiting "
-                                 f"(max_queue_size {self.options.max_queue_size})")
-            if key is not None and key not in self._sequences and key not in self._pending:
-                live = sum(1 for k in itertools.chain(self._sequences, self._pending)
-                           if k[0] == req.owner)
-                if live >= self.options.max_sequences_per_key:
-                    raise TooManySequences(
-                        f"sequence_id: {live} live sequences for this key "
-                        f"(max_sequences_per_key {self.options.max_sequences_per_key}); "
-                        "end or delete one first")
-            item = _Item(req=req, future=Future(), id=next(self._ids), enqueued=now,
-                         deadline=now + timeout, key=key,
-                         instance=None if key is None else self._instance_of(key))
-            self._queue[item.id] = item
-            if key is not None:
-                pending = self._pending.setdefault(key, [])
-                bisect.insort(pending, item, key=lambda it: it.order)
-            self._cond.notify_all()
+        return timeout
+
+    def submit(self, req: FrameRequest) -> Future:
+        try:
+            self.check_frame(req)
+            now = self.clock()
+            timeout = self.timeout_of(req)
+            start = now if req.arrival is None else min(now, req.arrival)
+            key = req.sequence_key
+            with self._cond:
+                if not self._accepting:
+                    raise Overloaded("the server is not accepting frames (starting or shutting "
+                                     "down)")
+                if now >= start + timeout:
+                    self.metrics.count_frame("timeout")
+                    raise DeadlineExceeded(f"the deadline ({timeout:.2f} s from arrival) passed "
+                                           "before the frame was queued")
+                if len(self._queue) >= self.options.max_queue_size:
+                    self.metrics.count_frame("rejected_queue_full")
+                    raise Overloaded(f"queue full: {len(self._queue)} frames waiting "
+                                     f"(max_queue_size {self.options.max_queue_size})")
+                if key is not None and not self._known(key):
+                    self._check_cap(req.owner)
+                item = _Item(req=req, future=Future(), id=next(self._ids), enqueued=now,
+                             deadline=start + timeout, key=key,
+                             instance=None if key is None else self._instance_of(key))
+                item.future.prismad_item = item.id  # engine.cancel finds the frame by it
+                self._queue[item.id] = item
+                if key is not None:
+                    pending = self._pending.setdefault(key, [])
+                    bisect.insort(pending, item, key=lambda it: it.order)
+                self._cond.notify_all()
+        finally:  # queued (counted as pending now) or refused: the decode-time slot is done
+            if req.hold is not None:
+                req.hold.release()
         return item.future
+
+    def _known(self, key) -> bool:
+        return (key in self._sequences or key in self._pending or key in self._busy
+                or key in self._holds)
+
+    def _check_cap(self, owner: str) -> None:
+        """Raise :class:`TooManySequences` if ``owner`` may not start one more sequence."""
+        live = {k for k in itertools.chain(self._sequences, self._pending, self._busy,
+                                           self._holds) if k is not None and k[0] == owner}
+        if len(live) >= self.options.max_sequences_per_key:
+            raise TooManySequences(
+                f"sequence_id: {len(live)} live sequences for this key (with frames in "
+                f"flight; max_sequences_per_key {self.options.max_sequences_per_key}); end or "
+                "delete one first")
+
+    def hold_sequence(self, owner: str, sequence_id: str | None) -> SequenceHold | None:
+        """Take a sequence's slot under the per-key cap before its frame is decoded.
+
+        Raises :class:`TooManySequences` at once (before any decoding) when the key has no
+        room; :meth:`submit` releases the hold, and so does ``hold.release()`` (idempotent).
+        """
+        if sequence_id is None:
+            return None
+        key = (owner, sequence_id)
+        with self._cond:
+            if not self._known(key):
+                self._check_cap(owner)
+            self._holds[key] = self._holds.get(key, 0) + 1
+        return SequenceHold(self, key)
+
+    def _release_hold(self, key) -> None:
+        with self._cond:
+            n = self._holds.get(key, 0) - 1
+            if n > 0:
+                self._holds[key] = n
+            else:
+                self._holds.pop(key, None)
+
+    def cancel(self, fut: Future, exc: Exception | None = None) -> bool:
+        """Drop a frame that has not started (its client went away); False if it has."""
+        with self._cond:
+            item = self._queue.get(getattr(fut, "prismad_item", -1))
+            if item is None:
+                return False
+            self._fail(item, exc or ClientGone("the client closed the connection"))
+            self._cond.notify_all()
+            return True
 
     async def infer(self, req: FrameRequest) -> FrameResult:
         """``submit`` and wait; the engine answers by the deadline (or when its batch ends)."""
         return await self.wait(self.submit(req), req)
 
-    async def wait(self, fut: Future, req: FrameRequest) -> FrameResult:
-        timeout = self.options.request_timeout_s if req.timeout_s is None else req.timeout_s
-        try:
-            # The engine itself resolves every frame; this wait only guards a hung model.
-            return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)),
-                                          timeout=timeout + 10.0)
-        except asyncio.TimeoutError:
-            raise DeadlineExceeded(f"no answer within {timeout:.1f} s") from None
+    async def wait(self, fut: Future, req: FrameRequest, gone=None) -> FrameResult:
+        """The frame's answer. ``gone``: an awaitable that finishes when the client goes away;
+        then a frame not yet in a batch is dropped and :class:`ClientGone` raised."""
+        timeout = self.timeout_of(req)
+        answer = asyncio.wrap_future(fut)
+        waiters = {answer} if gone is None else {answer, gone}
+        # The engine itself resolves every frame; this wait only guards a hung model.
+        done, _ = await asyncio.wait(waiters, timeout=timeout + 10.0,
+                                     return_when=asyncio.FIRST_COMPLETED)
+        if answer in done:
+            return answer.result()
+        answer.add_done_callback(_retrieve)
+        if gone is not None and gone in done:
+            dropped = self.cancel(fut)
+            raise ClientGone("the client closed the connection before its answer"
+                             + (" (its frame was dropped)" if dropped else ""))
+        raise DeadlineExceeded(f"no answer within {timeout:.1f} s")
 
     # -- sequences ---------------------------------------------------------------------
     def end_sequence(self, owner: str, sequence_id: str) -> bool:
@@ -292,7 +459,8 @@ class Engine:
         limit = self.options.sequence_idle_timeout_s
         with self._cond:
             idle = [k for k, s in self._sequences.items()
-                    if now - s.last_used > limit and k not in self._busy and k not in self._pending]
+                    if now - s.last_used > limit and k not in self._busy and k not in self._pending
+                    and k not in self._holds]
             for k in idle:
                 del self._sequences[k]
         if idle:
@@ -312,23 +480,30 @@ class Engine:
         return zlib.crc32(f"{key[0]}\0{key[1]}".encode()) % len(self.planners)
 
     def _janitor(self) -> None:
-        """Answer queued frames past their deadline (workers may all be busy) and evict."""
+        """Answer queued frames past their deadline (workers may all be busy), evict idle
+        sequences, restart dead workers. An error in one round is logged; the next one runs."""
         period = min(1.0, self.options.sequence_idle_timeout_s / 4)
         next_evict = self.clock() + period
         while True:
-            with self._cond:
-                if self._stopping:
-                    return
-                now = self.clock()
-                for item in list(self._queue.values()):
-                    if now >= item.deadline:
-                        self._fail(item, DeadlineExceeded(
-                            f"not scheduled within the deadline "
-                            f"({item.deadline - item.enqueued:.2f} s)"))
-                self._cond.wait(min(self._next_wait(now), period))
-            if self.clock() >= next_evict:
-                self.evict_idle()
-                next_evict = self.clock() + period
+            try:
+                with self._cond:
+                    if self._stopping:
+                        return
+                    now = self.clock()
+                    for item in list(self._queue.values()):
+                        if now >= item.deadline:
+                            self._fail(item, DeadlineExceeded(
+                                f"not scheduled within the deadline "
+                                f"({item.deadline - item.enqueued:.2f} s)"))
+                    self._cond.wait(min(self._next_wait(now), period))
+                if self.supervise_workers:
+                    self.supervise()
+                if self.clock() >= next_evict:
+                    self.evict_idle()
+                    next_evict = self.clock() + period
+            except Exception:  # noqa: BLE001 - the janitor must outlive any one round
+                log.exception("sequence janitor round failed")
+                time.sleep(0.1)
 
     def _resolve(self, item: _Item, result: FrameResult, outcome: str) -> None:
         self.metrics.count_frame(outcome)
@@ -341,7 +516,7 @@ class Engine:
         """Remove a waiting item and answer it with ``exc`` (lock held)."""
         self._queue.pop(item.id, None)
         self._unpend(item)
-        outcome = {409: "stale", 504: "timeout", 503: "rejected"}.get(
+        outcome = {409: "stale", 504: "timeout", 503: "rejected", 499: "cancelled"}.get(
             getattr(exc, "status", 500), "error")
         self.metrics.count_frame(outcome)
         try:
@@ -381,7 +556,14 @@ class Engine:
                 if not self._eligible(item, instance):
                     continue
                 item.taken = now
-                if item.key is not None and not self._decide_sequence(item, now):
+                try:
+                    if item.key is not None and not self._decide_sequence(item, now):
+                        rescan = True
+                        continue
+                except Exception as exc:  # noqa: BLE001 - this frame fails, the batcher goes on
+                    log.error("frame %s: sequence decision failed: %r", item.req.request_id, exc)
+                    self._fail(item, exc if isinstance(exc, ServingError) else ServingError(
+                        f"internal error while deciding the sequence ({type(exc).__name__})"))
                     rescan = True
                     continue
                 del self._queue[item.id]
@@ -430,7 +612,8 @@ class Engine:
         opts = self.options
         with self._cond:
             while True:
-                batch: list[_Item] = []
+                batch = self._in_hand[instance]  # the supervisor answers it if the thread dies
+                batch.clear()
                 now = self.clock()
                 self._take(instance, batch, now)
                 if batch:
@@ -449,20 +632,32 @@ class Engine:
 
     def _worker(self, instance: int) -> None:
         planner = self.planners[instance]
-        while True:
-            batch = self._form_batch(instance)
-            if batch is None:
-                return
-            try:
-                self._run_batch(instance, planner, batch)
-            except Exception:  # never lose an accepted frame, whatever happened
-                log.exception("batch failed")
-                with self._cond:
-                    for item in batch:
-                        self._busy.discard(item.key)
-                        if not item.future.done():
-                            self._fail(item, ServingError("internal error while planning"))
-                    self._cond.notify_all()
+        try:
+            while True:
+                try:
+                    batch = self._form_batch(instance)
+                    if batch is None:
+                        return
+                    self._run_batch(instance, planner, batch)
+                except Exception:  # noqa: BLE001 - never lose an accepted frame, nor the thread
+                    log.exception("batch failed")
+                    self._answer_in_hand(instance, ServingError("internal error while planning"))
+                finally:
+                    self._busy_since[instance] = None
+                self._in_hand[instance] = []
+        except BaseException:  # the thread dies (the supervisor restarts it): answer its frames
+            self._answer_in_hand(instance, ServingError("internal error: the batcher stopped"))
+            raise
+
+    def _answer_in_hand(self, instance: int, exc: Exception) -> None:
+        with self._cond:
+            for item in self._in_hand[instance]:
+                self._busy.discard(item.key)
+                self._dropped_in_flight.discard(item.key)
+                if not item.future.done():
+                    self._fail(item, exc)
+            self._in_hand[instance] = []
+            self._cond.notify_all()
 
     def _stack(self, batch: list[_Item]):
         inputs = {n: np.stack([np.asarray(it.req.inputs[n], self._specs[n].numpy_dtype)
@@ -481,7 +676,11 @@ class Engine:
             self.metrics.observe_queue(dispatched - item.enqueued)
         t0 = time.perf_counter()
         self.calls[instance] += 1
-        out, new_state = planner.plan(inputs, state)
+        self._busy_since[instance] = dispatched
+        try:
+            out, new_state = planner.plan(inputs, state)
+        finally:
+            self._busy_since[instance] = None
         seconds = time.perf_counter() - t0
         self.metrics.observe_batch(instance, len(batch), seconds)
         return out, new_state, seconds
@@ -518,30 +717,53 @@ class Engine:
             self._cond.notify_all()
 
     def _commit(self, instance, items, out, new_state, seconds) -> None:
-        if "expert_active" in out:
-            self.metrics.count_experts(self.expert_names, out["expert_active"])
+        try:
+            if "expert_active" in out:
+                self.metrics.count_experts(self.expert_names, out["expert_active"])
+        except Exception:  # noqa: BLE001 - a metric never costs an answer
+            log.exception("expert metrics failed")
         with self._cond:
             now = self.clock()
             for r, item in enumerate(items):
-                key, req = item.key, item.req
+                key = item.key
                 self._busy.discard(key)
                 dropped = key in self._dropped_in_flight
                 self._dropped_in_flight.discard(key)
-                if now > item.deadline:  # too late: the answer is not given, the state not kept
-                    self._fail(item, DeadlineExceeded("planning finished after the deadline"))
-                    continue
-                result = FrameResult(
-                    outputs={k: v[r].copy() for k, v in out.items()}, model_id=self.model_id,
-                    state_valid=item.state_valid, state_reset=item.reset_reason is not None,
-                    reset_reason=item.reset_reason, dt_s=item.dt,
-                    queue_ms=(item.taken - item.enqueued) * 1e3, inference_ms=seconds * 1e3,
-                    batch_size=len(items), instance=instance)
-                if key is not None and not dropped:
-                    if req.sequence_end:
-                        self._sequences.pop(key, None)
-                    else:
-                        self._sequences[key] = _Sequence(
-                            state={k: v[r:r + 1].copy() for k, v in new_state.items()},
-                            last_ts=int(req.timestamp_us), last_result=result, last_used=now)
-                self._resolve(item, result, "ok")
+                try:
+                    self._commit_one(instance, item, r, len(items), out, new_state, seconds,
+                                     now, dropped)
+                except Exception as exc:  # noqa: BLE001 - this frame fails, the others commit
+                    if not isinstance(exc, ServingError):
+                        log.error("frame %s: commit failed: %r", item.req.request_id, exc)
+                        exc = ServingError(f"internal error while answering the frame "
+                                           f"({type(exc).__name__})")
+                    self._fail(item, exc)
             self._cond.notify_all()
+
+    def _commit_one(self, instance, item, r, size, out, new_state, seconds, now, dropped):
+        key, req = item.key, item.req
+        if now > item.deadline:  # too late: the answer is not given, the state not kept
+            raise DeadlineExceeded("planning finished after the deadline")
+        outputs = {k: v[r].copy() for k, v in out.items()}
+        state = ({k: v[r:r + 1].copy() for k, v in new_state.items()}
+                 if key is not None and not dropped and not req.sequence_end else None)
+        for group, arrays in (("output", outputs), ("state", state or {})):
+            for name, a in arrays.items():
+                if a.dtype.kind in "fc" and not np.isfinite(a).all():
+                    raise UnprocessableResult(
+                        f"{name}: the model's {group} for this frame is not finite (NaN or "
+                        "infinity); its inputs are outside what the model handles, and its "
+                        "sequence state was not updated")
+        result = FrameResult(
+            outputs=outputs, model_id=self.model_id,
+            state_valid=item.state_valid, state_reset=item.reset_reason is not None,
+            reset_reason=item.reset_reason, dt_s=item.dt,
+            queue_ms=(item.taken - item.enqueued) * 1e3, inference_ms=seconds * 1e3,
+            batch_size=size, instance=instance)
+        if key is not None and not dropped:
+            if req.sequence_end:
+                self._sequences.pop(key, None)
+            else:
+                self._sequences[key] = _Sequence(state=state, last_ts=int(req.timestamp_us),
+                                                 last_result=result, last_used=now)
+        self._resolve(item, result, "ok")

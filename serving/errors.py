@@ -36,6 +36,12 @@ class StaleFrame(ServingError):
     status = 409
 
 
+class RequestTimeout(ServingError):
+    """The client sent its headers or body too slowly (the connection is closed)."""
+
+    status = 408
+
+
 class PayloadTooLarge(ServingError):
     status = 413
 
@@ -46,6 +52,12 @@ class UnsupportedMediaType(ServingError):
 
 class InvalidFrame(ServingError):
     """A frame that fails the schema or the tensor interface (names the field)."""
+
+    status = 422
+
+
+class UnprocessableResult(ServingError):
+    """The model's answer for a frame is not finite: the frame is outside what it handles."""
 
     status = 422
 
@@ -65,3 +77,9 @@ class Overloaded(ServingError):
 
 class DeadlineExceeded(ServingError):
     status = 504
+
+
+class ClientGone(ServingError):
+    """The client closed the connection before its answer (nginx's 499; never sent)."""
+
+    status = 499

@@ -29,7 +29,8 @@ class Metrics:
                                     buckets=(1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64),
                                     registry=r)
         self.frames = Counter("prismad_frames", "frames by outcome (ok, replayed, stale, "
-                              "timeout, rejected_queue_full, error)", ["outcome"], registry=r)
+                              "timeout, rejected_queue_full, rejected, cancelled, error)",
+                              ["outcome"], registry=r)
         self.expert_activations = Counter("prismad_expert_activations",
                                           "frames that executed each expert", ["expert"],
                                           registry=r)
@@ -38,11 +39,44 @@ class Metrics:
                                       registry=r)
         self.ready = Gauge("prismad_ready", "1 once the model is loaded and warmed up",
                            registry=r)
+        self.worker_restarts = Counter("prismad_worker_restarts", "batcher worker threads "
+                                       "restarted after dying, per instance", ["instance"],
+                                       registry=r)
+        self.engine_healthy = Gauge("prismad_engine_healthy", "1 while every batcher is alive "
+                                    "and none is stuck in one model call", registry=r)
+        self.requests_in_flight = Gauge("prismad_requests_in_flight", "inference requests "
+                                        "admitted (body read, decode, queue, inference)",
+                                        registry=r)
+        self.admission_rejected = Counter("prismad_admission_rejected", "inference requests "
+                                          "refused with 503 at admission (too many in flight)",
+                                          registry=r)
+        self.decoded_bytes_in_flight = Gauge("prismad_decoded_bytes_in_flight", "decoded image "
+                                             "bytes reserved by frames being decoded",
+                                             registry=r)
+        self.decode_budget_rejected = Gauge("prismad_decode_budget_rejected", "frames refused "
+                                            "with 503 because the decoded-bytes budget was "
+                                            "full", registry=r)
+        self.connections_timed_out = Counter("prismad_connections_timed_out", "connections "
+                                             "closed for sending too slowly, by phase (header, "
+                                             "body)", ["phase"], registry=r)
+        self.client_disconnects = Counter("prismad_client_disconnects", "requests whose client "
+                                          "went away before the answer (logged as 499)",
+                                          ["route"], registry=r)
 
     # -- engine hooks --------------------------------------------------------------------
     def bind_engine(self, engine) -> None:
         self.queue_depth.set_function(lambda: engine.queue_depth)
         self.active_sequences.set_function(lambda: engine.active_sequences)
+        self.engine_healthy.set_function(lambda: float(engine.health()[0]))
+
+    def bind_service(self, service) -> None:
+        self.requests_in_flight.set_function(lambda: service.in_flight)
+        budget = service.decode_budget
+        self.decoded_bytes_in_flight.set_function(lambda: budget.used)
+        self.decode_budget_rejected.set_function(lambda: budget.refused)
+
+    def count_restart(self, instance) -> None:
+        self.worker_restarts.labels(instance=str(instance)).inc()
 
     def observe_batch(self, instance, size, seconds) -> None:
         self.batch_size.observe(size)
@@ -64,3 +98,5 @@ class Metrics:
     def observe_request(self, route: str, status: int, seconds: float) -> None:
         self.requests.labels(route=route, status=str(status)).inc()
         self.request_seconds.labels(route=route).observe(seconds)
+        if status == 499:
+            self.client_disconnects.labels(route=route).inc()

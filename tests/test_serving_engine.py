@@ -273,10 +273,10 @@ def test_bad_frames_are_refused_naming_the_field(planner, xs_cfg):
 
 
 def test_a_row_that_breaks_the_batch_fails_alone(planner, xs_cfg):
-    rec = RecordingPlanner(planner, poison=999.0)
+    rec = RecordingPlanner(planner, poison=7.25)
     engine = make_engine(rec, max_batch_size=4, max_queue_delay_ms=200)
     rows = frames(xs_cfg, 4, seed=8)
-    rows[2] = dict(rows[2], ego_status=np.full(10, 999.0, np.float32))
+    rows[2] = dict(rows[2], ego_status=np.full(10, 7.25, np.float32))
     try:
         futs = [engine.submit(FrameRequest(inputs=r)) for r in rows]
         for i, f in enumerate(futs):
