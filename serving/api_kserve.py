@@ -20,9 +20,15 @@ Choices where the protocol is silent (documented in the model config too):
   Triton's sequence batcher): B > 1 is a 400.
 - ``sequence_id`` as an integer or a string (0 and "" mean none); an integer id is the same
   sequence as its decimal string on ``/v1``. A frame of a sequence needs a timestamp.
-- Triton's ``timeout`` parameter is in microseconds and caps the frame's deadline.
-- Status codes: 400 bad input (the interface's 422 included), 401 key, 404 model, 409 stale
-  frame, 413 body, 429 sequences, 503 overload / not ready (Retry-After), 504 deadline.
+- Triton's ``timeout`` parameter is in microseconds and caps the frame's deadline (which runs
+  from the request's arrival). ``timestamp_us`` (input or parameter) must fit int64; the JSON
+  header may nest at most 32 levels and hold at most 4 million values outside strings (send
+  large tensors as binary data); a gzip/deflate body is inflated in 1 MiB steps and refused
+  as soon as it passes the body limit.
+- Status codes: 400 bad input (the interface's 422 included, and an answer that would not be
+  finite), 401 key, 404 model, 408 body too slow, 409 stale frame, 413 body, 429 sequences,
+  503 overload / not ready (Retry-After), 504 deadline; 499 (logged only) when the client
+  went away.
 """
 
 from __future__ import annotations
@@ -41,9 +47,13 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.routing import APIRoute
 
 from prismad.interface import INTERFACE_VERSION, input_specs, output_specs
-from serving.deps import authenticate, get_service, log_field, read_body, request_id
+from serving import limits
+from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
 from serving.engine import FrameRequest, FrameResult
-from serving.errors import BadRequest, NotFound, PayloadTooLarge, ServingError
+from serving.errors import (BadRequest, NotFound, PayloadTooLarge, ServingError,
+                            UnprocessableResult)
+from serving.frames import check_json
+from serving.service import watch_disconnect
 
 MODEL_NAME = "prismad"
 MODEL_VERSION = "1"
@@ -240,13 +250,25 @@ def _decompress(body: bytes, encoding: str, limit: int) -> bytes:
     if encoding not in ("gzip", "deflate"):
         raise BadRequest(f"Content-Encoding {encoding!r} is not supported (gzip, deflate)")
     d = zlib.decompressobj(16 + zlib.MAX_WBITS if encoding == "gzip" else zlib.MAX_WBITS)
+    out = bytearray()
+    data = body
+    step = 1 << 20  # inflate 1 MiB at a time: a bomb is refused as soon as it passes the limit
     try:
-        out = d.decompress(body, limit + 1)
+        while True:
+            chunk = d.decompress(data, step)
+            out += chunk
+            if len(out) > limit:
+                raise PayloadTooLarge(f"decompressed body is over this route's limit of {limit} "
+                                      "bytes")
+            data = d.unconsumed_tail
+            if not data and (d.eof or not chunk):
+                break
+        out += d.flush()
     except zlib.error as exc:
         raise BadRequest(f"body: not valid {encoding} data ({exc})") from None
-    if len(out) > limit or d.unconsumed_tail:
+    if len(out) > limit:
         raise PayloadTooLarge(f"decompressed body is over this route's limit of {limit} bytes")
-    return out
+    return bytes(out)
 
 
 def _shape(value, field_name: str) -> tuple[int, ...]:
@@ -343,9 +365,10 @@ def parse_infer(body: bytes, header_length: str | None, cfg) -> ParsedRequest:
         head, binary = body[:n], memoryview(body)[n:]
     else:
         head, binary = body, memoryview(b"")
+    check_json(head, "body")
     try:
         doc = json.loads(head)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         raise BadRequest("body: the inference header is not valid JSON") from None
     if not isinstance(doc, dict):
         raise BadRequest("body: the inference header must be a JSON object")
@@ -419,8 +442,11 @@ def parse_infer(body: bytes, header_length: str | None, cfg) -> ParsedRequest:
         raise BadRequest("parameters.sequence_start/sequence_end need a sequence_id")
     timeout = params.get("timeout")
     if timeout is not None:
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or timeout <= 0:
-            raise BadRequest("parameters.timeout: microseconds, a positive number")
+        most = limits.TIMEOUT_MS_MAX * 1000
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
+                or not 0 < timeout <= most:
+            raise BadRequest(f"parameters.timeout: microseconds, a positive number of at most "
+                             f"{most} (the server caps it at its request timeout)")
         req.timeout_s = float(timeout) / 1e6
 
     batch = int(inputs["images"].shape[0]) if inputs["images"].ndim else 0
@@ -435,13 +461,18 @@ def parse_infer(body: bytes, header_length: str | None, cfg) -> ParsedRequest:
         raise BadRequest(f"images: a request with a sequence_id holds one frame (batch 1), got "
                          f"{batch}; send a sequence's frames one request at a time")
     ts_param = params.get("timestamp_us")
-    if ts_param is not None and (isinstance(ts_param, bool) or not isinstance(ts_param, int)):
-        raise BadRequest("parameters.timestamp_us: must be an integer (microseconds)")
+    if ts_param is not None and (isinstance(ts_param, bool) or not isinstance(ts_param, int)
+                                 or not 0 <= ts_param <= limits.TIMESTAMP_US_MAX):
+        raise BadRequest(f"parameters.timestamp_us: an integer from 0 to "
+                         f"{limits.TIMESTAMP_US_MAX} (int64 microseconds)")
     if "timestamp_us" in inputs:
         ts = inputs.pop("timestamp_us")
         if ts.shape != (batch,):
             raise BadRequest(f"timestamp_us: shape {list(ts.shape)}, expected [{batch}]")
         req.timestamps = [int(v) for v in ts]
+        if any(not 0 <= v <= limits.TIMESTAMP_US_MAX for v in req.timestamps):
+            raise BadRequest(f"timestamp_us: values from 0 to {limits.TIMESTAMP_US_MAX} "
+                             "(int64 microseconds)")
         if ts_param is not None and (batch != 1 or req.timestamps[0] != ts_param):
             raise BadRequest("timestamp_us: given as an input and as a parameter, differently")
     elif ts_param is not None:
@@ -517,7 +548,10 @@ def build_response(req: ParsedRequest, results: list[FrameResult], cfg) -> Respo
             params["sequence_reset_reason"] = r.reset_reason
     doc["parameters"] = params
     doc["outputs"] = head_outputs
-    head = json.dumps(doc, separators=(",", ":")).encode()
+    try:  # the engine answers only finite outputs; never write a NaN literal anyway
+        head = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        raise UnprocessableResult("outputs: the model's answer is not finite") from None
     if not blobs:
         return Response(head, media_type="application/json")
     return Response(b"".join([head, *blobs]), media_type="application/octet-stream",
@@ -528,6 +562,11 @@ def build_response(req: ParsedRequest, results: list[FrameResult], cfg) -> Respo
 async def _infer(request: Request, model: str, version: str | None, owner: str) -> Response:
     _check_model(model, version)
     service = get_service(request)
+    with service.admit():
+        return await _admitted_infer(request, service, owner)
+
+
+async def _admitted_infer(request: Request, service, owner: str) -> Response:
     engine = service.require_engine()
     limit = int(service.config.max_batch_body_mb * 2**20)
     body = await read_body(request, limit)
@@ -537,9 +576,20 @@ async def _infer(request: Request, model: str, version: str | None, owner: str) 
     parsed = await service.run_blocking(parse_infer, body,
                                         request.headers.get("inference-header-content-length"),
                                         engine.cfg)
-    rows = await service.run_blocking(frame_rows, parsed, engine.cfg)
+    del body
+    t_arrival = arrival(request)
+    service.check_deadline(t_arrival, parsed.timeout_s, "parsing the tensors")
+    hold = engine.hold_sequence(owner, parsed.sequence_id)
+    try:
+        rows = await service.run_blocking(frame_rows, parsed, engine.cfg)
+    except BaseException:
+        if hold is not None:
+            hold.release()
+        raise
     most = service.config.max_frames_per_request
     if len(rows) > most:
+        if hold is not None:
+            hold.release()
         raise BadRequest(f"images: batch of {len(rows)} frames is over the limit of {most}")
     rid = request_id(request)
     log_field(request, "frames", len(rows))
@@ -548,13 +598,23 @@ async def _infer(request: Request, model: str, version: str | None, owner: str) 
     reqs = [FrameRequest(inputs=row, sequence_id=parsed.sequence_id, owner=owner,
                          sequence_start=parsed.sequence_start, sequence_end=parsed.sequence_end,
                          timestamp_us=parsed.timestamps[i], timeout_s=parsed.timeout_s,
-                         request_id=rid if len(rows) == 1 else f"{rid}/{i}")
+                         request_id=rid if len(rows) == 1 else f"{rid}/{i}",
+                         arrival=t_arrival, hold=hold if i == 0 else None)
             for i, row in enumerate(rows)]
     if len(reqs) == 1:
-        results = [await service.infer(reqs[0])]
+        results = [await service.infer(reqs[0], request)]
     else:  # every row enters the engine before any is awaited: they batch together
-        futures = [engine.submit(r) for r in reqs]
-        results = await asyncio.gather(*(engine.wait(f, r) for f, r in zip(futures, reqs)))
+        futures = []
+        for r in reqs:
+            try:
+                futures.append(engine.submit(r))
+            except ServingError:
+                for f in futures:  # the request fails as a whole: drop the rows queued
+                    engine.cancel(f, ServingError("another row of the request was refused"))
+                raise
+        async with watch_disconnect(request) as gone:
+            results = await asyncio.gather(*(engine.wait(f, r, gone)
+                                             for f, r in zip(futures, reqs)))
     log_field(request, "batch", results[0].batch_size)
     return await service.run_blocking(build_response, parsed, list(results), engine.cfg)
 

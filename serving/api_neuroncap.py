@@ -10,7 +10,11 @@ batcher and sequence manager as ``/v1`` and ``/v2``.
 Images are base64 of ``torch.save``'d (h, w, 3) RGB tensors (uint8, or float in [0, 1]).
 A client payload never runs code: a blob must be torch's zip format with sane entry sizes, is
 read with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling), and must hold a
-plain dense tensor of an image's shape and size; anything else is a 400. Only this adapter
+plain dense tensor of an image's shape and size; anything else is a 400. Nothing is
+materialised before the tensor's storage is known to hold every element of its shape (a
+zero-stride tensor of a few bytes would otherwise expand to gigabytes: 400) and its size
+passes the image limits of every protocol (side, aspect ratio, decoded bytes per image and
+per frame: 413; the server-wide decoded-bytes budget: 503). Only this adapter
 needs torch, imported on the first ``/infer`` (a clear 501 if it is missing), so a server with
 the ONNX backend alone still serves ``/v1`` and ``/v2``.
 
@@ -35,15 +39,16 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
 
 from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM
-from serving.deps import authenticate, get_service, log_field, read_body, request_id
+from serving import limits
+from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
 from serving.engine import FrameRequest
 from serving.errors import BadRequest, InvalidFrame, ServingError
-from serving.frames import (MAX_PIXELS, build_inputs, check_camera_names, decode_base64,
-                            describe_validation)
-from serving.schemas import FrameMeta, Matrix4
+from serving.frames import (DEFAULT_LIMITS, DecodeLimits, build_inputs, check_camera_names,
+                            check_image_shape, check_json, decode_base64, describe_validation)
+from serving.schemas import Entry, FrameMeta, Matrix4
 
 router = APIRouter(tags=["neuroncap"])
 
@@ -68,7 +73,7 @@ def _torch():
 
 
 # -- schemas -------------------------------------------------------------------------------
-Row = Annotated[list[FiniteFloat], Field(min_length=3, max_length=4)]
+Row = Annotated[list[Entry], Field(min_length=3, max_length=4)]
 Matrix = Annotated[list[Row], Field(min_length=3, max_length=4)]
 
 
@@ -88,10 +93,26 @@ class NeuroncapInput(BaseModel):
     ego2world: Matrix4 = Field(description="pose of this frame")
     canbus: Annotated[list[FiniteFloat], Field(min_length=CANBUS_LEN, max_length=18)] = Field(
         description="position 0:3, quaternion 3:7, acceleration 7:10, rotation rate 10:13, "
-                    "ego-frame velocity 13:16 (extra values ignored)")
-    timestamp: int = Field(ge=0, description="integer microseconds")
+                    "ego-frame velocity 13:16 (extra values ignored); acceleration, rotation "
+                    "rate and velocity within the ego-status ranges of /v1")
+    timestamp: int = Field(ge=0, le=limits.TIMESTAMP_US_MAX,
+                           description="integer microseconds (int64)")
     command: Literal[0, 1, 2] = Field(description="0 right, 1 left, 2 straight")
     calibration: NeuroncapCalibration
+
+    @field_validator("canbus")
+    @classmethod
+    def _canbus(cls, v):
+        for i, x in enumerate(v):
+            if abs(x) > limits.CANBUS_ABS_MAX:
+                raise ValueError(f"[{i}]: {x!r} is outside the plausible range "
+                                 f"[-{limits.CANBUS_ABS_MAX:g}, {limits.CANBUS_ABS_MAX:g}]")
+        for i in range(9):  # acceleration, rotation rate, velocity -> ego status 0..8
+            bound = limits.EGO_STATUS_ABS_MAX[i]
+            if abs(v[7 + i]) > bound:
+                raise ValueError(f"[{7 + i}] ({limits.EGO_STATUS_NAMES[i]}): {v[7 + i]!r} is "
+                                 f"outside the plausible range [-{bound:g}, {bound:g}]")
+        return v
 
 
 class NeuroncapAux(BaseModel):
@@ -148,8 +169,26 @@ def _runs(request: Request) -> _Runs:
 
 
 # -- tensors -------------------------------------------------------------------------------
-def load_image_tensor(blob: bytes, field: str) -> np.ndarray:
+def load_image_tensor(blob: bytes, field: str,
+                      limits_: DecodeLimits = DEFAULT_LIMITS) -> np.ndarray:
     """A torch.save'd (h, w, 3) image -> RGB uint8, or BadRequest; never unpickles objects."""
+    t = read_image_tensor(blob, field, limits_)
+    with limits_.reserve(conversion_bytes(t), field, frame_bytes=int(t.numel())):
+        return tensor_to_image(t, field)
+
+
+def conversion_bytes(t) -> int:
+    """Peak bytes :func:`tensor_to_image` allocates for ``t``: a uint8 tensor is copied once
+    or twice; a float one goes through a float32 cast, a finiteness mask, the scaled copy
+    (rounded in place) and the uint8 result."""
+    n = int(t.numel())
+    return n * 2 if t.dtype == _torch().uint8 else n * (4 + 1 + 4 + 1)
+
+
+def read_image_tensor(blob: bytes, field: str, limits_: DecodeLimits = DEFAULT_LIMITS):
+    """A torch.save'd blob -> its (h, w, 3) tensor, checked, nothing materialised beyond the
+    blob's own storage: refused unless its storage holds every element of its shape and its
+    size passes the image limits."""
     if len(blob) > MAX_BLOB_BYTES:
         raise BadRequest(f"{field}: {len(blob)} bytes is over the limit of {MAX_BLOB_BYTES}")
     try:  # torch.save's format since PyTorch 1.6: a zip of stored (uncompressed) entries
@@ -172,17 +211,32 @@ def load_image_tensor(blob: bytes, field: str) -> np.ndarray:
     shape = list(obj.shape)
     if obj.ndim != 3 or shape[2] != 3 or shape[0] < 1 or shape[1] < 1:
         raise BadRequest(f"{field}: tensor of shape {shape}, expected (h, w, 3)")
-    if shape[0] * shape[1] > MAX_PIXELS:
-        raise BadRequest(f"{field}: image of {shape[1]}x{shape[0]} pixels is over the limit "
-                         f"of {MAX_PIXELS}")
-    t = obj.detach()
+    if obj.dtype not in (torch.uint8, torch.float16, torch.bfloat16, torch.float32,
+                         torch.float64):
+        raise BadRequest(f"{field}: dtype {str(obj.dtype).replace('torch.', '')}, expected "
+                         "uint8 or float in [0, 1]")
+    storage = obj.untyped_storage().nbytes()
+    need = obj.numel() * obj.element_size()
+    strides = obj.stride()
+    span = obj.storage_offset() + sum((n - 1) * st for n, st in zip(shape, strides)) + 1
+    if any(st < 1 for st in strides) or need > storage or span * obj.element_size() > storage:
+        raise BadRequest(f"{field}: the tensor's storage ({storage} bytes) does not hold every "
+                         f"element of its shape {shape} ({need} bytes, strides "
+                         f"{list(strides)}); send a dense tensor")
+    check_image_shape(shape[0], shape[1], obj.numel(), field, limits_)  # uint8 RGB out
+    return obj.detach()
+
+
+def tensor_to_image(t, field: str) -> np.ndarray:
+    """A checked (h, w, 3) tensor -> RGB uint8 HxWx3."""
+    torch = _torch()
     if t.dtype == torch.uint8:
         return t.contiguous().numpy().copy()
     if t.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
         t = t.float()
         if not bool(torch.isfinite(t).all()) or float(t.min()) < 0.0 or float(t.max()) > 1.0:
             raise BadRequest(f"{field}: float pixels must be finite and in [0, 1]")
-        return (t * 255.0).round().to(torch.uint8).contiguous().numpy().copy()
+        return (t * 255.0).round_().to(torch.uint8).contiguous().numpy()
     raise BadRequest(f"{field}: dtype {str(t.dtype).replace('torch.', '')}, expected uint8 "
                      "or float in [0, 1]")
 
@@ -199,6 +253,7 @@ def ego_status_from_canbus(canbus) -> list[float]:
 
 
 def parse_input(body: bytes) -> NeuroncapInput:
+    check_json(body)
     try:
         return NeuroncapInput.model_validate_json(body)
     except ValidationError as exc:
@@ -231,6 +286,43 @@ def frame_meta(data: NeuroncapInput, sequence_id: str, start: bool) -> FrameMeta
 
 
 # -- routes --------------------------------------------------------------------------------
+async def _decode(request: Request, service, engine, owner: str):
+    """Body -> checked tensors -> model inputs; the sequence's slot is held from before the
+    tensors are read (released by the engine when it queues the frame, or here on error)."""
+    # six raw 1600x900 tensors are ~35 MB of JSON: over the single-frame limit of /v1
+    body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
+    t0 = time.perf_counter()
+    data = await service.run_blocking(parse_input, body)
+    del body
+    check_camera_names(data.images, "images.")
+    service.check_deadline(arrival(request), None)
+    sequence_id, fresh = _runs(request).get(owner)
+    meta = frame_meta(data, sequence_id, fresh)
+    hold = engine.hold_sequence(owner, sequence_id)
+    limits_ = service.decode_limits
+
+    def read(name: str):
+        field = f"images.{name}"
+        return read_image_tensor(decode_base64(data.images[name], field), field, limits_)
+
+    try:
+        tensors = await asyncio.gather(*(service.run_blocking(read, n) for n in CAMERA_NAMES))
+        data.images = {}  # the base64 text is no longer needed
+        with limits_.reserve(sum(conversion_bytes(t) for t in tensors), "images",
+                             frame_bytes=sum(int(t.numel()) for t in tensors)):
+            images = await asyncio.gather(*(
+                service.run_blocking(tensor_to_image, t, f"images.{n}")
+                for t, n in zip(tensors, CAMERA_NAMES)))
+            del tensors
+            inputs = await service.run_blocking(build_inputs, engine.cfg, list(images), meta)
+    except BaseException:
+        if hold is not None:
+            hold.release()
+        raise
+    service.metrics.decode_seconds.observe(time.perf_counter() - t0)
+    return data, inputs, sequence_id, fresh, hold
+
+
 def _inline_schema(model) -> dict:
     """A model's JSON schema with its ``$defs`` inlined (the body is parsed by hand)."""
     schema = model.model_json_schema()
@@ -273,7 +365,8 @@ async def reset(request: Request, owner: str = Depends(authenticate)) -> bool:
 @router.post("/infer", response_model=NeuroncapOutput,
              summary="NeuroNCAP: plan one frame of the current run",
              responses={400: {"description": "malformed body or image tensor"},
-                        413: {"description": "body over the limit"},
+                        408: {"description": "body not received in time"},
+                        413: {"description": "body or image over the limit"},
                         422: {"description": "invalid field"},
                         501: {"description": "PyTorch is not installed"},
                         503: {"description": "overloaded or not ready"}},
@@ -283,28 +376,14 @@ async def infer(request: Request, owner: str = Depends(authenticate)) -> Neuronc
     service = get_service(request)
     engine = service.require_engine()
     _torch()  # fail before reading 35 MB when torch is absent
-    # six raw 1600x900 tensors are ~35 MB of JSON: over the single-frame limit of /v1
-    body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
-    t0 = time.perf_counter()
-    data = await service.run_blocking(parse_input, body)
-    del body
-    check_camera_names(data.images, "images.")
-
-    def decode(name: str) -> np.ndarray:
-        return load_image_tensor(decode_base64(data.images[name], f"images.{name}"),
-                                 f"images.{name}")
-
-    images = await asyncio.gather(*(service.run_blocking(decode, n) for n in CAMERA_NAMES))
+    with service.admit():
+        data, inputs, sequence_id, fresh, hold = await _decode(request, service, engine, owner)
+        log_field(request, "seq", sequence_id)
+        req = FrameRequest(inputs=inputs, sequence_id=sequence_id, owner=owner,
+                           sequence_start=fresh, timestamp_us=data.timestamp,
+                           request_id=request_id(request), arrival=arrival(request), hold=hold)
+        result = await service.infer(req, request)
     runs = _runs(request)
-    sequence_id, fresh = runs.get(owner)
-    meta = frame_meta(data, sequence_id, fresh)
-    inputs = await service.run_blocking(build_inputs, engine.cfg, list(images), meta)
-    service.metrics.decode_seconds.observe(time.perf_counter() - t0)
-    log_field(request, "seq", sequence_id)
-    req = FrameRequest(inputs=inputs, sequence_id=sequence_id, owner=owner,
-                       sequence_start=fresh, timestamp_us=data.timestamp,
-                       request_id=request_id(request))
-    result = await service.infer(req)
     runs.advanced(owner, sequence_id)
     log_field(request, "batch", result.batch_size)
     o = result.outputs

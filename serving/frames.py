@@ -12,7 +12,10 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import re
 import struct
+import threading
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -21,69 +24,227 @@ from pydantic import ValidationError
 from prismad.config import CAMERA_NAMES, EXPERT_NAMES, ModelConfig
 from prismad.data.cameras import default_rig, native_hw
 from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
-from serving.errors import BadRequest, InvalidFrame
+from serving import limits
+from serving.errors import BadRequest, InvalidFrame, Overloaded, PayloadTooLarge
 from serving.schemas import FrameMeta, JsonFrame
 
-MAX_PIXELS = 50_000_000  # per camera image; larger headers are refused before decoding
+MAX_IMAGE_BYTES = 48 * 2**20  # decoded bytes of one camera image (4096x4096 RGB)
+MAX_FRAME_BYTES = 160 * 2**20  # decoded bytes of one frame's images together
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
+# -- decoded bytes: limits and the server-wide budget -----------------------------------
+class ByteBudget:
+    """Decoded bytes in flight, server-wide (thread-safe): a frame reserves what its headers
+    say it will decode before decoding, and gets 503 when the budget has no room."""
+
+    def __init__(self, limit_bytes: int):
+        self.limit = int(limit_bytes)
+        self.used = 0
+        self.peak = 0
+        self.refused = 0
+        self._lock = threading.Lock()
+
+    def reserve(self, nbytes: int, field: str = "images") -> "Reservation":
+        nbytes = int(nbytes)
+        with self._lock:
+            if self.used + nbytes > self.limit:
+                self.refused += 1
+                raise Overloaded(f"{field}: the server is decoding {self.used / 2**20:.0f} MiB "
+                                 f"of images already (max_decoded_mb_in_flight "
+                                 f"{self.limit / 2**20:.0f}); retry shortly")
+            self.used += nbytes
+            self.peak = max(self.peak, self.used)
+        return Reservation(self, nbytes)
+
+    def _release(self, nbytes: int) -> None:
+        with self._lock:
+            self.used -= nbytes
+
+
+class Reservation:
+    def __init__(self, budget: ByteBudget | None, nbytes: int):
+        self.budget, self.nbytes = budget, nbytes
+
+    def release(self) -> None:
+        budget, self.budget = self.budget, None
+        if budget is not None:
+            budget._release(self.nbytes)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+@dataclass
+class DecodeLimits:
+    """What one image / one frame may decode to, and the server-wide budget (or None)."""
+
+    max_image_bytes: int = MAX_IMAGE_BYTES
+    max_frame_bytes: int = MAX_FRAME_BYTES
+    budget: ByteBudget | None = None
+
+    def reserve(self, nbytes: int, field: str, frame_bytes: int | None = None) -> Reservation:
+        """Reserve ``nbytes`` (peak allocation) in the budget; 413 if the frame's decoded
+        bytes (``frame_bytes``, default ``nbytes``) are over the per-frame limit."""
+        frame_bytes = nbytes if frame_bytes is None else frame_bytes
+        if frame_bytes > self.max_frame_bytes:
+            raise PayloadTooLarge(f"{field}: the frame's images decode to "
+                                  f"{frame_bytes / 2**20:.1f} MiB, over the limit of "
+                                  f"{self.max_frame_bytes / 2**20:.0f} MiB per frame")
+        if self.budget is None:
+            return Reservation(None, 0)
+        return self.budget.reserve(nbytes, field)
+
+
+DEFAULT_LIMITS = DecodeLimits()
+
+
+def check_image_shape(h: int, w: int, nbytes: int, field: str, limits_: DecodeLimits) -> None:
+    """Refuse (413) an image whose size, aspect ratio or decoded bytes are out of bounds."""
+    if h < 1 or w < 1:
+        raise BadRequest(f"{field}: image of {w}x{h} pixels has no area")
+    side = limits.MAX_IMAGE_SIDE
+    if h > side or w > side:
+        raise PayloadTooLarge(f"{field}: image of {w}x{h} pixels is over the limit of {side} "
+                              "pixels per side")
+    aspect = limits.MAX_IMAGE_ASPECT
+    if w > aspect * h or h > aspect * w:
+        raise PayloadTooLarge(f"{field}: image of {w}x{h} pixels has an aspect ratio over "
+                              f"{aspect:g}:1 (not a camera image)")
+    if nbytes > limits_.max_image_bytes:
+        raise PayloadTooLarge(f"{field}: image of {w}x{h} pixels decodes to "
+                              f"{nbytes / 2**20:.1f} MiB, over the limit of "
+                              f"{limits_.max_image_bytes / 2**20:.0f} MiB per image")
+
+
 # -- image decoding ----------------------------------------------------------------------
-def image_size(data: bytes) -> tuple[str, int, int]:
-    """``(format, height, width)`` from the header of a JPEG or PNG, without decoding."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
-        w, h = struct.unpack(">II", data[16:24])
-        return "png", h, w
+@dataclass
+class ImageHeader:
+    format: str  # "png" | "jpeg" | "" (neither)
+    height: int = 0
+    width: int = 0
+    channels: int = 3
+    bit_depth: int = 8
+    progressive: bool = False
+
+    def decoded_bytes(self, reduction: int = 1) -> int:
+        """Peak bytes the decoder allocates for this image at ``reduction`` (RGB output; a
+        16-bit PNG decodes through 16-bit rows; a progressive JPEG keeps every DCT
+        coefficient of the full-size image, 2 bytes per sample, whatever the reduction)."""
+        h, w = -(-self.height // reduction), -(-self.width // reduction)
+        out = h * w * 3
+        if self.format == "png":
+            return out * (2 if self.bit_depth == 16 else 1)
+        if self.progressive:
+            out += self.height * self.width * max(1, self.channels) * 2
+        return out
+
+
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+_MAX_JPEG_SEGMENTS = 4096
+
+
+def image_header(data: bytes) -> ImageHeader:
+    """Format, size, channels, bit depth of a JPEG or PNG from its header, without decoding.
+
+    PNG: the IHDR chunk. JPEG: the segments up to the first frame header (SOF); a file whose
+    segments do not chain, or that reaches its scan (SOS) without a frame header, has size 0.
+    """
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) < 29 or data[12:16] != b"IHDR":
+            return ImageHeader("png")
+        w, h, depth, ctype = struct.unpack(">IIBB", data[16:26])
+        return ImageHeader("png", h, w, _PNG_CHANNELS.get(ctype, 4), depth)
     if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
+        i, n = 2, len(data)
+        for _ in range(_MAX_JPEG_SEGMENTS):
+            while i < n and data[i] == 0xFF:  # fill bytes before a marker
                 i += 1
+            if i >= n or i < 3 or data[i - 1] != 0xFF:
+                break  # not at a marker: the segments do not chain
+            marker = data[i]
+            i += 1
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
                 continue
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
-                i += 1 if marker == 0xFF else 2
-                continue
-            length = struct.unpack(">H", data[i + 2:i + 4])[0]
+            if marker in (0xD9, 0xDA) or i + 2 > n:  # end of image / start of scan
+                break
+            length = struct.unpack(">H", data[i:i + 2])[0]
             # SOF0..SOF15 carry the size (C4 DHT, C8 JPG, CC DAC are not frames)
             if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                h, w = struct.unpack(">HH", data[i + 5:i + 9])
-                return "jpeg", h, w
-            i += 2 + length
-        return "jpeg", 0, 0
-    return "", 0, 0
+                if i + 8 > n:
+                    break
+                h, w = struct.unpack(">HH", data[i + 3:i + 7])
+                channels = data[i + 7]
+                progressive = marker in (0xC2, 0xC6, 0xCA, 0xCE)
+                return ImageHeader("jpeg", h, w, channels, 8, progressive)
+            if length < 2:
+                break
+            i += length
+        return ImageHeader("jpeg")
+    return ImageHeader("")
+
+
+def image_size(data: bytes) -> tuple[str, int, int]:
+    """``(format, height, width)`` from the header of a JPEG or PNG, without decoding."""
+    head = image_header(data)
+    return head.format, head.height, head.width
+
+
+def plan_decode(data: bytes, field: str, target_width: int | None = None, fast: bool = True,
+                limits_: DecodeLimits = DEFAULT_LIMITS) -> tuple[ImageHeader, int, int]:
+    """Check one encoded image's header; return (header, reduction, decoded bytes).
+
+    Everything that could make decoding expensive is refused here, before any pixel is
+    decoded: not JPEG/PNG, no size in the header, over the side or aspect limits, or more
+    decoded bytes than one image may take.
+    """
+    if not data:
+        raise BadRequest(f"{field}: empty image")
+    head = image_header(data)
+    if not head.format:
+        raise BadRequest(f"{field}: not a JPEG or PNG image")
+    if not (head.height and head.width):
+        raise BadRequest(f"{field}: {head.format.upper()} without a readable size in its header")
+    reduction = 1
+    if fast and head.format == "jpeg" and target_width:
+        for r in (8, 4, 2):
+            if head.width // r >= target_width:
+                reduction = r
+                break
+    nbytes = head.decoded_bytes(reduction)
+    check_image_shape(head.height, head.width, nbytes, field, limits_)
+    return head, reduction, nbytes
 
 
 def decode_image(data: bytes, field: str, target_width: int | None = None,
-                 fast: bool = True) -> tuple[np.ndarray, tuple[int, int], int]:
+                 fast: bool = True, limits_: DecodeLimits = DEFAULT_LIMITS,
+                 planned: tuple[ImageHeader, int, int] | None = None,
+                 ) -> tuple[np.ndarray, tuple[int, int], int]:
     """RGB uint8 HxWx3, the *sent* image's (H, W) and the decoding reduction (1, 2, 4, 8).
 
     With ``fast``, a JPEG at least 2x/4x/8x wider than ``target_width`` is decoded at that
     reduction by libjpeg (DCT scaling): the image still gets downscaled afterwards, so the
-    result is close to a full decode at a fraction of the cost.
+    result is close to a full decode at a fraction of the cost. The header is checked first
+    (:func:`plan_decode`); the decoded image must have the header's size.
     """
-    if not data:
-        raise BadRequest(f"{field}: empty image")
-    fmt, h, w = image_size(data)
-    if not fmt:
-        raise BadRequest(f"{field}: not a JPEG or PNG image")
-    if h * w > MAX_PIXELS:
-        raise BadRequest(f"{field}: image of {w}x{h} pixels is over the limit of {MAX_PIXELS}")
-    flag, reduction = cv2.IMREAD_COLOR, 1
-    if fast and fmt == "jpeg" and target_width and w:
-        for r in (8, 4, 2):
-            if w // r >= target_width:
-                flag, reduction = _REDUCED[r], r
-                break
+    head, reduction, _ = planned or plan_decode(data, field, target_width, fast, limits_)
+    flag = _REDUCED[reduction] if reduction > 1 else cv2.IMREAD_COLOR
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None or img.ndim != 3 or img.shape[2] != 3:
         raise BadRequest(f"{field}: could not decode the image")
-    if flag == cv2.IMREAD_COLOR:
-        h, w = img.shape[:2]
-    elif not (h and w):
-        raise BadRequest(f"{field}: JPEG without a frame header")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (h, w), reduction
+    h, w = head.height, head.width
+    want = (-(-h // reduction), -(-w // reduction))
+    got = tuple(img.shape[:2])
+    if got == want[::-1]:  # turned by its EXIF orientation: the sent image is the turned one
+        h, w = w, h
+    elif got != want:
+        raise BadRequest(f"{field}: decoded to {got[1]}x{got[0]} pixels, but its header says "
+                         f"{w}x{h}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img), (h, w), reduction
 
 
 def decode_base64(text: str, field: str) -> bytes:
@@ -165,16 +326,27 @@ def build_inputs(cfg: ModelConfig, images: list[np.ndarray], meta: FrameMeta,
 
 
 def decode_frame(cfg: ModelConfig, parts: dict[str, bytes], meta: FrameMeta, prefix: str = "",
-                 fast: bool = True) -> dict[str, np.ndarray]:
-    """Encoded camera images (name -> bytes) + metadata -> model inputs."""
+                 fast: bool = True, limits_: DecodeLimits = DEFAULT_LIMITS,
+                 ) -> dict[str, np.ndarray]:
+    """Encoded camera images (name -> bytes) + metadata -> model inputs.
+
+    Every camera's header is checked first, then the frame's decoded bytes are reserved in
+    the server-wide budget (413 over the per-frame limit, 503 when the budget is full), and
+    only then is anything decoded.
+    """
     check_camera_names(parts, prefix)
-    decoded, sent, reductions = [], [], []
-    for name in CAMERA_NAMES:
-        img, hw, r = decode_image(parts[name], f"{prefix}{name}", cfg.image_width, fast)
-        decoded.append(img)
-        sent.append(hw)
-        reductions.append(r)
-    return build_inputs(cfg, decoded, meta, sent, reductions)
+    plans = {name: plan_decode(parts[name], f"{prefix}{name}", cfg.image_width, fast, limits_)
+             for name in CAMERA_NAMES}
+    total = sum(p[2] for p in plans.values())
+    with limits_.reserve(total, f"{prefix}images" if prefix else "images"):
+        decoded, sent, reductions = [], [], []
+        for name in CAMERA_NAMES:
+            img, hw, r = decode_image(parts[name], f"{prefix}{name}", cfg.image_width, fast,
+                                      limits_, plans[name])
+            decoded.append(img)
+            sent.append(hw)
+            reductions.append(r)
+        return build_inputs(cfg, decoded, meta, sent, reductions)
 
 
 def check_camera_names(names, prefix: str = "") -> None:
@@ -190,6 +362,47 @@ def check_camera_names(names, prefix: str = "") -> None:
 
 
 # -- request bodies ----------------------------------------------------------------------
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.S)
+_JSON_CLASS = np.zeros(256, np.uint8)  # 1 open, 2 close, 3 comma, 4 quote
+_JSON_CLASS[[0x5B, 0x7B]], _JSON_CLASS[[0x5D, 0x7D]] = 1, 2
+_JSON_CLASS[0x2C], _JSON_CLASS[0x22] = 3, 4
+
+
+def check_json(body: bytes | bytearray | memoryview | str, field: str = "body",
+               max_depth: int = limits.MAX_JSON_DEPTH,
+               max_values: int = limits.MAX_JSON_VALUES) -> None:
+    """Refuse JSON nested deeper than ``max_depth`` (400) or holding more than ``max_values``
+    numbers and literals outside strings (413), from the raw bytes, before a parser runs.
+
+    Brackets and commas inside strings do not count (a base64 image is one string): a
+    recursive parser never meets a depth it cannot handle, and a body of millions of small
+    numbers never becomes millions of Python objects. Vectorised: ~0.1 s for 36 MB.
+    """
+    if isinstance(body, str):
+        body = body.encode("utf-8", "surrogatepass")
+    body = bytes(body) if isinstance(body, memoryview) else body
+    if b"\\" in body:  # escapes inside strings: cut the strings out first
+        body = _JSON_STRING.sub(b'""', body)
+    cls = _JSON_CLASS[np.frombuffer(body, np.uint8)]
+    pos = np.flatnonzero(cls)
+    kind = cls[pos]
+    del cls
+    quotes = pos[kind == 4]
+    keep = kind != 4
+    pos, kind = pos[keep], kind[keep]
+    outside = np.searchsorted(quotes, pos) % 2 == 0  # an even number of quotes before it
+    kind = kind[outside]
+    if int(np.count_nonzero(kind == 3)) + 1 > max_values:
+        raise PayloadTooLarge(f"{field}: JSON with more than {max_values} values; send large "
+                              "tensors as binary data")
+    if kind.size:
+        step = (kind == 1).astype(np.int32) - (kind == 2)
+        depth = int(np.cumsum(step).max())
+        if depth > max_depth:
+            raise BadRequest(f"{field}: JSON nested {depth} levels deep, over the limit of "
+                             f"{max_depth}")
+
+
 def describe_validation(exc: ValidationError, prefix: str = "") -> str:
     """pydantic errors as ``field.path: message; ...`` (at most three)."""
     msgs = []
@@ -200,6 +413,11 @@ def describe_validation(exc: ValidationError, prefix: str = "") -> str:
 
 
 def parse_meta(data, prefix: str = "meta.") -> FrameMeta:
+    if isinstance(data, (bytes, str)):
+        if len(data) > limits.MAX_META_BYTES:
+            raise PayloadTooLarge(f"{prefix.rstrip('.')}: {len(data)} bytes, over the limit of "
+                                  f"{limits.MAX_META_BYTES} for a frame's metadata")
+        check_json(data, prefix.rstrip("."))
     try:
         if isinstance(data, (bytes, str)):
             return FrameMeta.model_validate_json(data)
@@ -212,6 +430,8 @@ def parse_meta(data, prefix: str = "meta.") -> FrameMeta:
 
 def parse_json_frame(data, prefix: str = "") -> tuple[dict[str, bytes], FrameMeta]:
     """A JSON frame (meta fields + ``images``: camera -> base64) -> (bytes per camera, meta)."""
+    if isinstance(data, (bytes, str)):
+        check_json(data)
     try:
         frame = (JsonFrame.model_validate_json(data) if isinstance(data, (bytes, str))
                  else JsonFrame.model_validate(data))
@@ -298,8 +518,10 @@ def group_batch_parts(parts: dict[str, bytes]) -> list[dict[str, bytes]]:
     return [frames[i] for i in range(len(frames))]
 
 
-def loads_json(body: bytes):
+def loads_json(body: bytes, field: str = "body"):
+    """``json.loads`` after :func:`check_json`; every parse error is a 400 naming ``field``."""
+    check_json(body, field)
     try:
         return json.loads(body)
-    except (ValueError, UnicodeDecodeError):
-        raise BadRequest("body: not valid JSON") from None
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        raise BadRequest(f"{field}: not valid JSON") from None

@@ -7,13 +7,17 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
 
 from prismad.config import CAMERA_NAMES, COMMANDS, EGO_STATUS_DIM, EXPERT_NAMES
+from serving import limits
 
 CameraName = Literal[CAMERA_NAMES]  # type: ignore[valid-type]
 ExpertName = Literal[EXPERT_NAMES]  # type: ignore[valid-type]
 Extra = Literal["agents", "map", "plan_modes"]
 
-Row3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Row4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+# A matrix entry: finite, and within the plausible range (metres or pixels), so float32 holds it.
+Entry = Annotated[float, Field(allow_inf_nan=False, ge=-limits.POSE_ABS_MAX,
+                               le=limits.POSE_ABS_MAX)]
+Row3 = Annotated[list[Entry], Field(min_length=3, max_length=3)]
+Row4 = Annotated[list[Entry], Field(min_length=4, max_length=4)]
 Matrix3 = Annotated[list[Row3], Field(min_length=3, max_length=3, description="3x3, row-major")]
 Matrix4 = Annotated[list[Row4], Field(min_length=4, max_length=4, description="4x4, row-major")]
 Point = Annotated[list[float], Field(min_length=2, max_length=2, description="[x, y] metres")]
@@ -36,19 +40,22 @@ class FrameMeta(BaseModel):
                                     description="frames with an id share temporal state")
     sequence_start: bool = Field(False, description="start the sequence afresh")
     sequence_end: bool = Field(False, description="release the state after this frame")
-    timestamp_us: int | None = Field(None, ge=0, description="integer microseconds; required "
-                                     "with sequence_id")
+    timestamp_us: int | None = Field(None, ge=0, le=limits.TIMESTAMP_US_MAX,
+                                     description="integer microseconds (int64); required with "
+                                     "sequence_id")
     ego2world: Matrix4 | None = Field(None, description="pose of this frame (default identity)")
     ego_status: Annotated[list[FiniteFloat], Field(min_length=EGO_STATUS_DIM,
                                                    max_length=EGO_STATUS_DIM)] | None = Field(
-        None, description="accel (3), rotation rate (3), velocity (3), steering (1)")
+        None, description="accel (3) m/s² within ±100, rotation rate (3) rad/s within ±20, "
+                          "velocity (3) m/s within ±150, steering (1) rad within ±20")
     calibration: dict[CameraName, CameraCalibration] | None = Field(
         None, description="per camera; a camera left out uses the model's rig")
     top_k: int | None = Field(None, ge=1, le=3, description="experts per head (default: model's)")
     experts: list[ExpertName] | None = Field(
         None, min_length=1, description="experts allowed; must include interaction")
     include: list[Extra] = Field(default_factory=list, description="extras to return")
-    timeout_ms: int | None = Field(None, gt=0, description="deadline (at most the server's)")
+    timeout_ms: int | None = Field(None, gt=0, le=limits.TIMEOUT_MS_MAX,
+                                   description="deadline from arrival (capped at the server's)")
 
     @field_validator("command", mode="before")
     @classmethod
@@ -63,6 +70,14 @@ class FrameMeta(BaseModel):
                 raise ValueError(f"unknown command {v!r}: use 0/1/2 or {'/'.join(COMMANDS)}")
         if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 2:
             raise ValueError(f"unknown command {v!r}: use 0/1/2 or {'/'.join(COMMANDS)}")
+        return v
+
+    @field_validator("ego_status")
+    @classmethod
+    def _ego_status(cls, v):
+        problem = None if v is None else limits.check_ego_status(v, "")
+        if problem:
+            raise ValueError(problem)
         return v
 
     @field_validator("experts")
