@@ -15,11 +15,12 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from prismad.config import CAMERA_NAMES, COMMANDS, DET_CLASSES, MAP_CLASSES
 from prismad.interface import INTERFACE_VERSION
-from serving.deps import authenticate, get_service, log_field, read_body, request_id
+from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
 from serving.engine import Engine, FrameResult
-from serving.errors import BadRequest, NotFound, ServingError, UnsupportedMediaType
+from serving.errors import BadRequest, ClientGone, NotFound, ServingError, UnsupportedMediaType
 from serving.frames import (group_batch_parts, loads_json, parse_json_frame, parse_multipart,
                             split_multipart_frame)
+from serving.service import watch_disconnect
 from serving.schemas import (Agent, BatchEntry, BatchResponse, Box, ErrorResponse, FrameMeta,
                              MapElement, ModelInfo, ModelMetadata, MotionMode, PlanResponse,
                              Routing, SequenceInfo, Timing)
@@ -28,10 +29,13 @@ router = APIRouter(prefix="/v1", tags=["native"])
 
 _ERRORS = {code: {"model": ErrorResponse, "description": text} for code, text in {
     400: "malformed body or image", 401: "missing or invalid API key",
-    409: "frame older than its sequence's last applied frame", 413: "body over the limit",
+    408: "headers or body not received in time (the connection is closed)",
+    409: "frame older than its sequence's last applied frame",
+    413: "body, image or decoded size over the limit",
     415: "unsupported content type", 422: "invalid field (named in detail)",
     429: "too many live sequences for this key", 503: "queue full or model not ready "
     "(Retry-After)", 504: "deadline exceeded"}.items()}
+# 422 also: the model's answer for the frame is not finite (never NaN or null in an answer).
 
 _MULTIPART_SCHEMA = {
     "type": "object",
@@ -112,17 +116,22 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> PlanResp
     service = get_service(request)
     engine = service.require_engine()
     ctype = _content_type(request)
-    body = await read_body(request, int(service.config.max_frame_body_mb * 2**20))
-    if ctype == "multipart/form-data":
-        parts = await service.run_blocking(parse_multipart, body,
-                                           request.headers["content-type"])
-        images, meta = split_multipart_frame(parts)
-    else:
-        images, meta = await service.run_blocking(parse_json_frame, body)
-    if meta.sequence_id is not None:
-        log_field(request, "seq", meta.sequence_id)
-    req, decode_ms = await service.prepare(images, meta, owner, request_id(request))
-    result = await service.infer(req)
+    with service.admit():
+        body = await read_body(request, int(service.config.max_frame_body_mb * 2**20))
+        if ctype == "multipart/form-data":
+            parts = await service.run_blocking(parse_multipart, body,
+                                               request.headers["content-type"])
+            del body
+            images, meta = split_multipart_frame(parts)
+        else:
+            images, meta = await service.run_blocking(parse_json_frame, body)
+            del body
+        if meta.sequence_id is not None:
+            log_field(request, "seq", meta.sequence_id)
+        req, decode_ms = await service.prepare(images, meta, owner, request_id(request),
+                                               arrival=arrival(request))
+        del images
+        result = await service.infer(req, request)
     log_field(request, "batch", result.batch_size)
     return plan_response(result, engine, meta, request_id(request), decode_ms, t_start)
 
@@ -136,8 +145,13 @@ _BATCH_MULTIPART = {"type": "object", "description": "parts named <index>.meta a
              responses=_ERRORS, openapi_extra=_body_doc("BatchRequest", _BATCH_MULTIPART),
              summary="Plan many frames; each frame gets its own result or error")
 async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> BatchResponse:
-    t_start = time.perf_counter()
     service = get_service(request)
+    with service.admit():
+        return await _plan_batch(request, service, owner)
+
+
+async def _plan_batch(request: Request, service, owner: str) -> BatchResponse:
+    t_start = time.perf_counter()
     engine = service.require_engine()
     ctype = _content_type(request)
     body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
@@ -158,16 +172,27 @@ async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> Ba
     rid = request_id(request)
     log_field(request, "frames", len(raw))
 
+    t_arrival = arrival(request)
+
     async def prepare(i: int, frame):
         try:
             images, meta = split(i, frame)
             req, decode_ms = await service.prepare(images, meta, owner, f"{rid}/{i}",
-                                                   prefix=f"frames[{i}].")
+                                                   prefix=f"frames[{i}].", arrival=t_arrival)
             return meta, req, decode_ms
         except ServingError as exc:
             return exc
 
     prepared = await asyncio.gather(*(prepare(i, f) for i, f in enumerate(raw)))
+    try:
+        return await _submit_batch(request, engine, raw, prepared, rid, t_start)
+    finally:  # a frame that never reached the engine gives its sequence slot back
+        for item in prepared:
+            if not isinstance(item, ServingError) and item[1].hold is not None:
+                item[1].hold.release()
+
+
+async def _submit_batch(request, engine, raw, prepared, rid, t_start) -> BatchResponse:
     entries: list[BatchEntry | None] = [None] * len(raw)
     futures = {}
     # Frames of one sequence enter the engine in timestamp order, so a later frame never
@@ -185,16 +210,20 @@ async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> Ba
         except ServingError as exc:
             entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
 
-    async def answer(i: int) -> None:
+    async def answer(i: int, gone) -> None:
         meta, req, decode_ms = prepared[i]
         try:
-            result = await engine.wait(futures[i], req)
+            result = await engine.wait(futures[i], req, gone)
             entries[i] = BatchEntry(index=i, status=200, result=plan_response(
                 result, engine, meta, f"{rid}/{i}", decode_ms, t_start))
         except ServingError as exc:
             entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
 
-    await asyncio.gather(*(answer(i) for i in futures))
+    async with watch_disconnect(request) as gone:
+        await asyncio.gather(*(answer(i, gone) for i in futures))
+        if gone is not None and gone.done():
+            raise ClientGone(f"the client closed the connection before the answers "
+                             f"({len(futures)} frames)")
     return BatchResponse(results=entries)
 
 

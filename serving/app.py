@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
 import logging
 import re
 import time
@@ -18,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.requests import ClientDisconnect
 
 from serving.config import ServingConfig
 from serving.errors import ServingError
@@ -27,10 +30,22 @@ from serving.service import PlanService
 access_log = logging.getLogger("prismad.serving.access")
 log = logging.getLogger("prismad.serving")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:/-]{1,128}$")
+_PLAIN = re.compile(r"^[\x21-\x7e]{0,256}$")  # printable ASCII without spaces or quotes' trouble
+
+
+def log_value(value) -> str:
+    """A log field that cannot forge a line or a field: printable ASCII as is, anything else
+    (newline, space, quote, control or non-ASCII characters) as a JSON string literal."""
+    text = str(value)
+    if _PLAIN.match(text) and '"' not in text and "\\" not in text:
+        return text
+    return json.dumps(text[:256], ensure_ascii=True)
 
 
 class RequestContext:
-    """Pure ASGI middleware: request id in and out, one log line and metrics per request."""
+    """Pure ASGI middleware: request id in and out, the arrival time, one log line and
+    metrics per request. A request the server cancels (graceful shutdown over its time) is
+    answered 503 and logged, without a traceback."""
 
     def __init__(self, app, metrics):
         self.app, self.metrics = app, metrics
@@ -38,17 +53,18 @@ class RequestContext:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        scope["prismad.arrival"] = time.monotonic()
         headers = dict(scope.get("headers") or [])
         rid = headers.get(b"x-request-id", b"").decode("latin-1")
         if not _REQUEST_ID.match(rid):
             rid = uuid.uuid4().hex
         scope["prismad.request_id"] = rid
-        status = {"code": 500}
+        status = {"code": 500, "started": False}
         t0 = time.perf_counter()
 
         async def send_with_id(message):
             if message["type"] == "http.response.start":
-                status["code"] = message["status"]
+                status["code"], status["started"] = message["status"], True
                 message.setdefault("headers", [])
                 message["headers"] = list(message["headers"]) + [
                     (b"x-request-id", rid.encode("latin-1"))]
@@ -56,14 +72,39 @@ class RequestContext:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except asyncio.CancelledError:  # uvicorn's graceful-shutdown time ran out
+            scope.setdefault("prismad.log", {})["error"] = "cancelled_at_shutdown"
+            if not status["started"]:
+                status["code"] = 503
+                try:
+                    await send_with_id({"type": "http.response.start", "status": 503,
+                                        "headers": [(b"content-type", b"application/json"),
+                                                    (b"connection", b"close")]})
+                    await send({"type": "http.response.body",
+                                "body": b'{"detail":"the server shut down before answering"}'})
+                except Exception:  # noqa: BLE001 - the connection may be gone already
+                    pass
+        except ClientDisconnect:  # a client gone mid-body outside read_body: no traceback
+            status["code"] = 499
+        except Exception:  # noqa: BLE001 - one traceback in the log, one 500 to the client
+            log.exception("unexpected error")
+            if not status["started"]:
+                try:
+                    await send_with_id({"type": "http.response.start", "status": 500,
+                                        "headers": [(b"content-type", b"application/json")]})
+                    await send({"type": "http.response.body",
+                                "body": b'{"detail":"internal error"}'})
+                except Exception:  # noqa: BLE001 - the connection may be gone already
+                    pass
         finally:
             seconds = time.perf_counter() - t0
             route = scope.get("route")
             label = getattr(route, "path", None) or "unmatched"
             self.metrics.observe_request(label, status["code"], seconds)
-            extra = " ".join(f"{k}={v}" for k, v in scope.get("prismad.log", {}).items())
-            access_log.info("rid=%s %s %s %d %.1fms %s", rid, scope["method"], scope["path"],
-                            status["code"], seconds * 1e3, extra)
+            extra = " ".join(f"{k}={log_value(v)}"
+                             for k, v in scope.get("prismad.log", {}).items())
+            access_log.info("rid=%s %s %s %d %.1fms %s", rid, log_value(scope["method"]),
+                            log_value(scope["path"]), status["code"], seconds * 1e3, extra)
 
 
 def _error(status: int, message: str, headers: dict | None = None) -> JSONResponse:
@@ -91,7 +132,7 @@ def create_app(config: ServingConfig, planners: list | None = None,
     @app.exception_handler(ServingError)
     async def serving_error(request: Request, exc: ServingError):
         if exc.status >= 500 and exc.status not in (503, 504):
-            log.error("request failed: %s", exc.message)
+            log.error("request failed: %s", log_value(exc.message))
         return _error(exc.status, exc.message, exc.headers)
 
     @app.exception_handler(RequestValidationError)
@@ -115,7 +156,10 @@ def create_app(config: ServingConfig, planners: list | None = None,
     async def readyz():
         if service.ready:
             eng = service.engine
-            return {"status": "ready", "model": eng.model_id, "backend": eng.backend}
+            healthy, reason = eng.health()
+            if healthy:
+                return {"status": "ready", "model": eng.model_id, "backend": eng.backend}
+            return JSONResponse({"status": "unhealthy", "error": reason}, status_code=503)
         body = {"status": "failed" if service.error else "loading"}
         if service.error:
             body["error"] = service.error

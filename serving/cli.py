@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import signal
 
 from serving import config as serving_config
 
@@ -28,6 +29,7 @@ def run(args) -> int:
     import uvicorn
 
     from serving.app import create_app
+    from serving.server import uvicorn_config
     from serving.service import PlanService, load_planners
 
     planners = load_planners(cfg)  # a bad path or backend fails here: one line, exit 2
@@ -39,7 +41,15 @@ def run(args) -> int:
         cfg.max_queue_delay_ms, cfg.max_queue_size, cfg.instances,
         "on" if service.api_keys else "off")
     # uvicorn handles SIGTERM: it stops accepting, lets in-flight requests finish, then the
-    # app's lifespan drains the engine.
-    uvicorn.run(app, host=cfg.host, port=cfg.port, log_level=cfg.log_level,
-                timeout_graceful_shutdown=cfg.graceful_shutdown_s, access_log=False)
+    # app's lifespan drains the engine. Afterwards uvicorn re-raises the signal it caught so
+    # the previous handler runs: a handler that only records it makes a clean drain exit 0
+    # (the default one would end the process with -15).
+    stopped = []
+    previous = signal.signal(signal.SIGTERM, lambda sig, frame: stopped.append(sig))
+    try:
+        uvicorn.Server(uvicorn_config(app, cfg)).run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stopped:
+        logging.getLogger("prismad.serving").info("stopped after SIGTERM: drained")
     return 0

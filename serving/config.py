@@ -56,6 +56,26 @@ class ServingConfig:
     max_frame_body_mb: float = _opt(32.0, "body limit of POST /v1/plan (413 beyond)")
     max_batch_body_mb: float = _opt(256.0, "body limit of POST /v1/plan/batch")
     max_frames_per_request: int = _opt(64, "frames in one POST /v1/plan/batch")
+    max_image_mb: float = _opt(48.0, "decoded size of one camera image, from its header "
+                               "before decoding (413 beyond)")
+    max_frame_decoded_mb: float = _opt(160.0, "decoded size of one frame's images together "
+                                       "(413 beyond)")
+    max_decoded_mb_in_flight: float = _opt(512.0, "decoded image bytes in flight, server-wide "
+                                           "(503 with Retry-After beyond)")
+    max_requests_in_flight: int = _opt(0, "inference requests admitted at once, counted from "
+                                       "the moment the body is read (decode, queue and "
+                                       "inference included); beyond, 503 with Retry-After "
+                                       "(0: max-queue-size + max-batch-size x instances)")
+    # -- connections -------------------------------------------------------------------
+    header_timeout_s: float = _opt(10.0, "a connection must send a request's complete headers "
+                                   "within this time (from its opening or its previous "
+                                   "response); closed with 408 otherwise (idle connections too)")
+    body_timeout_s: float = _opt(60.0, "a request's body must arrive in full within this time "
+                                 "after its headers (408 and closed otherwise)")
+    keep_alive_timeout_s: float = _opt(5.0, "an idle keep-alive connection is closed after "
+                                       "this time")
+    max_connections: int = _opt(1024, "concurrent connections and requests (uvicorn's "
+                                "limit_concurrency); beyond, 503")
     # -- operations --------------------------------------------------------------------
     warmup: bool = _opt(True, "run the model at batch 1 and max-batch-size before /readyz "
                         "turns ready")
@@ -65,17 +85,22 @@ class ServingConfig:
 
     def validate(self) -> "ServingConfig":
         positive = ["instances", "port", "max_batch_size", "max_queue_size",
-                    "max_sequences_per_key", "max_frames_per_request"]
+                    "max_sequences_per_key", "max_frames_per_request", "max_connections"]
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["max_queue_delay_ms", "threads", "decode_workers"]:
+        for name in ["max_queue_delay_ms", "threads", "decode_workers", "max_requests_in_flight"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must not be negative")
         for name in ["request_timeout_s", "sequence_idle_timeout_s", "sequence_max_gap_s",
-                     "max_frame_body_mb", "max_batch_body_mb"]:
+                     "max_frame_body_mb", "max_batch_body_mb", "max_image_mb",
+                     "max_frame_decoded_mb", "max_decoded_mb_in_flight", "header_timeout_s",
+                     "body_timeout_s", "keep_alive_timeout_s", "graceful_shutdown_s"]:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{flag(name)} must be positive")
+        if self.max_frame_decoded_mb > self.max_decoded_mb_in_flight:
+            raise ValueError(f"{flag('max_frame_decoded_mb')} must not exceed "
+                             f"{flag('max_decoded_mb_in_flight')} (a frame could never decode)")
         for f in dataclasses.fields(self):
             choices = f.metadata.get("choices")
             if choices and getattr(self, f.name) not in choices:
@@ -90,6 +115,10 @@ class ServingConfig:
         if p.suffix == ".onnx" or (p.is_dir() and (p / "model.onnx").is_file()):
             return "onnx"
         return "torch"
+
+    def requests_in_flight_limit(self) -> int:
+        return self.max_requests_in_flight or (self.max_queue_size
+                                               + self.max_batch_size * self.instances)
 
     def thread_budget(self) -> dict:
         """How the cores are split: decode pool + per-instance model threads."""

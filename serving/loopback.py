@@ -16,8 +16,16 @@ def loopback_server(app, start_timeout_s: float = 60.0, name: str = "prismad-loo
     """Yield ``http://127.0.0.1:PORT`` while ``app`` is served; stop it on exit."""
     import uvicorn
 
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
-                                           lifespan="on", access_log=False))
+    service = getattr(app.state, "service", None)
+    if service is not None:  # the service's own timeouts and caps (serving/server.py)
+        from serving.server import uvicorn_config
+
+        config = uvicorn_config(app, service.config, host="127.0.0.1", port=0,
+                                log_level="warning")
+    else:
+        config = uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning",
+                                lifespan="on", access_log=False)
+    server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name=name, daemon=True)
     thread.start()
     t0 = time.monotonic()

@@ -6,6 +6,7 @@ on top) reach it as ``request.app.state.service``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import hashlib
 import logging
@@ -16,8 +17,8 @@ from pathlib import Path
 
 from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
-from serving.errors import Overloaded, Unauthorized
-from serving.frames import decode_frame
+from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
+from serving.frames import ByteBudget, DecodeLimits, decode_frame
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
 
@@ -43,8 +44,14 @@ def load_planners(config: ServingConfig) -> list:
         return [OrtPlanner(str(onnx), threads=threads) for _ in range(config.instances)]
     if path.suffix == ".onnx":
         raise ValueError(f"{path}: an .onnx file needs --backend onnx")
+    from prismad.checkpoint import DIGEST, verify_weights
     from prismad.planner import TorchPlanner
 
+    if not path.is_dir() or (path / "model.safetensors").is_file():
+        digest, verified = verify_weights(path)  # a mismatch: ValueError, one line
+        if not verified:
+            log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "
+                        "save the checkpoint again to add one", path, DIGEST, digest[:12])
     return [TorchPlanner.from_checkpoint(path, threads=threads) for _ in range(config.instances)]
 
 
@@ -75,6 +82,13 @@ class PlanService:
         self.decode_pool = ThreadPoolExecutor(self.budget["decode_workers"],
                                               thread_name_prefix="prismad-decode")
         self.api_keys = load_api_keys(config.api_key_file) if config.api_key_file else {}
+        self.decode_budget = ByteBudget(int(config.max_decoded_mb_in_flight * 2**20))
+        self.decode_limits = DecodeLimits(max_image_bytes=int(config.max_image_mb * 2**20),
+                                          max_frame_bytes=int(config.max_frame_decoded_mb * 2**20),
+                                          budget=self.decode_budget)
+        self.admit_limit = config.requests_in_flight_limit()
+        self.in_flight = 0  # inference requests admitted (event loop only)
+        self.metrics.bind_service(self)
         self.engine: Engine | None = None
         self.ready = False
         self.error: str | None = None
@@ -147,20 +161,91 @@ class PlanService:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.decode_pool, functools.partial(fn, *args, **kwargs))
 
-    async def prepare(self, parts: dict[str, bytes], meta: FrameMeta, owner: str,
-                      request_id: str = "", prefix: str = "") -> tuple[FrameRequest, float]:
-        """Decoded, preprocessed frame -> the engine's request, and the decode time (ms)."""
+    # -- admission and deadlines -------------------------------------------------------
+    @contextlib.contextmanager
+    def admit(self):
+        """One inference request in flight, from before its body is read to its answer;
+        beyond ``max_requests_in_flight``: 503 with Retry-After at once."""
+        if self.in_flight >= self.admit_limit:
+            self.metrics.admission_rejected.inc()
+            raise Overloaded(f"{self.in_flight} requests in flight (max_requests_in_flight "
+                             f"{self.admit_limit}); retry shortly")
+        self.in_flight += 1
+        try:
+            yield
+        finally:
+            self.in_flight -= 1
+
+    def check_deadline(self, arrival: float | None, timeout_s: float | None = None,
+                       what: str = "decoding") -> None:
+        """504 before ``what`` starts if the request's deadline (from arrival) has passed."""
+        if arrival is None:
+            return
         engine = self.require_engine()
-        t0 = time.perf_counter()
-        inputs = await self.run_blocking(decode_frame, engine.cfg, parts, meta, prefix,
-                                         self.config.fast_decode)
-        seconds = time.perf_counter() - t0
-        self.metrics.decode_seconds.observe(seconds)
+        limit = engine.timeout_of(FrameRequest(inputs={}, timeout_s=timeout_s))
+        waited = time.monotonic() - arrival
+        if waited >= limit:
+            self.metrics.count_frame("timeout")
+            raise DeadlineExceeded(f"the deadline ({limit:.2f} s from arrival) passed before "
+                                   f"{what} ({waited:.2f} s after arrival)")
+
+    async def prepare(self, parts: dict[str, bytes], meta: FrameMeta, owner: str,
+                      request_id: str = "", prefix: str = "",
+                      arrival: float | None = None) -> tuple[FrameRequest, float]:
+        """Decoded, preprocessed frame -> the engine's request, and the decode time (ms).
+
+        Before decoding: the deadline from arrival is checked and the frame's sequence takes
+        its slot under the per-key cap (released when the engine queues the frame, or by
+        ``req.hold.release()``).
+        """
+        engine = self.require_engine()
+        timeout_s = None if meta.timeout_ms is None else meta.timeout_ms / 1e3
+        self.check_deadline(arrival, timeout_s)
+        hold = engine.hold_sequence(owner, meta.sequence_id)
+        try:
+            t0 = time.perf_counter()
+            inputs = await self.run_blocking(decode_frame, engine.cfg, parts, meta, prefix,
+                                             self.config.fast_decode, self.decode_limits)
+            seconds = time.perf_counter() - t0
+            self.metrics.decode_seconds.observe(seconds)
+        except BaseException:
+            if hold is not None:
+                hold.release()
+            raise
         req = FrameRequest(inputs=inputs, sequence_id=meta.sequence_id, owner=owner,
                            sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
                            timestamp_us=meta.timestamp_us, request_id=request_id,
-                           timeout_s=None if meta.timeout_ms is None else meta.timeout_ms / 1e3)
+                           timeout_s=timeout_s, arrival=arrival, hold=hold)
         return req, seconds * 1e3
 
-    async def infer(self, req: FrameRequest) -> FrameResult:
-        return await self.require_engine().infer(req)
+    async def infer(self, req: FrameRequest, request=None) -> FrameResult:
+        """Queue the frame and wait for its answer; with ``request``, a client that goes away
+        first gets its frame dropped (if not started) and :class:`ClientGone` (499)."""
+        try:
+            engine = self.require_engine()
+            fut = engine.submit(req)
+        finally:
+            if req.hold is not None:
+                req.hold.release()
+        async with watch_disconnect(request) as gone:
+            return await engine.wait(fut, req, gone)
+
+
+async def _until_disconnect(receive) -> None:
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+@contextlib.asynccontextmanager
+async def watch_disconnect(request):
+    """A task that finishes when the client disconnects (after its body was read), or None."""
+    if request is None:
+        yield None
+        return
+    task = asyncio.ensure_future(_until_disconnect(request.receive))
+    try:
+        yield task
+    finally:
+        task.cancel()

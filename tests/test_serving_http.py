@@ -352,7 +352,8 @@ def test_loopback_concurrency_batches_and_sequences_stay_apart(ckpt, planner, xs
 def test_loopback_full_queue_503_and_accepted_requests_complete(ckpt, planner, xs_cfg):
     gate = threading.Event()
     rec = RecordingPlanner(planner)
-    app = create_app(make_config(ckpt, max_batch_size=1, max_queue_delay_ms=0, max_queue_size=2),
+    app = create_app(make_config(ckpt, max_batch_size=1, max_queue_delay_ms=0, max_queue_size=2,
+                                 max_requests_in_flight=16),  # the model queue answers 503 here
                      planners=[rec])
     images = [encoded_frame(400 + i) for i in range(4)]
     with live_server(app) as url:
