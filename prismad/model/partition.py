@@ -10,21 +10,41 @@ from prismad.model.layers import gather_rows, mlp
 
 
 class EgoEncoder(nn.Module):
-    """The ego token: pooled front-camera features (SparseDrive), plus ego status if configured."""
+    """The ego token: pooled front-camera features (SparseDrive) plus the ego's own motion
+    since the previous frame, read from ``ego2world`` (SparseDrive's propagated ego instance
+    knows it the same way). Never the ego status: that enters the intent tokens and the router
+    only (docs/ARCHITECTURE.md, "Ego status")."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         d = cfg.embed_dims
-        self.use_ego_status = cfg.use_ego_status
         self.image_fc = mlp(d, d, d, num_hidden=1)
-        self.status_fc = mlp(EGO_STATUS_DIM, d, d, num_hidden=1) if cfg.use_ego_status else None
+        self.motion_fc = mlp(EGO_MOTION_DIM, d, d, num_hidden=1)
 
-    def forward(self, feature_maps, ego_status):
+    def forward(self, feature_maps, ego_motion):
+        """ego_motion [B, 4]: :func:`ego_motion_from` of the previous-to-current transform."""
         front = feature_maps[-1][:, 0]  # CAM_FRONT, coarsest level: [B, C, h, w]
-        x = self.image_fc(front.mean(dim=(-2, -1)))
-        if self.status_fc is not None:
-            x = x + self.status_fc(ego_status)
+        x = self.image_fc(front.mean(dim=(-2, -1))) + self.motion_fc(ego_motion)
         return x[:, None]  # [B, 1, D]
+
+
+EGO_MOTION_DIM = 4
+
+
+def ego_motion_from(prev2cur, dt, valid):
+    """[B, 4]: the ego's mean velocity over the last frame interval (x, y in m/s, sine of the
+    yaw change per second, all in the previous frame's axes, a backward difference of poses: causal) and a
+    flag that a previous frame exists. Zeros for rows without one.
+
+    ``prev2cur`` maps the previous ego frame into the current one, so the ego moved by the
+    inverse: its translation is ``-R^T t`` in the previous frame's axes."""
+    rot, trans = prev2cur[:, :2, :2], prev2cur[:, :2, 3]
+    moved = -(rot.transpose(1, 2) @ trans[..., None]).squeeze(-1)  # [B, 2]
+    yaw = -prev2cur[:, 1, 0]  # sin of the ego's rotation prev -> cur (no atan2 in ONNX)
+    has = valid & (dt > 1e-3)
+    inv_dt = torch.where(has, 1.0 / dt.clamp(min=1e-3), torch.zeros_like(dt))
+    out = torch.cat([moved * inv_dt[:, None], (yaw * inv_dt)[:, None], has.to(dt.dtype)[:, None]], -1)
+    return out.clamp(-50.0, 50.0)
 
 
 class IntentEncoder(nn.Module):

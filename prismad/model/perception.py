@@ -176,13 +176,14 @@ class DecoderLayer(nn.Module):
         self.quality = mlp(d, d, 2, num_hidden=2) if kind.with_quality else None
 
     def forward(self, feature, anchor, anchor_embed, feature_maps, ego2img, image_wh,
-                temp_feature=None, temp_embed=None, temp_valid=None):
+                temp_feature=None, temp_embed=None, temp_valid=None, self_mask=None):
         if self.temporal:
             t = self.temp_attn(feature, temp_feature, query_pos=anchor_embed, key_pos=temp_embed)
             # rows without a previous frame ignore the (zeroed) temporal instances
             feature = feature + torch.where(temp_valid[:, None, None], t, torch.zeros_like(t))
         if self.self_attn is not None:
-            feature = feature + self.self_attn(feature, feature, query_pos=anchor_embed, key_pos=anchor_embed)
+            feature = feature + self.self_attn(feature, feature, query_pos=anchor_embed, key_pos=anchor_embed,
+                                               key_mask=self_mask)
             feature = self.norm_attn(feature)
         kp = self.key_points(anchor, feature)
         agg = self.deformable(feature, anchor_embed, kp, feature_maps, ego2img, image_wh)
@@ -312,6 +313,28 @@ class SparseHead(nn.Module):
             "bank_keep": keep,  # [B, Nt]: which instances the new bank holds
             "bank": new_bank,
         }
+
+
+    def denoise(self, feature_maps, ego2img, image_wh, dn_anchor, dn_valid):
+        """Training only (query denoising, Sparse4Dv3 / SparseDrive): the decoder layers refine
+        noisy copies of the ground truth ``dn_anchor`` [B, Q, A], attending only to each other
+        (``dn_valid`` [B, Q] marks real queries; never to the learned anchors or the carried
+        instances, so the ordinary queries' outputs do not change). Returns per-layer
+        (logits, anchor, quality) like ``forward``'s ``layers``."""
+        b, q = dn_valid.shape
+        feature = dn_anchor.new_zeros(b, q, self.init_feature.shape[-1])
+        # every row of an attention needs one real key: rows without a query see all of them
+        mask = dn_valid | ~dn_valid.any(1, keepdim=True)
+        no_temp = torch.zeros(b, dtype=torch.bool, device=dn_valid.device)
+        temp = feature.new_zeros(b, 1, feature.shape[-1])
+        anchor, outputs = dn_anchor, []
+        for i, layer in enumerate(self.layers):
+            embed = self.anchor_encoder(anchor)
+            extra = () if i == 0 else (temp, temp, no_temp)
+            feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
+                                                     *extra, self_mask=mask)
+            outputs.append((logits, anchor, quality))
+        return outputs
 
 
 def _init_box_anchors(n: int, range_xy: float) -> torch.Tensor:

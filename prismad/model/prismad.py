@@ -14,7 +14,7 @@ from prismad.model.backbone import build_image_encoder
 from prismad.model.experts import PlanningExpert
 from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
 from prismad.model.layers import gather_rows, inverse_4x4
-from prismad.model.partition import EgoEncoder, SemanticPartition
+from prismad.model.partition import EgoEncoder, SemanticPartition, ego_motion_from
 from prismad.model.perception import SparseHead
 from prismad.model.router import INTERACTION, Router, check_routing_inputs, gate, top_k_active
 
@@ -121,7 +121,7 @@ class PrismAD(nn.Module):
         map_ = self.map_head(feats, ego2img, image_wh,
                              {"feat": st["map_feat"], "anchor": st["map_anchor"], "conf": st["map_conf"]},
                              prev2cur, dt, valid)
-        ego_token = self.ego_encoder(feats, ego_status)
+        ego_token = self.ego_encoder(feats, ego_motion_from(prev2cur, dt, valid))
 
         # 2.-5. Partition, shared queries, router, experts (also run alone on cached perception).
         plan_step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask, execution)
@@ -157,6 +157,7 @@ class PrismAD(nn.Module):
             "active_motion": active_m,
             "active_plan": active_p,
             "ego_token": ego_token,
+            "feats": feats,  # for training-only supervision (prismad/train/perception_aux.py)
         }
         return outputs, new_state, aux
 

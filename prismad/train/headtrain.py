@@ -25,7 +25,7 @@ import torch
 from prismad.eval.evaluate import ground_truth, run_sequences, score
 from prismad.model.fusion import select_command
 from prismad.model.prismad import perception_record, plan_step_from, sanitize_state
-from prismad.train.losses import detection_loss
+from prismad.train.losses import detection_loss, labels_in_range
 from prismad.train.trainer import Trainer, planner_terms
 
 # Per frame, the cache holds PERCEPTION_KEYS (what the planning step reads from perception),
@@ -60,7 +60,8 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
     n = len(dataset)
     for slots, batch, st, _, aux in run_sequences(model, dataset, lanes=lanes, progress=progress,
                                                   desc="perception cache"):
-        _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
+        labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
+        _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], labels)
         rec = {**perception_record(aux, sanitize_state(st, st["valid"])), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
         for k, v in rec.items():

@@ -29,6 +29,9 @@ WEIGHTS = {
     "map_cls": 1.0, "map_line": 0.25,
     "motion_reg": 0.1, "motion_cls": 0.2,
     "plan_reg": 2.0, "plan_cls": 1.0, "ego_status": 0.2,
+    # training-only perception supervision (prismad/train/perception_aux.py)
+    "dn_cls": 2.0, "dn_box": 0.1, "dn_quality": 0.5, "dn_map_cls": 1.0, "dn_map_line": 0.25,
+    "aux_heatmap": 1.0, "aux_depth": 1.0,
 }
 
 
@@ -66,6 +69,13 @@ def _oriented_gt(pred, gt):
     fwd = (pred - gt).abs().mean((-1, -2))
     rev = (pred - gt.flip(-2)).abs().mean((-1, -2))
     return torch.where((rev < fwd)[:, None, None], gt.flip(-2), gt)
+
+
+def labels_in_range(gt_boxes, gt_labels, range_xy: float):
+    """GT labels with boxes outside the detection range (|x| or |y| > range_xy) set to -1:
+    they are not the head's to find, nor evaluated (docs/ARCHITECTURE.md)."""
+    inside = (gt_boxes[..., :2].abs() <= range_xy).all(-1)
+    return torch.where(inside, gt_labels, torch.full_like(gt_labels, -1))
 
 
 def detection_loss(layers, gt_boxes, gt_labels) -> tuple[dict, torch.Tensor]:

@@ -27,8 +27,18 @@ from prismad.checkpoint import load_model, save_checkpoint
 from prismad.config import EXPERT_NAMES, ModelConfig
 from prismad.model.prismad import PrismAD
 from prismad.train.lanes import lane_schedule
+from prismad.train.perception_aux import (
+    DenseAuxHead,
+    box_denoising_loss,
+    box_denoising_queries,
+    dense_aux_loss,
+    dense_aux_targets,
+    line_denoising_loss,
+    line_denoising_queries,
+)
 from prismad.train.losses import (
     detection_loss,
+    labels_in_range,
     map_loss,
     motion_loss,
     plan_loss,
@@ -54,6 +64,7 @@ class StageConfig:
     checkpoint_every: int = 200  # steps
     max_steps: int | None = None  # stop early (tests, smoke runs)
     freeze_perception: bool = False  # stages 1-2: train the planner(s) alone (HeadTrainer)
+    perception_aux: bool = True  # stages 1-2 with perception: query denoising + dense image supervision
 
 
 def _dist_info() -> tuple[int, int]:
@@ -93,18 +104,44 @@ def model_inputs(batch: dict, top_k: int, expert_mask=(True, True, True)) -> dic
     return inputs
 
 
-def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int) -> dict:
-    """Named loss terms of one batch for the given stage."""
+def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
+                 inputs: dict | None = None, denoise: bool = False, generator=None) -> dict:
+    """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
+    ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
+    image features from projected box centres (prismad/train/perception_aux.py)."""
     terms = {}
+    det_labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
     if stage in (1, 2):
-        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], batch["gt_labels"])
+        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels)
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
+        if denoise or dense_head is not None:
+            terms.update(perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator))
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
-            _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], batch["gt_labels"])
+            _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels)
     terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
                                aux["fused"], batch, stage))
+    return terms
+
+
+def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator) -> dict:
+    cfg = model.cfg
+    feats, ego2img = aux["feats"], inputs["ego2img"]
+    image_wh = (cfg.image_width, cfg.image_height)
+    terms = {}
+    if denoise:
+        anchor, gidx, pos = box_denoising_queries(batch["gt_boxes"], det_labels, cfg.detection.range_xy, generator)
+        layers = model.det_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
+        terms.update(box_denoising_loss(layers, gidx, pos, batch["gt_boxes"], det_labels))
+        anchor, gidx, pos = line_denoising_queries(batch["gt_map_polylines"], batch["gt_map_labels"], generator)
+        layers = model.map_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
+        terms.update(line_denoising_loss(layers, gidx, pos, batch["gt_map_polylines"], batch["gt_map_labels"]))
+    if dense_head is not None:
+        heat, depth = dense_head(feats[0])
+        targets = dense_aux_targets(batch["gt_boxes"], det_labels, ego2img, heat.shape[-2:], image_wh,
+                                    cfg.num_det_classes)
+        terms.update(dense_aux_loss(heat, depth, *targets))
     return terms
 
 
@@ -149,6 +186,12 @@ class Trainer:
             if self.model.router.noise is not None and not self.model.router.use_noise:
                 self.model.router.noise.requires_grad_(False)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
+        # training-only perception supervision: its head is saved with the optimiser state
+        self.dense_head = None
+        self.aux_gen = torch.Generator().manual_seed(sc.seed + 1)
+        if sc.stage in (1, 2) and sc.perception_aux and not sc.freeze_perception:
+            self.dense_head = DenseAuxHead(model_cfg)
+            self.params += list(self.dense_head.parameters())
         self.optimizer = torch.optim.AdamW(self.params, lr=sc.lr, weight_decay=sc.weight_decay)
         self.ddp = None
         if self.world > 1:
@@ -194,7 +237,10 @@ class Trainer:
             "step": self.step, "epoch": self.epoch, "pos": self.pos,
             "rng": torch.get_rng_state(),
             "lane_state": self.lane_state,
+            "aux_gen": self.aux_gen.get_state(),
         }
+        if self.dense_head is not None:
+            state["dense_head"] = self.dense_head.state_dict()
         tmp = self.out / (TRAIN_STATE + ".tmp")
         torch.save(state, tmp)
         tmp.replace(self.out / TRAIN_STATE)
@@ -211,6 +257,10 @@ class Trainer:
         self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
         torch.set_rng_state(state["rng"])
         self.lane_state = state["lane_state"]
+        if "aux_gen" in state:
+            self.aux_gen.set_state(state["aux_gen"])
+        if self.dense_head is not None and "dense_head" in state:
+            self.dense_head.load_state_dict(state["dense_head"])
         return True
 
     # -- loop ---------------------------------------------------------------------------------
@@ -237,7 +287,11 @@ class Trainer:
         self.model.train()
         fwd = self.ddp if self.ddp is not None else self.model
         out, new_state, aux = fwd(inputs, state)
-        logs = self.optimise(stage_losses(self.model, out, aux, batch, self.sc.stage))
+        aux_on = self.sc.perception_aux and not self.sc.freeze_perception
+        if self.dense_head is not None:
+            self.dense_head.train()
+        logs = self.optimise(stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
+                                          denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen))
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach()
         return logs

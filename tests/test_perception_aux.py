@@ -1,0 +1,133 @@
+"""Training-only perception supervision (query denoising, dense image targets) and the ego
+token's motion input, against hand-computed cases."""
+
+import math
+
+import torch
+
+from prismad.config import get_config
+from prismad.model.partition import ego_motion_from
+from prismad.model.prismad import PrismAD
+from prismad.train.perception_aux import (
+    DenseAuxHead,
+    box_denoising_loss,
+    box_denoising_queries,
+    dense_aux_loss,
+    dense_aux_targets,
+    line_denoising_queries,
+)
+
+
+def _box(x, y, z=0.8, l=4.5, w=1.9, h=1.6, yaw=0.0):
+    return [x, y, z, math.log(l), math.log(w), math.log(h), math.sin(yaw), math.cos(yaw), 0.0, 0.0, 0.0]
+
+
+def _pinhole(f=100.0, cx=64.0, cy=24.0):
+    """ego -> image for a camera at the ego origin looking along +x (z_cam = x_ego)."""
+    cam = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    k = torch.tensor([[f, 0, cx, 0], [0, f, cy, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    return k @ cam
+
+
+def test_ego_motion_is_the_backward_velocity_in_the_previous_frame():
+    yaw, dt = 0.1, 0.5
+    # previous ego at the origin; current ego 5 m ahead, 1 m left, turned by yaw
+    cur2world = torch.eye(4)
+    cur2world[0, 0], cur2world[0, 1], cur2world[1, 0], cur2world[1, 1] = (
+        math.cos(yaw), -math.sin(yaw), math.sin(yaw), math.cos(yaw))
+    cur2world[0, 3], cur2world[1, 3] = 5.0, 1.0
+    prev2cur = torch.linalg.inv(cur2world)[None]
+    out = ego_motion_from(prev2cur, torch.tensor([dt]), torch.tensor([True]))
+    torch.testing.assert_close(out[0], torch.tensor([10.0, 2.0, math.sin(yaw) / dt, 1.0]))
+    # no previous frame: zeros, flag off
+    out = ego_motion_from(prev2cur, torch.tensor([dt]), torch.tensor([False]))
+    assert torch.equal(out, torch.zeros(1, 4))
+
+
+def test_dense_targets_peak_at_the_projected_centre_with_its_depth():
+    ego2img = _pinhole()[None, None]  # one camera
+    gt = torch.tensor([[_box(20.0, 0.0, 0.0), _box(10.0, 2.0, 0.0), _box(-10.0, 0.0, 0.0), [0.0] * 11]])
+    labels = torch.tensor([[0, 8, 0, -1]])
+    heat, log_depth, mask = dense_aux_targets(gt, labels, ego2img, (12, 32), (128, 48), 10)
+    # box 0: u = 64, v = 24 -> cell (x 16, y 6) of a 32x12 grid (stride 4)
+    assert heat[0, 0, 0, 6, 16] == 1.0 and mask[0, 0, 6, 16]
+    assert abs(float(log_depth[0, 0, 6, 16]) - math.log(20.0)) < 1e-5
+    # box 1 (pedestrian class 8): u = 64 - 100 * 2 / 10 = 44 -> cell x 11, depth 10
+    assert heat[0, 0, 8, 6, 11] == 1.0 and abs(float(log_depth[0, 0, 6, 11]) - math.log(10.0)) < 1e-5
+    # behind the camera and padding: nothing; the car class has exactly one peak
+    assert int((heat[0, 0, 0] == 1.0).sum()) == 1 and int(mask.sum()) == 2
+    # the Gaussian falls off with the distance to the cell centre (16.5, 6.5): cell (17, 6)
+    # is 1.5 and 0.5 cells away from the centre (16.0, 6.0)
+    assert abs(float(heat[0, 0, 0, 6, 17]) - math.exp(-(1.5**2 + 0.5**2) / 2)) < 1e-5
+
+
+def test_dense_loss_is_lower_for_the_right_answer():
+    ego2img = _pinhole()[None, None]
+    gt = torch.tensor([[_box(20.0, 0.0, 0.0)]])
+    heat_t, depth_t, mask = dense_aux_targets(gt, torch.tensor([[0]]), ego2img, (12, 32), (128, 48), 10)
+    good = torch.logit(heat_t.clamp(1e-3, 1 - 1e-3))
+    bad = torch.zeros_like(good)
+    lg = dense_aux_loss(good, depth_t, heat_t, depth_t, mask)
+    lb = dense_aux_loss(bad, depth_t + 1.0, heat_t, depth_t, mask)
+    assert float(lg["aux_heatmap"]) < float(lb["aux_heatmap"])
+    assert float(lg["aux_depth"]) == 0.0 and abs(float(lb["aux_depth"]) - 1.0) < 1e-6
+
+
+def test_box_denoising_queries_stay_near_or_away_from_their_box():
+    gt = torch.tensor([[_box(10.0, 5.0), _box(-20.0, 3.0, l=0.6, w=0.6), _box(50.0, 0.0), [0.0] * 11]])
+    labels = torch.tensor([[0, 8, 0, -1]])
+    g = torch.Generator().manual_seed(0)
+    anchor, gidx, pos = box_denoising_queries(gt, labels, range_xy=40.0, generator=g, max_gt=4)
+    k = 4
+    # box 2 is out of range and box 3 is padding: only boxes 0 and 1 get copies
+    assert gidx[0, :k].tolist() == [0, 1, -1, -1] and gidx[0, k:].tolist() == [0, 1, -1, -1]
+    assert pos[0, :2].all() and not pos[0, 2:].any()
+    for q in range(2):
+        d_pos = (anchor[0, q, :2] - gt[0, q, :2]).norm()
+        d_neg = (anchor[0, k + q, :2] - gt[0, q, :2]).norm()
+        size = gt[0, q, 3:5].exp()
+        assert d_pos <= math.hypot(*(0.5 + 0.25 * size).tolist()) + 1e-5
+        assert d_neg >= 2.0
+    assert torch.equal(anchor[..., 8:], torch.zeros_like(anchor[..., 8:]))
+
+
+def test_line_denoising_negatives_are_far():
+    lines = torch.zeros(1, 2, 20, 2)
+    lines[0, 0, :, 0] = torch.linspace(-10, 10, 20)
+    anchor, gidx, pos = line_denoising_queries(lines, torch.tensor([[0, -1]]), torch.Generator().manual_seed(1),
+                                               max_gt=2)
+    pts = anchor.view(1, 4, 20, 2)
+    assert gidx[0].tolist() == [0, -1, 0, -1] and pos[0].tolist() == [True, False, False, False]
+    assert (pts[0, 0] - lines[0, 0]).abs().max() <= 1.3 + 1e-5
+    assert (pts[0, 2] - lines[0, 0]).norm(dim=-1).min() >= 3.0 - 1e-5
+
+
+def test_denoising_pass_learns_and_leaves_the_ordinary_queries_alone():
+    cfg = get_config("xs")
+    torch.manual_seed(0)
+    model = PrismAD(cfg)
+    head = model.det_head
+    feats = [torch.randn(1, cfg.num_cameras, cfg.neck.out_channels, 8, 16)]
+    feats = feats * cfg.neck.num_levels if cfg.neck.num_levels == 1 else \
+        [torch.randn(1, cfg.num_cameras, cfg.neck.out_channels, 8 // 2**i, 16 // 2**i) for i in range(cfg.neck.num_levels)]
+    ego2img = _pinhole(f=20, cx=32, cy=16)[None, None].expand(1, cfg.num_cameras, 4, 4).contiguous()
+    gt = torch.tensor([[_box(10.0, 1.0), _box(15.0, -2.0)]])
+    labels = torch.tensor([[0, 1]])
+    anchor, gidx, pos = box_denoising_queries(gt, labels, 40.0, torch.Generator().manual_seed(0))
+    layers = head.denoise(feats, ego2img, (cfg.image_width, cfg.image_height), anchor, gidx >= 0)
+    assert len(layers) == cfg.detection.num_layers
+    loss = box_denoising_loss(layers, gidx, pos, gt, labels)
+    total = sum(loss.values())
+    total.backward()
+    assert torch.isfinite(total)
+    grads = [p.grad for p in head.layers.parameters() if p.grad is not None]
+    assert grads and any(float(g.abs().sum()) > 0 for g in grads)
+    # the learned anchors took no part in the denoising pass
+    assert head.anchor.grad is None
+
+
+def test_dense_head_shapes():
+    cfg = get_config("xs")
+    head = DenseAuxHead(cfg)
+    heat, depth = head(torch.randn(2, cfg.num_cameras, cfg.neck.out_channels, 4, 8))
+    assert heat.shape == (2, cfg.num_cameras, cfg.num_det_classes, 4, 8) and depth.shape == (2, cfg.num_cameras, 4, 8)
