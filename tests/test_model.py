@@ -420,8 +420,9 @@ def test_paper_config_on_meta_device():
         "neck": (256 + 512 + 1024 + 2048) * 256 + 4 * 256 + 4 * (256 * 256 * 9 + 256),
         "detection_head": 23_441_986,
         "map_head": 27_496_370,
-        # the ego token's image MLP (the paper config has no ego status), the command embedding
-        "ego_and_intent_tokens": 132_864,
+        # the ego token's image MLP and its ego-motion MLP (4 -> 256, LayerNorm, 256 -> 256;
+        # the paper config has no ego status), the command embedding
+        "ego_and_intent_tokens": 132_864 + (4 * 256 + 256) + 2 * 256 + (256 * 256 + 256),
         "router": 465_164,
         "expert_interaction": 9_490_480,
         "expert_geometry": 9_490_480,
@@ -430,13 +431,13 @@ def test_paper_config_on_meta_device():
     with torch.device("meta"):
         model = PrismAD(cfg)
     total = sum(p.numel() for p in model.parameters())
-    assert total == sum(report["components"].values()) == 106_860_240
+    assert total == sum(report["components"].values()) == 106_927_824
     per_expert = sum(p.numel() for p in model.experts[0].parameters())
     shared = total - 3 * per_expert
-    assert shared == 78_388_800
+    assert shared == 78_456_384
     # the README's table: 87.9M / 97.4M / 106.9M at top-1/2/3
     by_k = {k: shared + k * per_expert for k in (1, 2, 3)}
-    assert by_k == {1: 87_879_280, 2: 97_369_760, 3: 106_860_240}
+    assert by_k == {1: 87_946_864, 2: 97_437_344, 3: 106_927_824}
     assert {k: round(v / 1e6, 1) for k, v in by_k.items()} == {1: 87.9, 2: 97.4, 3: 106.9}
     assert report["active_by_top_k"] == {str(k): v for k, v in by_k.items()}
     assert empty_state(cfg, 1)["det_feat"].shape == (1, 600, 256)

@@ -49,7 +49,8 @@ def evaluate(args) -> dict:
         "untrained_router": model.checkpoint_stage != 3,
         "top_k": args.top_k, "experts": experts or list(EXPERT_NAMES), "fusion": args.fusion,
         "frames": int(len(rec["plan"])),
-        "must_slow_frames": int(gt["must_slow"].sum()), "turning_frames": int(gt["turning"].sum()),
+        "must_slow_frames": int(gt["must_slow"].sum()), "hazard_frames": int(gt["hazard"].sum()),
+        "turning_frames": int(gt["turning"].sum()),
         "prismad": score_all_subsets(rec["plan"], gt),
         "routing": routing_summary(rec, gt),
         "expert_rows": rec["expert_rows"].tolist(),
@@ -110,9 +111,9 @@ def plots(model, data, rec, gt, args) -> list[str]:
 
     out_dir = Path(args.plot)
     paths = []
-    # pick a turning frame, a must-slow frame and a plain one, as available
+    # pick a turning frame, a must-slow frame, a hazard frame and a plain one, as available
     picks = []
-    for flag in ("turning", "must_slow"):
+    for flag in ("turning", "must_slow", "hazard"):
         idx = np.flatnonzero(gt[flag])
         if len(idx):
             picks.append((flag, int(idx[len(idx) // 2])))
@@ -149,7 +150,7 @@ def markdown(result: dict) -> str:
         if key in result:
             rows.append(_row(name, result[key]["all"]))
     parts.append(_markdown_table(f"Open loop, synthetic {result['split']} (top-{result['top_k']})", HEADER, rows))
-    for subset in ("must_slow", "turning"):
+    for subset in ("must_slow", "hazard", "turning"):
         srows = [_row(name, result[key][subset]) for key, name in (
             ("prismad", "PrismAD"), ("stage1_single_planner", "stage-1 single planner"),
             ("blind", "blind"), ("constant_velocity", "constant velocity"))
