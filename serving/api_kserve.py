@@ -499,6 +499,10 @@ def frame_rows(req: ParsedRequest, cfg) -> list[dict[str, np.ndarray]]:
                 if spec.dtype == "int64" and arr.dtype.kind == "u" and arr.size \
                         and int(arr.max()) > np.iinfo(np.int64).max:
                     raise BadRequest(f"{name}: value out of the INT64 range")
+                if spec.dtype == "float32" and arr.dtype.kind == "f" and arr.size and \
+                        float(np.abs(arr[np.isfinite(arr)]).max(initial=0.0)) \
+                        > float(np.finfo(np.float32).max):
+                    raise BadRequest(f"{name}: value out of the FP32 range")
                 arr = arr.astype(spec.numpy_dtype)
             try:
                 spec.check(arr, batch)

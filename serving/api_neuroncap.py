@@ -103,15 +103,15 @@ class NeuroncapInput(BaseModel):
     @field_validator("canbus")
     @classmethod
     def _canbus(cls, v):
-        for i, x in enumerate(v):
-            if abs(x) > limits.CANBUS_ABS_MAX:
-                raise ValueError(f"[{i}]: {x!r} is outside the plausible range "
-                                 f"[-{limits.CANBUS_ABS_MAX:g}, {limits.CANBUS_ABS_MAX:g}]")
         for i in range(9):  # acceleration, rotation rate, velocity -> ego status 0..8
             bound = limits.EGO_STATUS_ABS_MAX[i]
             if abs(v[7 + i]) > bound:
                 raise ValueError(f"[{7 + i}] ({limits.EGO_STATUS_NAMES[i]}): {v[7 + i]!r} is "
                                  f"outside the plausible range [-{bound:g}, {bound:g}]")
+        for i, x in enumerate(v):
+            if abs(x) > limits.CANBUS_ABS_MAX:
+                raise ValueError(f"[{i}]: {x!r} is outside the plausible range "
+                                 f"[-{limits.CANBUS_ABS_MAX:g}, {limits.CANBUS_ABS_MAX:g}]")
         return v
 
 

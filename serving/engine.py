@@ -642,6 +642,7 @@ class Engine:
                 except Exception:  # noqa: BLE001 - never lose an accepted frame, nor the thread
                     log.exception("batch failed")
                     self._answer_in_hand(instance, ServingError("internal error while planning"))
+                    time.sleep(0.05)  # a fault that repeats does not spin (deadlines still run)
                 finally:
                     self._busy_since[instance] = None
                 self._in_hand[instance] = []

@@ -363,44 +363,49 @@ def check_camera_names(names, prefix: str = "") -> None:
 
 # -- request bodies ----------------------------------------------------------------------
 _JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.S)
-_JSON_CLASS = np.zeros(256, np.uint8)  # 1 open, 2 close, 3 comma, 4 quote
-_JSON_CLASS[[0x5B, 0x7B]], _JSON_CLASS[[0x5D, 0x7D]] = 1, 2
-_JSON_CLASS[0x2C], _JSON_CLASS[0x22] = 3, 4
+_JSON_CLASS = np.zeros(256, np.int8)  # +1 open, -1 close, 2 quote
+_JSON_CLASS[[0x5B, 0x7B]], _JSON_CLASS[[0x5D, 0x7D]], _JSON_CLASS[0x22] = 1, -1, 2
+_JSON_CHUNK = 1 << 20
 
 
 def check_json(body: bytes | bytearray | memoryview | str, field: str = "body",
                max_depth: int = limits.MAX_JSON_DEPTH,
                max_values: int = limits.MAX_JSON_VALUES) -> None:
     """Refuse JSON nested deeper than ``max_depth`` (400) or holding more than ``max_values``
-    numbers and literals outside strings (413), from the raw bytes, before a parser runs.
+    values (413), from the raw bytes, before a parser runs.
 
-    Brackets and commas inside strings do not count (a base64 image is one string): a
-    recursive parser never meets a depth it cannot handle, and a body of millions of small
-    numbers never becomes millions of Python objects. Vectorised: ~0.1 s for 36 MB.
+    Values are counted by their separating commas (commas inside strings count too: a base64
+    image has none). Brackets inside strings do not count towards the depth. A recursive
+    parser never meets a depth it cannot handle, and a body of millions of small numbers
+    never becomes millions of Python objects. Vectorised over 1 MiB windows: ~0.1 s and a few
+    MiB of memory for 36 MB.
     """
     if isinstance(body, str):
         body = body.encode("utf-8", "surrogatepass")
     body = bytes(body) if isinstance(body, memoryview) else body
-    if b"\\" in body:  # escapes inside strings: cut the strings out first
-        body = _JSON_STRING.sub(b'""', body)
-    cls = _JSON_CLASS[np.frombuffer(body, np.uint8)]
-    pos = np.flatnonzero(cls)
-    kind = cls[pos]
-    del cls
-    quotes = pos[kind == 4]
-    keep = kind != 4
-    pos, kind = pos[keep], kind[keep]
-    outside = np.searchsorted(quotes, pos) % 2 == 0  # an even number of quotes before it
-    kind = kind[outside]
-    if int(np.count_nonzero(kind == 3)) + 1 > max_values:
+    if body.count(b",") + 1 > max_values:
         raise PayloadTooLarge(f"{field}: JSON with more than {max_values} values; send large "
                               "tensors as binary data")
-    if kind.size:
-        step = (kind == 1).astype(np.int32) - (kind == 2)
-        depth = int(np.cumsum(step).max())
-        if depth > max_depth:
-            raise BadRequest(f"{field}: JSON nested {depth} levels deep, over the limit of "
-                             f"{max_depth}")
+    if b"\\" in body:  # escapes inside strings: cut the strings out first
+        body = _JSON_STRING.sub(b'""', body)
+    depth, inside = 0, 0  # carried from one window to the next
+    view = memoryview(body)
+    for start in range(0, len(body), _JSON_CHUNK):
+        cls = _JSON_CLASS[np.frombuffer(view[start:start + _JSON_CHUNK], np.uint8)]
+        pos = np.flatnonzero(cls)
+        if not pos.size:
+            continue
+        kind = cls[pos]
+        quote = kind == 2
+        parity = (np.cumsum(quote) - quote + inside) % 2  # quotes before each position
+        inside = int((inside + np.count_nonzero(quote)) % 2)
+        step = np.where(quote | (parity == 1), 0, kind).astype(np.int32)
+        levels = np.cumsum(step) + depth
+        deepest = int(levels.max())
+        if deepest > max_depth:
+            raise BadRequest(f"{field}: JSON nested more than {max_depth} levels deep (over "
+                             f"the limit)")
+        depth = int(levels[-1])
 
 
 def describe_validation(exc: ValidationError, prefix: str = "") -> str:
