@@ -78,10 +78,15 @@ def test_box_denoising_queries_stay_near_or_away_from_their_box():
     labels = torch.tensor([[0, 8, 0, -1]])
     g = torch.Generator().manual_seed(0)
     anchor, gidx, pos = box_denoising_queries(gt, labels, range_xy=40.0, generator=g, max_gt=4)
-    k = 4
+    k = 2
     # box 2 is out of range and box 3 is padding: only boxes 0 and 1 get copies
-    assert gidx[0, :k].tolist() == [0, 1, -1, -1] and gidx[0, k:].tolist() == [0, 1, -1, -1]
-    assert pos[0, :2].all() and not pos[0, 2:].any()
+    assert gidx[0].tolist() == [0, 1, 0, 1]
+    assert pos[0].tolist() == [True, True, False, False]
+    # a second frame with one box: its missing copies are marked -1
+    gt2 = torch.cat([gt, gt])
+    labels2 = torch.tensor([[0, 8, 0, -1], [-1, 8, -1, -1]])
+    _, gidx2, pos2 = box_denoising_queries(gt2, labels2, range_xy=40.0, generator=g, max_gt=4)
+    assert gidx2[1].tolist() == [1, -1, 1, -1] and pos2[1].tolist() == [True, False, False, False]
     for q in range(2):
         d_pos = (anchor[0, q, :2] - gt[0, q, :2]).norm()
         d_neg = (anchor[0, k + q, :2] - gt[0, q, :2]).norm()
@@ -96,10 +101,10 @@ def test_line_denoising_negatives_are_far():
     lines[0, 0, :, 0] = torch.linspace(-10, 10, 20)
     anchor, gidx, pos = line_denoising_queries(lines, torch.tensor([[0, -1]]), torch.Generator().manual_seed(1),
                                                max_gt=2)
-    pts = anchor.view(1, 4, 20, 2)
-    assert gidx[0].tolist() == [0, -1, 0, -1] and pos[0].tolist() == [True, False, False, False]
+    pts = anchor.view(1, 2, 20, 2)
+    assert gidx[0].tolist() == [0, 0] and pos[0].tolist() == [True, False]
     assert (pts[0, 0] - lines[0, 0]).abs().max() <= 1.3 + 1e-5
-    assert (pts[0, 2] - lines[0, 0]).norm(dim=-1).min() >= 3.0 - 1e-5
+    assert (pts[0, 1] - lines[0, 0]).norm(dim=-1).min() >= 3.0 - 1e-5
 
 
 def test_denoising_pass_learns_and_leaves_the_ordinary_queries_alone():

@@ -50,10 +50,8 @@ def box_denoising_queries(gt_boxes, gt_labels, range_xy: float, generator: torch
     dev = gt_boxes.device
     valid = (gt_labels >= 0) & (gt_boxes[..., :2].abs() <= range_xy).all(-1)
     # the first max_gt valid boxes of each row (rows are sorted nearest first)
-    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :max_gt]
-    k = order.shape[1]
-    idx = torch.where(torch.gather(valid, 1, order), order, torch.full_like(order, -1))
-    base = torch.gather(gt_boxes, 1, order.clamp(min=0)[..., None].expand(b, k, gt_boxes.shape[-1]))
+    order, idx, k = _first_valid(valid, max_gt)
+    base = torch.gather(gt_boxes, 1, order[..., None].expand(b, k, gt_boxes.shape[-1]))
 
     def rand(*shape):
         return torch.rand(*shape, generator=generator, device=dev) if generator is not None \
@@ -88,10 +86,8 @@ def line_denoising_queries(gt_lines, gt_labels, generator: torch.Generator | Non
     b, g, p, _ = gt_lines.shape
     dev = gt_lines.device
     valid = gt_labels >= 0
-    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :max_gt]
-    k = order.shape[1]
-    idx = torch.where(torch.gather(valid, 1, order), order, torch.full_like(order, -1))
-    base = torch.gather(gt_lines, 1, order.clamp(min=0)[..., None, None].expand(b, k, p, 2))
+    order, idx, k = _first_valid(valid, max_gt)
+    base = torch.gather(gt_lines, 1, order[..., None, None].expand(b, k, p, 2))
 
     def rand(*shape):
         return torch.rand(*shape, generator=generator, device=dev) if generator is not None \
@@ -105,6 +101,16 @@ def line_denoising_queries(gt_lines, gt_labels, generator: torch.Generator | Non
     gt_index = torch.cat([idx, idx], 1)
     positive = torch.cat([idx >= 0, torch.zeros_like(idx, dtype=torch.bool)], 1)
     return anchor.detach(), gt_index, positive
+
+
+def _first_valid(valid, max_gt: int):
+    """Per row, the indices of the first ``K`` valid entries (K = the most any row has, at
+    most ``max_gt``, at least 1), -1 where a row has fewer: queries are only made for what
+    exists. Returns (gather index, GT index or -1, K)."""
+    k = int(min(max(int(valid.sum(1).max()) if valid.numel() else 0, 1), max_gt, valid.shape[1]))
+    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :k]
+    idx = torch.where(torch.gather(valid, 1, order), order, torch.full_like(order, -1))
+    return order, idx, k
 
 
 def _rotate_sincos(sincos, dyaw):
@@ -191,6 +197,9 @@ def dense_aux_targets(gt_boxes, gt_labels, ego2img, fmap_hw, image_wh, num_class
     """Heatmap [B, Ncam, K, h, w] (Gaussian bumps at the projected box centres, max over
     boxes), log-depth target [B, Ncam, h, w] and its mask (the cell holding a centre; the
     nearest centre wins)."""
+    keep, _, _ = _first_valid(gt_labels >= 0, gt_labels.shape[1])  # drop padding columns
+    gt_boxes = torch.gather(gt_boxes, 1, keep[..., None].expand(*keep.shape, gt_boxes.shape[-1]))
+    gt_labels = torch.gather(gt_labels, 1, keep)
     b, g, _ = gt_boxes.shape
     ncam = ego2img.shape[1]
     h, w = fmap_hw
