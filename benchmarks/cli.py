@@ -1,4 +1,4 @@
-"""``prismad bench fps|http|preprocess|gemm``: the benchmarks on the command line."""
+"""``prismad bench fps|http|preprocess|faults|gemm``: the benchmarks on the command line."""
 
 from __future__ import annotations
 
@@ -90,6 +90,19 @@ def _preprocess(args) -> int:
     print(text)
     write_json(args.json, report)
     _write(args.markdown, text)
+    return 0
+
+
+def _faults(args) -> int:
+    from benchmarks.faults import faults_markdown, run_faults
+    from prismad.cli import write_json
+
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    report = run_faults(args.serve, args.backend, cases or None, log=_log)
+    text = faults_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text + "\n")
     return 0
 
 
@@ -207,6 +220,22 @@ def register(sub) -> None:
     q.add_argument("--json", metavar="PATH")
     q.add_argument("--markdown", metavar="PATH")
     q.set_defaults(func=_preprocess)
+
+    x = bench.add_parser(
+        "faults", help="poison inputs, memory bombs and bad connections against a loopback "
+        "server: status, healthy after, peak RSS per fault class",
+        description="Starts prismad serve on 127.0.0.1 with MODEL and runs every fault class "
+                    "of issue 21 against it (benchmarks/faults.py), then a SIGTERM with frames "
+                    "in flight. Each row: the status, whether /readyz and a normal frame (same "
+                    "answer as before any fault) were fine afterwards, the server's peak RSS.")
+    x.add_argument("--serve", required=True, metavar="MODEL",
+                   help="checkpoint directory or .onnx file to serve")
+    x.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
+    x.add_argument("--cases", default="", help="comma list of substrings of case names "
+                   "(default: all)")
+    x.add_argument("--json", metavar="PATH", help="write the report here")
+    x.add_argument("--markdown", metavar="PATH", help="write the table here")
+    x.set_defaults(func=_faults)
 
     g = bench.add_parser("gemm", help="the machine's fp32 GEMM peak (torch.mm)",
                          description="Best GFLOP/s of square torch.mm over a few sizes: the peak "
