@@ -98,7 +98,14 @@ def _faults(args) -> int:
     from prismad.cli import write_json
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
-    report = run_faults(args.serve, args.backend, cases or None, log=_log)
+    model, source = args.serve, "given"
+    if model is None:
+        from benchmarks.common import resolve_checkpoint
+
+        path, _, source = resolve_checkpoint(args.config, None, Path(args.workdir))
+        model = str(path)
+    report = run_faults(model, args.backend, cases or None, log=_log)
+    report["weights"] = source
     text = faults_markdown(report)
     print(text)
     write_json(args.json, report)
@@ -228,8 +235,11 @@ def register(sub) -> None:
                     "of issue 21 against it (benchmarks/faults.py), then a SIGTERM with frames "
                     "in flight. Each row: the status, whether /readyz and a normal frame (same "
                     "answer as before any fault) were fine afterwards, the server's peak RSS.")
-    x.add_argument("--serve", required=True, metavar="MODEL",
-                   help="checkpoint directory or .onnx file to serve")
+    x.add_argument("--serve", metavar="MODEL", help="checkpoint directory or .onnx file to "
+                   "serve (default: a seeded random initialisation of --config, saved under "
+                   "--workdir: the faults do not depend on the weights)")
+    x.add_argument("--config", default="tiny", help="preset of the random model (no --serve)")
+    x.add_argument("--workdir", default="runs/bench", help="where the random model is saved")
     x.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     x.add_argument("--cases", default="", help="comma list of substrings of case names "
                    "(default: all)")
