@@ -534,6 +534,7 @@ def _cases(ctx: _Ctx) -> dict:
 
     def seq_cap():
         cap = int(SERVER_FLAGS["--max-sequences-per-key"])
+        ctx.http.post("/reset")  # ends the NeuroNCAP run of the earlier cases: no live sequence
         with ThreadPoolExecutor(2 * cap) as pool:
             res = list(pool.map(lambda i: ctx.v1(ctx.frame, {
                 "command": 2, "sequence_id": f"bench-cap-{i}", "timestamp_us": 0}),

@@ -147,14 +147,16 @@ async def live() -> dict:
 @router.get("/health/ready", summary="The model is loaded and warmed up",
             responses=_error_doc(503))
 async def ready(request: Request):
-    if get_service(request).ready:
+    service = get_service(request)
+    if service.ready and service.engine.health()[0]:
         return {"ready": True}
     return JSONResponse({"ready": False}, status_code=503)
 
 
 async def _model_ready(request: Request, model: str, version: str | None):
     _check_model(model, version)
-    if get_service(request).ready:
+    service = get_service(request)
+    if service.ready and service.engine.health()[0]:
         return {"name": MODEL_NAME, "ready": True}
     return JSONResponse({"name": MODEL_NAME, "ready": False}, status_code=503)
 

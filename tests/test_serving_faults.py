@@ -492,6 +492,7 @@ def test_batcher_death_is_seen_by_readyz_and_the_worker_restarted(srv, normal_an
             time.sleep(0.01)
         r = http.get("/readyz")
         assert r.status_code == 503 and "batcher 0 is not running" in r.json()["error"]
+        assert http.get("/v2/health/ready").status_code == 503  # Triton's readiness too
         assert metric(http, "prismad_engine_healthy") == 0.0
         engine._form_batch = original
         engine.supervise_workers = True  # the janitor restarts it within its period
