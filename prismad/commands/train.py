@@ -87,7 +87,8 @@ def _run(args) -> int:
         sc = StageConfig(stage=stage, epochs=epochs, lanes=lanes, lr=lr, weight_decay=args.weight_decay,
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
-                         freeze_perception=args.freeze_perception)
+                         freeze_perception=args.freeze_perception,
+                         perception_aux=not args.no_perception_aux)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
         if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():
@@ -144,6 +145,9 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
     p.add_argument("--threads", type=int, help="intra-op threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/stageN/train_state.pt")
+    p.add_argument("--no-perception-aux", action="store_true",
+                   help="stages 1-2 with perception: no query denoising and no dense image supervision "
+                        "(the training-only aids of prismad/train/perception_aux.py; ablation)")
     p.add_argument("--freeze-perception", action="store_true",
                    help="keep perception fixed and train the planner(s) or router alone on perception "
                    "outputs cached once per split (exact, much faster); stage 1 then continues the base "

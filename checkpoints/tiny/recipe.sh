@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The whole recipe of the shipped tiny models, resumable: run it again after an interruption
+# and every finished step is skipped, an interrupted one continues from its last checkpoint.
+#
+#   bash checkpoints/tiny/recipe.sh [RUNS] [DATA]      (defaults: runs/see, synthetic)
+#
+# Steps (the schedule is fixed here, before training; nothing is picked by validation or test):
+#   1. perception + base planner on sequence lanes (8 scenes in parallel), 6 epochs, with query
+#      denoising and dense image supervision (prismad/train/perception_aux.py)
+#   2-4. perception frozen and cached: base planner 30 epochs, three experts 30 epochs, router
+#      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
+#      paper-protocol model (configs/tiny_no_ego_status.json: no ego status anywhere), both
+#      from step 1's perception
+#   5. controls: a single planner with the mixture's planner budget (60 epochs), and a router
+#      trained without the learned noise (the fusion ablation's "gating" row)
+set -euo pipefail
+RUNS=${1:-runs/see}
+DATA=${2:-synthetic}
+P=${PRISMAD:-prismad}
+T=${THREADS:-1}
+step() {  # step NAME CMD...: run CMD unless NAME is done; mark it done after
+  local name=$1; shift
+  if [[ -f "$RUNS/done/$name" ]]; then echo "recipe: $name done"; return; fi
+  echo "recipe: $name"; "$@"; mkdir -p "$RUNS/done"; touch "$RUNS/done/$name"
+}
+heads() {  # heads CONFIG OUT: steps 2-4 on step 1's frozen perception
+  local cfg=$1 out=$2
+  step "$(basename "$out")-planner" $P train --config "$cfg" --data "$DATA" --stage 1 --init "$RUNS/stage1" \
+    --freeze-perception --epochs 30 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage1.json"
+  step "$(basename "$out")-experts" $P train --config "$cfg" --data "$DATA" --stage 2 --init "$out/stage1" \
+    --freeze-perception --epochs 30 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage2.json"
+  step "$(basename "$out")-router" $P train --config "$cfg" --data "$DATA" --stage 3 --freeze-perception \
+    --epochs 5 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage3.json"
+}
+step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 6 --lr 1e-3 \
+  --threads "${PERCEPTION_THREADS:-2}" --resume --json "$RUNS/train_stage1.json"
+if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
+  heads tiny "$RUNS/planner" & a=$!
+  heads configs/tiny_no_ego_status.json "$RUNS/noego" & b=$!
+  wait $a; wait $b
+else
+  heads tiny "$RUNS/planner"
+  heads configs/tiny_no_ego_status.json "$RUNS/noego"
+fi
+step single60 $P train --config tiny --data "$DATA" --stage 1 --init "$RUNS/stage1" --freeze-perception \
+  --epochs 60 --out "$RUNS/single60" --threads "$T" --resume
+step gating $P train --config tiny --data "$DATA" --stage 3 --init "$RUNS/planner/stage2" --freeze-perception \
+  --epochs 5 --fusion gating --out "$RUNS/gating" --threads "$T" --resume
+echo "recipe: all done"
