@@ -5,7 +5,7 @@
 #   bash checkpoints/tiny/recipe.sh [RUNS] [DATA]      (defaults: runs/see, synthetic)
 #
 # Steps (the schedule is fixed here, before training; nothing is picked by validation or test):
-#   1. perception + base planner on sequence lanes (8 scenes in parallel), 6 epochs, with query
+#   1. perception + base planner on sequence lanes (8 scenes in parallel), 4 epochs, with query
 #      denoising and dense image supervision (prismad/train/perception_aux.py)
 #   2-4. perception frozen and cached: base planner 30 epochs, three experts 30 epochs, router
 #      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
@@ -32,8 +32,8 @@ heads() {  # heads CONFIG OUT: steps 2-4 on step 1's frozen perception
   step "$(basename "$out")-router" $P train --config "$cfg" --data "$DATA" --stage 3 --freeze-perception \
     --epochs 5 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage3.json"
 }
-step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 6 --lr 1e-3 \
-  --threads "${PERCEPTION_THREADS:-2}" --resume --json "$RUNS/train_stage1.json"
+step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 4 --lr 1e-3 \
+  --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"
 if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
   heads tiny "$RUNS/planner" & a=$!
   heads configs/tiny_no_ego_status.json "$RUNS/noego" & b=$!
