@@ -181,6 +181,10 @@ def create_app(config: ServingConfig, planners: list | None = None,
                 raise
             continue
         app.include_router(module.router)
+    if config.viewer:  # GET /viewer and POST /v1/demo/frames (issue 19)
+        from serving.viewer import add_viewer
+
+        add_viewer(app)
 
     def openapi():
         if app.openapi_schema is None:

@@ -80,6 +80,8 @@ class ServingConfig:
     warmup: bool = _opt(True, "run the model at batch 1 and max-batch-size before /readyz "
                         "turns ready")
     graceful_shutdown_s: float = _opt(30.0, "on SIGTERM, time in-flight requests get to finish")
+    viewer: bool = _opt(True, "GET /viewer, the live viewer page, and POST /v1/demo/frames, "
+                        "its synthetic scenes (behind the API keys like /v1)")
     log_level: str = _opt("info", "debug, info, warning or error",
                           ("debug", "info", "warning", "error"))
 
