@@ -71,6 +71,13 @@ def evaluate(args) -> dict:
         result["ablations"] = ablations(model, data, gt, args, parameter_report(cfg))
     if args.plot:
         result["plots"] = plots(model, data, rec, gt, args)
+    if getattr(args, "tsne", None):
+        from prismad.eval.tsne import tsne_report
+
+        result["tsne"] = tsne_report(
+            model, data, args.tsne, max_frames=args.tsne_frames, max_scenes=args.max_scenes,
+            title=f"t-SNE of the experts' output ego tokens: {cfg.name}, synthetic "
+                  f"{args.split}" if args.data.startswith("synthetic") else "")
     return result
 
 
@@ -168,6 +175,16 @@ def markdown(result: dict) -> str:
             "Perception quality (mAP over thresholds %s m and %s m)" % (
                 "/".join(f"{t:g}" for t in det["thresholds_m"]), "/".join(f"{t:g}" for t in mp["thresholds_m"])),
             ["task", "mAP", "AP per class"], rows))
+    ts = result.get("tsne")
+    if ts:
+        sil = ts["silhouette"]
+        parts.append(_markdown_table(
+            f"t-SNE of the experts' ego tokens ({ts['frames']} frames, {ts['path']})",
+            ["expert", "silhouette (token space)", "silhouette (t-SNE 2-D)",
+             "scenario silhouette (token space)"],
+            [[name, sil["tokens"].get(name, "-"), sil["embedding"].get(name, "-"),
+              ts["scenario_silhouette_tokens"].get(name, "-")]
+             for name in [*EXPERT_NAMES, "all"]]))
     ab = result.get("ablations")
     if ab:
         parts.append(_markdown_table("Ablation: semantic experts", ["experts", "L2 avg", "Col avg %", "frames colliding"],
@@ -190,7 +207,7 @@ def _run(args) -> int:
     md = markdown(result)
     print(md)
     write_json(args.json, result)
-    if args.json and (args.ablations or args.baselines):
+    if args.json and (args.ablations or args.baselines or getattr(args, "tsne", None)):
         Path(args.json).with_suffix(".md").write_text(md)
     return 0
 
@@ -222,6 +239,12 @@ def register(sub) -> None:
     p.add_argument("--ablations", action="store_true", help="the expert / fusion / top-K ablation tables")
     p.add_argument("--gating-checkpoint", help="stage-3 checkpoint trained with --fusion gating, for the fusion table")
     p.add_argument("--plot", metavar="DIR", help="write BEV pictures of a few samples")
+    p.add_argument("--tsne", metavar="PATH.png",
+                   help="t-SNE of the three experts' output ego tokens over the split (the paper's "
+                   "Fig. 2), by expert and by scenario type, with silhouette scores per expert in "
+                   "the JSON (needs the tsne extra: scikit-learn)")
+    p.add_argument("--tsne-frames", type=int, default=600,
+                   help="frames in the t-SNE, evenly spaced over the split (3 points each)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON (and .md beside it)")
     p.set_defaults(func=_run)
 
