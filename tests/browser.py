@@ -70,7 +70,11 @@ def headless_chrome(window=WINDOW):
                 "--metrics-recording-only", "--no-default-browser-check"):
         opts.add_argument(arg)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    return webdriver.Chrome(service=Service(executable_path=driver), options=opts)
+    d = webdriver.Chrome(service=Service(executable_path=driver), options=opts)
+    # the window size includes the browser's frame: make the page's viewport `window`
+    inner = d.execute_script("return [window.innerWidth, window.innerHeight]")
+    d.set_window_size(2 * window[0] - inner[0], 2 * window[1] - inner[1])
+    return d
 
 
 def console_errors(driver) -> list[dict]:
@@ -148,12 +152,14 @@ def main(argv=None) -> int:
     p.add_argument("--start", type=int, default=0)
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--top-k", default="2")
+    p.add_argument("--window", default="1520x680", help="browser window WxH")
     args = p.parse_args(argv)
+    window = tuple(int(v) for v in args.window.split("x"))
     cfg = ServingConfig(model=args.checkpoint, backend="torch", threads=1, warmup=False).validate()
     app = create_app(cfg)
     with loopback_server(app) as url:
         assert app.state.service.wait_ready(120), app.state.service.error
-        driver = headless_chrome()
+        driver = headless_chrome(window)
         try:
             open_viewer(driver, url)
             select(driver, "split", args.split)
