@@ -59,7 +59,7 @@ def _run(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser(
         "export", help="export a checkpoint to ONNX (sparse or dense experts)",
-        description="Export the whole model (uint8 normalisation to DESIGN §4 outputs) to one ONNX "
+        description="Export the whole model (uint8 normalisation to docs/ARCHITECTURE.md §4 outputs) to one ONNX "
                     "file with a dynamic batch, the temporal state as state_*/next_state_* tensors, "
                     "per-row top_k and expert_mask inputs, and metadata (config, interface version, "
                     "input conventions, weights and graph hashes). Sparse execution runs each "

@@ -1,4 +1,4 @@
-"""Export a PrismAD model to one self-describing ONNX file (DESIGN §4).
+"""Export a PrismAD model to one self-describing ONNX file (docs/ARCHITECTURE.md §4).
 
 The graph holds the whole model: uint8 normalisation, backbone, perception, partition, router
 (top-K by comparisons), the three experts, fusion and decoding. The batch dimension ``B`` is
@@ -8,7 +8,7 @@ dynamic; the temporal state enters as ``state_*`` inputs and leaves as ``next_st
 Execution modes:
 
 - ``sparse`` (default): each expert runs on the rows that activate it only. The interaction
-  expert is active on every row (DESIGN §1), so it runs in the main graph on all rows, and its
+  expert is active on every row (docs/ARCHITECTURE.md §1), so it runs in the main graph on all rows, and its
   weighted outputs start the fused ones. With the dynamo exporter geometry and intent each sit
   in an ``If`` (``torch.cond`` in the model) on "some row activates it": the then-branch gathers
   the expert's rows (``NonZero -> Gather``), runs the expert and adds its weighted outputs into

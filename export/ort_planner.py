@@ -6,7 +6,7 @@ Swapping backends is one flag::
     planner = TorchPlanner.from_checkpoint(ckpt)          # backend "torch"
     planner = OrtPlanner("model.onnx", config="tiny")      # backend "onnx"
     state = planner.initial_state(batch)
-    outputs, state = planner.plan(inputs, state)           # numpy dicts, DESIGN §4 names
+    outputs, state = planner.plan(inputs, state)           # numpy dicts, docs/ARCHITECTURE.md §4 names
 
 On load the file is checked before a session is built: its metadata must name this interface
 version and (if given) the expected config, execution mode and weights hash, a sha256 over

@@ -1,4 +1,4 @@
-"""The one definition of the model's tensor interface (DESIGN §4).
+"""The one definition of the model's tensor interface (docs/ARCHITECTURE.md §4).
 
 PyTorch, the ONNX export (names and metadata), the KServe metadata endpoint and the server all
 read these specs. Shapes use symbolic names for dynamic dimensions ("B") and integers for the
@@ -67,7 +67,7 @@ class TensorSpec:
 def input_specs(cfg: ModelConfig) -> list[TensorSpec]:
     h, w, n = cfg.image_height, cfg.image_width, cfg.num_cameras
     return [
-        TensorSpec("images", "uint8", ("B", n, h, w, 3), "RGB frames, camera order of DESIGN §2"),
+        TensorSpec("images", "uint8", ("B", n, h, w, 3), "RGB frames, camera order of docs/ARCHITECTURE.md §2"),
         TensorSpec("ego2img", "float32", ("B", n, 4, 4), "ego -> image projection after resize/crop"),
         TensorSpec("command", "int64", ("B",), "0 = right, 1 = left, 2 = straight"),
         TensorSpec("ego_status", "float32", ("B", EGO_STATUS_DIM),
@@ -110,7 +110,7 @@ def output_specs(cfg: ModelConfig) -> list[TensorSpec]:
                    "fused plan modes of the given command"),
         TensorSpec("plan_mode_scores", "float32", ("B", p.plan_modes), "fused mode probabilities"),
         TensorSpec("agent_boxes", "float32", ("B", a, 10), "x, y, z, l, w, h, sin, cos, vx, vy"),
-        TensorSpec("agent_labels", "int64", ("B", a), "DESIGN §4 detection classes"),
+        TensorSpec("agent_labels", "int64", ("B", a), "docs/ARCHITECTURE.md §4 detection classes"),
         TensorSpec("agent_scores", "float32", ("B", a), "detection confidence"),
         TensorSpec("agent_motion", "float32", ("B", a, p.motion_modes, p.motion_steps, 2),
                    "fused motion modes, ego frame"),

@@ -1,6 +1,6 @@
 """The planner interface shared by every backend (PyTorch here, ONNX Runtime in ``export/``).
 
-A planner maps a batch of DESIGN §4 inputs and temporal state (numpy arrays) to outputs and
+A planner maps a batch of docs/ARCHITECTURE.md §4 inputs and temporal state (numpy arrays) to outputs and
 the new state. The server and the benchmarks only talk to this interface, so swapping the
 backend is one flag.
 """

@@ -6,7 +6,7 @@ batcher and sequence state as ``/v1``) -> output tensors. Errors are ``{"error":
 
 Choices where the protocol is silent (documented in the model config too):
 
-- Model ``prismad``, version ``1``. Inputs are the model-ready tensors of DESIGN §4 (images
+- Model ``prismad``, version ``1``. Inputs are the model-ready tensors of docs/ARCHITECTURE.md §4 (images
   already at the model's input size, ``ego2img`` after the resize/crop). Required: ``images``
   UINT8 [B, 6, H, W, 3], ``ego2img`` FP32 [B, 6, 4, 4], ``command`` INT64 [B]. Optional, with
   these defaults: ``ego_status`` zeros, ``ego2world`` identity, ``top_k`` the model's default,

@@ -1,7 +1,7 @@
 """The serving engine: dynamic batcher + sequence manager, apart from any HTTP protocol.
 
 Every protocol adapter turns its request into one :class:`FrameRequest` (model-ready tensors of
-one frame, DESIGN §4, plus the sequence fields) and calls :meth:`Engine.submit` (a
+one frame, docs/ARCHITECTURE.md §4, plus the sequence fields) and calls :meth:`Engine.submit` (a
 ``concurrent.futures.Future``) or ``await`` :meth:`Engine.infer`.
 
 Rules (Triton's dynamic batcher and sequence batcher, made explicit):
@@ -83,7 +83,7 @@ class FrameRequest:
 
 @dataclass
 class FrameResult:
-    outputs: dict[str, np.ndarray]  # DESIGN §4 outputs of this frame, no batch dimension
+    outputs: dict[str, np.ndarray]  # docs/ARCHITECTURE.md §4 outputs of this frame, no batch dimension
     model_id: str
     state_valid: bool  # the model used this sequence's history
     state_reset: bool = False  # history was expected but dropped (unknown sequence or gap)

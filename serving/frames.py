@@ -292,7 +292,7 @@ def camera_matrices(meta: FrameMeta, sent_hw: list[tuple[int, int]]):
 def build_inputs(cfg: ModelConfig, images: list[np.ndarray], meta: FrameMeta,
                  sent_hw: list[tuple[int, int]] | None = None,
                  reductions: list[int] | None = None) -> dict[str, np.ndarray]:
-    """DESIGN §4 inputs of one frame (no batch dimension) from decoded RGB images.
+    """docs/ARCHITECTURE.md §4 inputs of one frame (no batch dimension) from decoded RGB images.
 
     ``images`` in CAMERA_NAMES order. With reduced JPEG decoding, ``sent_hw`` are the sizes
     the calibration refers to and ``reductions`` the factors the pixels were decoded at.

@@ -15,7 +15,7 @@ INT64_MAX = 2**63 - 1
 TIMESTAMP_US_MAX = INT64_MAX  # integer microseconds (int64, as Triton and NeuroNCAP send them)
 TIMEOUT_MS_MAX = 24 * 3600 * 1000  # the schema's bound; the engine then caps at the server's
 
-# ego_status (DESIGN §4): accel (3) m/s², rotation rate (3) rad/s, velocity (3) m/s and the
+# ego_status (docs/ARCHITECTURE.md §4): accel (3) m/s², rotation rate (3) rad/s, velocity (3) m/s and the
 # steering angle (1) rad (nuScenes sends the steering-wheel angle, up to about ±8 rad).
 EGO_STATUS_NAMES = ("accel_x", "accel_y", "accel_z", "rot_rate_x", "rot_rate_y", "rot_rate_z",
                     "vel_x", "vel_y", "vel_z", "steering")

@@ -83,7 +83,7 @@ class DemoFrame(BaseModel):
     index: int = Field(description="frame within the scene")
     meta: dict = Field(description="FrameMeta fields to send with the frame to /v1/plan "
                        "(command, timestamp_us, ego2world, ego_status, calibration)")
-    images: dict[str, str] = Field(description="camera name -> base64 JPEG, DESIGN order")
+    images: dict[str, str] = Field(description="camera name -> base64 JPEG, camera order (docs/ARCHITECTURE.md §2)")
     ground_truth: dict = Field(description="ego frame: ego_future [[x, y]], boxes, map, "
                                "must_slow, hazard, turning, speed")
 

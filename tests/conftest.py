@@ -15,7 +15,7 @@ collect_ignore = [] if __import__("os").environ.get("PRISMAD_NUSCENES_TESTS") ==
 
 
 def simple_rig_ego2img(height: int, width: int) -> torch.Tensor:
-    """A six-camera ring (DESIGN §2 order) at 1.5 m height, 70° horizontal FOV: [6, 4, 4]."""
+    """A six-camera ring (docs/ARCHITECTURE.md §2 order) at 1.5 m height, 70° horizontal FOV: [6, 4, 4]."""
     yaws = [0.0, -55.0, 55.0, 180.0, 110.0, -110.0]
     f = width / 2 / math.tan(math.radians(35))
     k = torch.tensor([[f, 0, width / 2, 0], [0, f, height / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]])

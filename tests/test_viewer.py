@@ -68,7 +68,7 @@ def test_page_and_its_files_come_from_this_server_only(client):
         assert not re.search(r"https?://", a.text), f"{name} refers to another site"
     for bad in ("/viewer/viewer.html.bak", "/viewer/..%2Fapp.py", "/viewer/%2E%2E/config.py"):
         assert client.get(bad).status_code == 404, bad
-    # the six image elements are in the DESIGN order
+    # the six image elements are in the camera order of docs/ARCHITECTURE.md §2
     assert re.findall(r'id="cam-(CAM_[A-Z_]+)"', html) == list(CAMERA_NAMES)
     assert (STATIC / "viewer.html").is_file()
 

@@ -14,7 +14,7 @@ acceleration and a road-wheel angle:
 
 A plan whose waypoints move less than 0.5 m in total means "stand still": full stop, wheels
 straight. :class:`KinematicBicycle` integrates the commands at the simulator's sub-step
-(rear-axle reference point, like the ego frame of DESIGN §2; the speed never goes negative).
+(rear-axle reference point, like the ego frame of docs/ARCHITECTURE.md §2; the speed never goes negative).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 
 from prismad.data.world import WHEELBASE
 
-PLAN_DT = 0.5  # seconds between plan waypoints (DESIGN §2)
+PLAN_DT = 0.5  # seconds between plan waypoints (docs/ARCHITECTURE.md §2)
 MAX_ACCEL = 3.0
 MAX_DECEL = 8.0  # emergency braking on a dry road, about 0.8 g
 MAX_STEER = 0.6  # road-wheel angle, radians

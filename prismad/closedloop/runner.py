@@ -1,6 +1,6 @@
 """The closed loop: scenario episodes, the planner-server policy, scoring and aggregation.
 
-Protocol (NeuroNCAP's, in the synthetic world; DESIGN §3):
+Protocol (NeuroNCAP's, in the synthetic world; docs/ARCHITECTURE.md §3):
 
 - steps of 0.5 s; the first :data:`PRIMING_STEPS` replay the logged ego (the planner still
   sees those frames, so its temporal state is primed, but its answers are not used);
@@ -15,7 +15,7 @@ Protocol (NeuroNCAP's, in the synthetic world; DESIGN §3):
   first impact and v_r that of the no-reaction run of the same jittered scenario;
 - averages over runs, then scenes, then categories (:func:`prismad.eval.metrics.aggregate_neuroncap`).
 
-The command follows DESIGN §2 on the logged future: the point of the route as far ahead of
+The command follows docs/ARCHITECTURE.md §2 on the logged future: the point of the route as far ahead of
 the ego's current position as the logged ego drove in the next 3 s, taken in the current
 ego frame (lateral >= 2 m: left, <= -2 m: right, else straight).
 """
@@ -123,7 +123,7 @@ class Episode:
         return float(np.interp(t + horizon, self.log_t, self.log_s) - np.interp(t, self.log_t, self.log_s))
 
     def command(self) -> int:
-        """DESIGN §2 on the logged future, from the ego's current position on its route."""
+        """docs/ARCHITECTURE.md §2 on the logged future, from the ego's current position on its route."""
         return int(self.sim.route_command(horizon_m=max(0.0, self.logged_advance(self.t))))
 
     # -- ego state ---------------------------------------------------------------------

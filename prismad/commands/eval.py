@@ -1,4 +1,4 @@
-"""``prismad eval``: open-loop L2 / collision (DESIGN §3), baselines, routing, ablations, plots."""
+"""``prismad eval``: open-loop L2 / collision (docs/ARCHITECTURE.md §3), baselines, routing, ablations, plots."""
 
 from __future__ import annotations
 
@@ -215,7 +215,7 @@ def _run(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser(
         "eval", help="open-loop evaluation (L2, collision), baselines and ablations",
-        description="Run a checkpoint through a split in sequence order and report DESIGN §3 "
+        description="Run a checkpoint through a split in sequence order and report docs/ARCHITECTURE.md §3 "
         "L2 @1/2/3 s and collision rate @1/2/3 s (+ averages), also on the must-slow and turning "
         "subsets, with the routing weights per expert. --baselines adds constant velocity, a "
         "blind planner (command + ego status MLP) and the stage-1 single planner; --ablations "

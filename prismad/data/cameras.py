@@ -53,7 +53,7 @@ def cam2ego_matrix(x: float, y: float, z: float, yaw_rad: float) -> np.ndarray:
 
 
 def default_rig() -> tuple[np.ndarray, np.ndarray]:
-    """``(intrinsics [6,3,3], cam2ego [6,4,4])`` float64 at 1600x900, DESIGN §2 order.
+    """``(intrinsics [6,3,3], cam2ego [6,4,4])`` float64 at 1600x900, docs/ARCHITECTURE.md §2 order.
 
     The server uses this as its default calibration.
     """

@@ -1,6 +1,6 @@
 """PyTorch datasets of the synthetic world, its on-disk cache, and sequence samplers.
 
-One sample is one frame: the model inputs of DESIGN §4 (without the batch dimension) plus
+One sample is one frame: the model inputs of docs/ARCHITECTURE.md §4 (without the batch dimension) plus
 targets. Inputs: ``images`` uint8 [6, H, W, 3], ``ego2img`` float32 [6, 4, 4], ``command``
 int64 [], ``ego_status`` float32 [10], ``ego2world`` float32 [4, 4], ``dt`` float32 []
 (0 on a sequence's first frame). Bookkeeping: ``scene_index``, ``frame_index`` int64 [],
@@ -47,7 +47,7 @@ INPUT_KEYS = ("images", "ego2img", "command", "ego_status", "ego2world", "dt")
 
 
 def encode_boxes(boxes: np.ndarray) -> np.ndarray:
-    """(N, 9) x, y, z, l, w, h, yaw, vx, vy -> (N, 11) anchor encoding of DESIGN §1."""
+    """(N, 9) x, y, z, l, w, h, yaw, vx, vy -> (N, 11) anchor encoding of docs/ARCHITECTURE.md §1."""
     out = np.zeros((len(boxes), BOX_DIM), np.float32)
     out[:, 0:3] = boxes[:, 0:3]
     out[:, 3:6] = np.log(np.maximum(boxes[:, 3:6], 1e-3))
@@ -89,7 +89,7 @@ def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.
     t["gt_ego_future_yaw"] = gt["ego_future_yaw"].astype(np.float32)
     t["gt_ego_future_mask"] = gt["ego_future_mask"].astype(bool)
     t["gt_ego_status"] = gt["ego_status"].astype(np.float32)
-    # evaluation subsets (DESIGN §3 figures are also reported on these frames)
+    # evaluation subsets (docs/ARCHITECTURE.md §3 figures are also reported on these frames)
     t["must_slow"] = np.bool_(gt["must_slow"])
     t["hazard"] = np.bool_(gt.get("hazard", False))  # nuScenes: no manoeuvre labels, never
     t["turning"] = np.bool_(gt["turning"])

@@ -1,4 +1,4 @@
-"""Per-frame ground truth of a simulated scene, in the ego frame of that frame (DESIGN §2).
+"""Per-frame ground truth of a simulated scene, in the ego frame of that frame (docs/ARCHITECTURE.md §2).
 
 Ego frame: origin at the rear axle on the ground, x forward, y left, z up. Boxes use their
 geometric centre (z = h / 2); velocities are the agents' own (world) velocities expressed
@@ -22,11 +22,11 @@ DET_RANGE = 55.0  # boxes kept within |x|, |y| <= 55 m (SparseDrive evaluates wi
 MAP_RANGE_X = 30.0
 MAP_RANGE_Y = 15.0
 MAP_POINTS = 20
-COMMAND_THRESHOLD = 2.0  # metres of lateral offset at 3 s (DESIGN §2)
+COMMAND_THRESHOLD = 2.0  # metres of lateral offset at 3 s (docs/ARCHITECTURE.md §2)
 
 
 def command_from_future(ego_future_xy: np.ndarray, mask: np.ndarray | None = None) -> int:
-    """DESIGN §2: lateral offset of the GT future at 3 s >= 2 m -> LEFT (1), <= -2 m ->
+    """docs/ARCHITECTURE.md §2: lateral offset of the GT future at 3 s >= 2 m -> LEFT (1), <= -2 m ->
     RIGHT (0), else STRAIGHT (2). Uses the last valid waypoint when the future is short."""
     fut = np.asarray(ego_future_xy, float)
     if mask is not None:

@@ -13,7 +13,7 @@ at conversion rather than decoded at read time: decoding six 1600x900 JPEGs cost
 on a CPU, which would dominate a tiny model's training step; the memmap costs disk (about 0.4 MB per
 frame at 256x96, 2.6 MB at 704x256) and one cache per input size.
 
-Conventions (DESIGN §2):
+Conventions (docs/ARCHITECTURE.md §2):
 
 - Ego frame = nuScenes' ego frame at the LIDAR_TOP key-frame sample_data of the sample (its
   ``ego_pose``). Boxes: global -> ego with that pose (centre, yaw from the rotated box axes,

@@ -33,7 +33,7 @@ def _r(a, digits: int = 4) -> list:
 @dataclass
 class PlaybackFrame:
     index: int  # sample within the scene (0..39)
-    images: np.ndarray  # uint8 [6, H, W, 3], DESIGN order (CAMERA_NAMES)
+    images: np.ndarray  # uint8 [6, H, W, 3], camera order (docs/ARCHITECTURE.md §2) (CAMERA_NAMES)
     meta: dict  # FrameMeta fields, JSON-ready (command, timestamp_us, ego2world, ...)
     ground_truth: dict  # JSON-ready: ego_future, boxes, map, must_slow, hazard, turning
 

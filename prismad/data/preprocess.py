@@ -1,4 +1,4 @@
-"""THE image preprocessing of PrismAD (DESIGN §4), shared by the datasets and the server.
+"""THE image preprocessing of PrismAD (docs/ARCHITECTURE.md §4), shared by the datasets and the server.
 
 Policy (SparseDrive's test-time transform): scale each camera image to the model's input
 width keeping the aspect ratio, then crop rows from the *top* so the bottom (the road) is

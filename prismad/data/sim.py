@@ -138,7 +138,7 @@ class ClosedLoopSim:
                 "command": np.int64(self.route_command())}
 
     def route_command(self, horizon_m: float | None = None) -> int:
-        """Command of DESIGN §2 from the route 3 s ahead at the current speed (>= 10 m)."""
+        """Command of docs/ARCHITECTURE.md §2 from the route 3 s ahead at the current speed (>= 10 m)."""
         e = self.world.ego
         ahead = horizon_m if horizon_m is not None else max(10.0, 3.0 * e.v)
         x, y, _ = self.route.pose(e.s + ahead)

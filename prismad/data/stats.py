@@ -5,7 +5,7 @@
 Reports the share of LEFT / RIGHT / STRAIGHT commands, GT boxes per frame, how often the ego
 must slow for an agent, the hazard manoeuvres (started per scene, share of scenes with one, and
 the share of frames in the ``hazard`` evaluation subset), the share of scenes that turn at a junction, and the open-loop L2 /
-collision rate of the constant-velocity planner (DESIGN §3, via prismad.eval.metrics).
+collision rate of the constant-velocity planner (docs/ARCHITECTURE.md §3, via prismad.eval.metrics).
 
 "Must slow for an agent" (per frame): the ego's IDM acceleration with every agent in view is
 at least 0.5 m/s^2 lower than with the traffic rules alone (curves, red lights), i.e. an
@@ -126,7 +126,7 @@ def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
             "hazards.started_per_scene": "manoeuvres started in the 20 s of scene (or ongoing at its start), per scene",
             "slow_for_agent": "IDM accel with agents >= 0.5 m/s^2 below rules-only accel, an agent binding",
             "boxes_per_frame": "GT boxes within |x|,|y| <= 55 m of the ego",
-            "constant_velocity": "current speed straight ahead; DESIGN §3 running-mean L2 (m) and collision (%)",
+            "constant_velocity": "current speed straight ahead; docs/ARCHITECTURE.md §3 running-mean L2 (m) and collision (%)",
         },
     }
 

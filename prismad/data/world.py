@@ -62,7 +62,7 @@ BURN_IN = 5.0
 RECORD_SAMPLES = SCENE_SAMPLES + FUTURE_SAMPLES  # 52 samples: 0 .. 25.5 s
 RECORD_STEPS = (RECORD_SAMPLES - 1) * SAMPLE_EVERY  # 255 steps of 0.1 s
 
-# Ego geometry: open-loop collision box (DESIGN §3), rear axle origin.
+# Ego geometry: open-loop collision box (docs/ARCHITECTURE.md §3), rear axle origin.
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.6
 EGO_CENTER_OFFSET = 0.5  # box centre ahead of the rear axle
 WHEELBASE = 2.588

@@ -2,7 +2,7 @@
 
 ``collect`` runs the model (temporal state carried along each scene) and keeps, per frame,
 the plan, the routing and the ground truth needed by the metrics. ``score`` turns plans into
-DESIGN §3 figures on any subset of frames, so the model, the baselines and the ablations are
+docs/ARCHITECTURE.md §3 figures on any subset of frames, so the model, the baselines and the ablations are
 measured on exactly the same frames.
 """
 
@@ -124,7 +124,7 @@ def ground_truth(dataset, indices) -> dict:
 
 
 def score(plans: np.ndarray, gt: dict, subset: np.ndarray | None = None) -> dict:
-    """DESIGN §3 L2 and collision of ``plans`` [N, 6, 2] on the frames in ``subset``."""
+    """docs/ARCHITECTURE.md §3 L2 and collision of ``plans`` [N, 6, 2] on the frames in ``subset``."""
     sel = np.ones(len(plans), bool) if subset is None else np.asarray(subset, bool)
     boxes = gt["gt_boxes"][sel]
     valid_agent = gt["gt_labels"][sel] >= 0

@@ -1,11 +1,11 @@
 """Planning metrics: open-loop L2 / collision (SparseDrive / VAD protocol) and NeuroNCAP scores.
 
 Everything is vectorised numpy; torch tensors are accepted and converted (detached, on the
-CPU). All trajectories and boxes are in the ego frame of the frame they answer (DESIGN §2:
+CPU). All trajectories and boxes are in the ego frame of the frame they answer (docs/ARCHITECTURE.md §2:
 origin at the rear axle, x forward, y left), metres and radians; the plan has 6 waypoints at
 2 Hz (0.5 s ... 3.0 s).
 
-Open-loop protocol (DESIGN §3, as SparseDrive's ``planning_eval`` computes it)
+Open-loop protocol (docs/ARCHITECTURE.md §3, as SparseDrive's ``planning_eval`` computes it)
 --------------------------------------------------------------------------------
 *Sample selection.* A sample counts iff all 6 steps of its ground-truth future are valid
 (``gt_mask`` all true); other samples are skipped for L2 and collision alike (they are
@@ -35,7 +35,7 @@ Differences from SparseDrive's code, by intent: no x-mirroring of the trajectori
 flips x in its lidar frame but not the boxes), exact SAT instead of shapely polygons (same
 result, touching included), and batched samples.
 
-NeuroNCAP (DESIGN §3)
+NeuroNCAP (docs/ARCHITECTURE.md §3)
 --------------------
 ``score = 5`` without collision, else ``4 * max(0, 1 - v_i / v_r)``; aggregated as
 NeuroNCAP's ``aggregate_results.py`` does: mean over the runs of a scene, then over the scenes

@@ -65,7 +65,7 @@ def _text(img, text, org, scale=0.45, colour=TEXT, thick=1):
 
 
 def camera_grid(images: np.ndarray) -> np.ndarray:
-    """Six images in the DESIGN order, three per row, labelled, each resized to TILE."""
+    """Six images in the camera order of docs/ARCHITECTURE.md §2, three per row, labelled, each resized to TILE."""
     tw, th = TILE
     grid = np.empty((2 * th, 3 * tw, 3), np.uint8)
     for k, (name, img) in enumerate(zip(CAMERA_NAMES, images)):

@@ -1,4 +1,4 @@
-"""Semantics-aware router (paper Eq. 5-9) and the top-K gating rules of DESIGN §1."""
+"""Semantics-aware router (paper Eq. 5-9) and the top-K gating rules of docs/ARCHITECTURE.md §1."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ class Router(nn.Module):
 
 
 def check_routing_inputs(top_k: torch.Tensor, expert_mask: torch.Tensor) -> None:
-    """Raise ``ValueError`` for the rules of DESIGN §1 (not traced into exports)."""
+    """Raise ``ValueError`` for the rules of docs/ARCHITECTURE.md §1 (not traced into exports)."""
     if top_k.dim() != 1 or expert_mask.dim() != 2 or expert_mask.shape[1] != 3:
         raise ValueError("top_k must be [B] and expert_mask [B, 3]")
     if top_k.shape[0] != expert_mask.shape[0]:

@@ -68,7 +68,7 @@ def test_box_projects_into_expected_pixel(converter):
     q = ego2img[0].astype(np.float64) @ np.array([10.0, 3.0, 1.0, 1.0])
     np.testing.assert_allclose(q[:2] / q[2], [0.4 * u0, 0.4 * v0 - 4], atol=1e-3)
     assert q[2] == pytest.approx(8.5, abs=1e-4)
-    # the cameras come in DESIGN §2 order (one flat colour per camera in the fixture)
+    # the cameras come in docs/ARCHITECTURE.md §2 order (one flat colour per camera in the fixture)
     assert images.shape == (6, 32, 64, 3) and images.dtype == np.uint8
     for cam, colour in enumerate(fixture.CAM_COLOURS):
         np.testing.assert_allclose(images[cam].reshape(-1, 3).mean(0), colour, atol=3)
