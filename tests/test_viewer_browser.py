@@ -65,7 +65,7 @@ def test_viewer_plays_frames_through_the_api(browser, server, tmp_path):
     assert updates(d) == 5
     assert d.find_element(By.ID, "frame-counter").text.startswith("frame 5 / 5")
 
-    # six camera images, in the DESIGN order, decoded, all of the last frame
+    # six camera images, in the camera order of docs/ARCHITECTURE.md §2, decoded, all of the last frame
     imgs = d.find_elements(By.CSS_SELECTOR, "#cameras img")
     assert [i.get_attribute("id") for i in imgs] == [f"cam-{c}" for c in CAMERA_NAMES]
     for img in imgs:
@@ -125,4 +125,44 @@ def test_viewer_plays_frames_through_the_api(browser, server, tmp_path):
     assert "command left" in d.find_element(By.ID, "frame-info").text
 
     assert d.find_element(By.ID, "status").get_attribute("data-state") != "error"
+    assert console_errors(d) == []
+
+
+def test_viewer_plays_the_users_own_frames(browser, server, tmp_path):
+    """The file picker: two frames of six images named by camera, one meta JSON each."""
+    import json
+
+    from tests.serving_helpers import camera_images
+
+    paths = []
+    for k in range(2):
+        for name, img in zip(CAMERA_NAMES, camera_images(k, 90, 160)):
+            p = tmp_path / f"{k:04d}_{name}.png"
+            cv2.imwrite(str(p), img[..., ::-1])
+            paths.append(p)
+        meta = {"command": "left", "timestamp_us": 1_000_000 + 500_000 * k,
+                "ground_truth": {"ego_future": [[2.0 * i, 0.0] for i in range(1, 7)],
+                                 "boxes": [], "map": []}}
+        (tmp_path / f"{k:04d}.json").write_text(json.dumps(meta))
+        paths.append(tmp_path / f"{k:04d}.json")
+    d = browser
+    open_viewer(d, server)
+    select(d, "source", "files")
+    d.find_element(By.ID, "files").send_keys("\n".join(str(p) for p in paths))
+    wait_for(lambda: "2 frame(s) from files" in d.find_element(By.ID, "status").text, 10,
+             "the files grouped into frames")
+    before = updates(d)
+    d.find_element(By.ID, "play").click()
+    try:
+        wait_for(lambda: updates(d) == before + 2
+                 and d.find_element(By.ID, "status").text == "ended", 60, "two frames played")
+    except TimeoutError as exc:
+        raise AssertionError(d.find_element(By.ID, "status").text) from exc
+    assert d.find_element(By.ID, "frame-counter").text.startswith("frame 2 / 2")
+    for name in CAMERA_NAMES:
+        img = d.find_element(By.ID, f"cam-{name}")
+        assert img.get_attribute("src").startswith("blob:")
+        assert d.execute_script("return arguments[0].naturalWidth", img) == 160
+    assert "command left" in d.find_element(By.ID, "frame-info").text
+    assert d.find_element(By.ID, "bev").get_attribute("data-plan-points") == "6"
     assert console_errors(d) == []

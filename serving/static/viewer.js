@@ -280,7 +280,7 @@
     const flags = gt ? ["must_slow", "hazard", "turning"].filter((f) => gt[f]) : [];
     $("frame-info").textContent =
       `${src.label} · command ${answer.command} · top-K ${meta.top_k}` +
-      (gt ? ` · ${gt.speed.toFixed(1)} m/s` : "") + (flags.length ? ` · ${flags.join(", ")}` : "") +
+      (gt && typeof gt.speed === "number" ? ` · ${gt.speed.toFixed(1)} m/s` : "") + (flags.length ? ` · ${flags.join(", ")}` : "") +
       (seq.state_reset && i > 0 ? ` · state reset (${seq.reset_reason})` : "");
     if (!view.playing) setStatus(view.cursor >= src.length ? "ended" : "paused");
   }
