@@ -21,7 +21,7 @@ def _write(path, text: str) -> None:
 def _fps(args) -> int:
     from benchmarks.common import parse_choice_list, parse_int_list
     from benchmarks.fps import BACKENDS, EXECUTIONS, fps_markdown, fps_plot, rederive, run_fps
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     if args.from_json:  # re-render a saved report (figures recomputed from its raw calls)
         report = rederive(json.loads(Path(args.from_json).read_text()))
@@ -56,7 +56,7 @@ def _fps(args) -> int:
 def _http(args) -> int:
     from benchmarks.common import parse_int_list
     from benchmarks.http_load import http_markdown, run_http
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     report = run_http(
         url=args.url, serve=args.serve, model=args.model, backend=args.backend,
@@ -77,7 +77,7 @@ def _http(args) -> int:
 def _preprocess(args) -> int:
     from benchmarks.preprocess import DECODERS, preprocess_markdown, run_preprocess
     from benchmarks.common import parse_choice_list
-    from prismad.cli import write_json
+    from prismad.errors import write_json
     from prismad.config import get_config
 
     configs = [c.strip() for c in args.config.split(",") if c.strip()]
@@ -95,7 +95,7 @@ def _preprocess(args) -> int:
 
 def _faults(args) -> int:
     from benchmarks.faults import faults_markdown, run_faults
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     model, source = args.serve, "given"
@@ -115,7 +115,7 @@ def _faults(args) -> int:
 
 def _gemm(args) -> int:
     from benchmarks.common import available_cpus, gemm_peak
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     sizes = tuple(int(s) for s in args.sizes.split(",") if s.strip())
     report = gemm_peak(args.threads or available_cpus(), args.device, args.dtype, sizes)

@@ -34,7 +34,7 @@ def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
 
 def _run(args) -> int:
     from export.onnx_export import export_checkpoint
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
 
     if args.opset is not None and not 17 <= args.opset <= 23:
         raise UserError("--opset must be between 17 and 23")

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
-from pathlib import Path
+
+from prismad.errors import UserError, write_json  # noqa: F401  (re-exported for older callers)
 
 # (module, attribute) providing ``register(subparsers)`` for each subcommand group, and the
 # subcommands it adds (so a missing optional extra gets a clear message, not "invalid choice").
@@ -27,19 +27,6 @@ _SUBCOMMANDS = [
 ]
 _EXTRA_OF = {"torch": "torch", "onnx": "onnx", "onnxruntime": "onnx", "fastapi": "serve",
              "uvicorn": "serve", "matplotlib": "plot", "nuscenes": "nuscenes"}
-
-
-class UserError(Exception):
-    """A mistake the user can fix (bad path, unknown config, ...): printed as one line."""
-
-
-def write_json(path: str | Path | None, payload: dict) -> None:
-    """Write a subcommand's JSON result (``--json PATH``)."""
-    if not path:
-        return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from prismad.cli import UserError
+    from prismad.errors import UserError
 
     try:
         cfg = serving_config.from_args(args)

@@ -326,7 +326,7 @@ def test_cli_export(xs_checkpoint, tmp_path):
         args.func(args)
     args = parser.parse_args(["export", "--checkpoint", str(xs_checkpoint), "--out", str(out),
                               "--opset", "9"])
-    from prismad.cli import UserError
+    from prismad.errors import UserError
 
     with pytest.raises(UserError, match="opset"):
         args.func(args)

@@ -205,7 +205,7 @@ def markdown_report(payload: dict) -> str:
 
 
 def run(args) -> int:
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.closedloop import runner as R
     from prismad.closedloop.baselines import RuleBased
     from prismad.closedloop.client import NeuroNCAPClient, ServerError

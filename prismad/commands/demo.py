@@ -11,7 +11,7 @@ SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny"
 def _run(args) -> int:
     from types import SimpleNamespace
 
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.commands.eval import evaluate, markdown
 
     ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED / "stage3"

@@ -199,7 +199,7 @@ def markdown(result: dict) -> str:
 
 
 def _run(args) -> int:
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     if args.top_k not in (1, 2, 3):
         raise ValueError("--top-k must be 1, 2 or 3")

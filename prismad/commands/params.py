@@ -57,7 +57,7 @@ def _format(report: dict) -> str:
 
 
 def _run(args) -> int:
-    from prismad.cli import write_json
+    from prismad.errors import write_json
 
     report = parameter_report(get_config(args.config))
     print(_format(report))

@@ -87,7 +87,7 @@ def _size(args) -> tuple[int, int]:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.data.dataset import generate_split
 
     if args.split != "turning" and not args.num_scenes:
@@ -104,7 +104,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _show(args: argparse.Namespace) -> int:
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.data.show import render_overview
 
     if not 0 <= args.frame < 40:
@@ -118,7 +118,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _convert_nuscenes(args: argparse.Namespace) -> int:
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.data.nuscenes import NuScenesConverter, convert_split, default_cache_dir, turning_scenes
 
     if args.num_scenes is not None and args.num_scenes < 1:
