@@ -52,6 +52,12 @@ class ServingConfig:
     sequence_max_gap_s: float = _opt(5.0, "a frame further than this from its sequence's "
                                      "previous frame restarts the sequence (state_reset)")
     max_sequences_per_key: int = _opt(1024, "live sequences per API key (429 beyond)")
+    state_store: str = _opt("memory", "where sequence state lives: memory (this process) or "
+                            "redis://host:port/db, shared by every replica (state tensors, last "
+                            "timestamp, owner, last answer, model version; idle sequences "
+                            "expire by TTL = --sequence-idle-timeout-s)")
+    state_store_prefix: str = _opt("prismad:", "key prefix in the shared state store (one per "
+                                   "deployment sharing a Redis)")
     # -- limits ------------------------------------------------------------------------
     max_frame_body_mb: float = _opt(32.0, "body limit of POST /v1/plan (413 beyond)")
     max_batch_body_mb: float = _opt(256.0, "body limit of POST /v1/plan/batch")
@@ -76,6 +82,24 @@ class ServingConfig:
                                        "this time")
     max_connections: int = _opt(1024, "concurrent connections and requests (uvicorn's "
                                 "limit_concurrency); beyond, 503")
+    # -- Ray Serve (prismad serve --ray; needs the 'ray' extra) --------------------------
+    ray: bool = _opt(False, "serve on Ray Serve: replicas of this server (each with its own "
+                     "engine) behind Ray's HTTP proxy on --host/--port; use a shared "
+                     "--state-store redis://... with more than one replica")
+    ray_address: str = _opt("", "Ray cluster to join (empty: start a local one)")
+    ray_num_replicas: int = _opt(1, "fixed replica count (ignored when --ray-max-replicas is "
+                                 "set)")
+    ray_min_replicas: int = _opt(1, "autoscaling: fewest replicas")
+    ray_max_replicas: int = _opt(0, "autoscaling: most replicas (0: no autoscaling, "
+                                 "--ray-num-replicas fixed)")
+    ray_target_ongoing_requests: float = _opt(8.0, "autoscaling: requests in flight per "
+                                              "replica the autoscaler aims for")
+    ray_max_ongoing_requests: int = _opt(64, "requests one replica takes at once (the proxy "
+                                         "queues the rest)")
+    ray_replica_cpus: float = _opt(1.0, "CPUs Ray reserves per replica")
+    ray_batching: str = _opt("engine", "engine: the engine's dynamic batcher in each replica; "
+                             "serve: Ray Serve's @serve.batch gathers the frames and the engine "
+                             "runs them at once", ("engine", "serve"))
     # -- operations --------------------------------------------------------------------
     warmup: bool = _opt(True, "run the model at batch 1 and max-batch-size before /readyz "
                         "turns ready")
@@ -100,6 +124,19 @@ class ServingConfig:
                      "body_timeout_s", "keep_alive_timeout_s", "graceful_shutdown_s"]:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{flag(name)} must be positive")
+        store = self.state_store.strip()
+        if store != "memory" and not store.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"{flag('state_store')} must be 'memory' or a redis:// URL, "
+                             f"got {self.state_store!r}")
+        for name in ["ray_num_replicas", "ray_min_replicas", "ray_max_ongoing_requests"]:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
+        if self.ray_max_replicas and self.ray_max_replicas < self.ray_min_replicas:
+            raise ValueError(f"{flag('ray_max_replicas')} must be 0 or at least "
+                             f"{flag('ray_min_replicas')}")
+        if not (self.ray_target_ongoing_requests > 0 and self.ray_replica_cpus >= 0):
+            raise ValueError(f"{flag('ray_target_ongoing_requests')} must be positive and "
+                             f"{flag('ray_replica_cpus')} not negative")
         if self.max_frame_decoded_mb > self.max_decoded_mb_in_flight:
             raise ValueError(f"{flag('max_frame_decoded_mb')} must not exceed "
                              f"{flag('max_decoded_mb_in_flight')} (a frame could never decode)")

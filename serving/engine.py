@@ -33,6 +33,14 @@ Rules (Triton's dynamic batcher and sequence batcher, made explicit):
   call for longer than ``request_timeout_s`` (``/readyz`` answers 503 then).
 - The per-key cap on live sequences counts sequences with state, with frames queued or in a
   batch, and frames still being decoded (:meth:`Engine.hold_sequence`, taken before decoding).
+- Sequence state lives in a :class:`~serving.state_store.SequenceStore`: this process's memory
+  by default, or a Redis shared by replicas. A frame registers a ticket when queued, takes the
+  sequence's lease when a batcher takes it (refused while another replica holds the lease or an
+  older frame of the sequence is pending anywhere: it stays queued and is retried), loads the
+  state outside the engine lock, and stores its answer and new state with a check-and-set on
+  the last timestamp that also frees the lease (a frame whose lease ran out is 409, never
+  applied twice). State written by another model version is a reset
+  (``reset_reason="model_version"``).
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ import threading
 import time
 import zlib
 from concurrent.futures import Future, InvalidStateError
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,6 +62,8 @@ from prismad.interface import input_specs, validate_batch
 from serving import limits
 from serving.errors import (ClientGone, DeadlineExceeded, InvalidFrame, Overloaded, ServingError,
                             StaleFrame, TooManySequences, UnprocessableResult)
+from serving.state_store import (LEASE_MARGIN_S, MemorySequenceStore, SequenceConflict,
+                                 SequenceStore, model_version)
 
 log = logging.getLogger("prismad.serving.engine")
 
@@ -87,7 +97,7 @@ class FrameResult:
     model_id: str
     state_valid: bool  # the model used this sequence's history
     state_reset: bool = False  # history was expected but dropped (unknown sequence or gap)
-    reset_reason: str | None = None  # "unknown_sequence" | "gap"
+    reset_reason: str | None = None  # "unknown_sequence" | "gap" | "model_version"
     replayed: bool = False  # a retry of the last applied timestamp: the stored answer
     dt_s: float = 0.0
     queue_ms: float = 0.0
@@ -111,6 +121,10 @@ class _Item:
     state_valid: bool = False
     reset_reason: str | None = None
     taken: float = 0.0
+    # the shared sequence store: the frame's pending ticket, its lease, whether state is loaded
+    ticket: str | None = None
+    grant: object = None
+    needs_state: bool = False
 
     @property
     def order(self):
@@ -135,12 +149,12 @@ class SequenceHold:
             engine._release_hold(self.key)
 
 
-@dataclass
-class _Sequence:
-    state: dict[str, np.ndarray]  # batch-1 arrays
-    last_ts: int
-    last_result: FrameResult
-    last_used: float
+_RESULT_FIELDS = ("model_id", "state_valid", "state_reset", "reset_reason", "dt_s", "queue_ms",
+                  "inference_ms", "batch_size", "instance")
+
+
+def _scalars(result: FrameResult) -> dict:
+    return {f: getattr(result, f) for f in _RESULT_FIELDS}
 
 
 class _NullMetrics:
@@ -169,7 +183,7 @@ class EngineOptions:
 
 class Engine:
     def __init__(self, planners, options: EngineOptions | None = None, metrics=None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, store: SequenceStore | None = None):
         planners = list(planners) if isinstance(planners, (list, tuple)) else [planners]
         if not planners:
             raise ValueError("the engine needs at least one planner")
@@ -181,14 +195,16 @@ class Engine:
         self.options = options or EngineOptions()
         self.metrics = metrics or _NullMetrics()
         self.clock = clock
+        self.store = store if store is not None else MemorySequenceStore()
+        # the version sequence state is tied to (a shared store: the weights hash)
+        self.model_version = model_version(planners[0]) if self.store.shared else self.model_id
+        self._store_blocked = False  # a frame waits for another replica: poll the store soon
         self._fresh = planners[0].initial_state(1)
         self._specs = {s.name: s for s in input_specs(self.cfg)}
         self._cond = threading.Condition(threading.RLock())
         self._queue: dict[int, _Item] = {}  # waiting items, arrival order
         self._pending: dict[tuple, list[_Item]] = {}  # per sequence, timestamp order
         self._busy: set[tuple] = set()  # sequences with a frame in a batch
-        self._dropped_in_flight: set[tuple] = set()  # deleted while a frame ran
-        self._sequences: dict[tuple, _Sequence] = {}
         self._holds: dict[tuple, int] = {}  # sequences whose frames are being decoded
         self._ids = itertools.count()
         self._workers: list[threading.Thread | None] = [None] * len(planners)
@@ -272,6 +288,10 @@ class Engine:
                                 f"(over request_timeout_s {self.options.request_timeout_s:g})")
         if not self._janitor_thread.is_alive():
             problems.append("the sequence janitor is not running")
+        if self.store.shared:
+            ok, reason = self.store.ping()
+            if not ok:
+                problems.append(reason)
         return (not problems), "; ".join(problems) or "ok"
 
     def warmup(self) -> None:
@@ -360,6 +380,9 @@ class Engine:
                              deadline=start + timeout, key=key,
                              instance=None if key is None else self._instance_of(key))
                 item.future.prismad_item = item.id  # engine.cancel finds the frame by it
+                if key is not None:  # its place in the sequence's order, for every replica
+                    item.ticket = self.store.register(key, int(req.timestamp_us),
+                                                      item.deadline - now + LEASE_MARGIN_S)
                 self._queue[item.id] = item
                 if key is not None:
                     pending = self._pending.setdefault(key, [])
@@ -371,16 +394,17 @@ class Engine:
         return item.future
 
     def _known(self, key) -> bool:
-        return (key in self._sequences or key in self._pending or key in self._busy
-                or key in self._holds)
+        return (key in self._pending or key in self._busy or key in self._holds
+                or self.store.exists(key))
 
     def _check_cap(self, owner: str) -> None:
         """Raise :class:`TooManySequences` if ``owner`` may not start one more sequence."""
-        live = {k for k in itertools.chain(self._sequences, self._pending, self._busy,
-                                           self._holds) if k is not None and k[0] == owner}
-        if len(live) >= self.options.max_sequences_per_key:
+        local = {k for k in itertools.chain(self._pending, self._busy, self._holds)
+                 if k is not None and k[0] == owner}
+        live = self.store.live_count(owner, local)
+        if live >= self.options.max_sequences_per_key:
             raise TooManySequences(
-                f"sequence_id: {len(live)} live sequences for this key (with frames in "
+                f"sequence_id: {live} live sequences for this key (with frames in "
                 f"flight; max_sequences_per_key {self.options.max_sequences_per_key}); end or "
                 "delete one first")
 
@@ -444,28 +468,22 @@ class Engine:
         """Drop a sequence's state (DELETE); a frame in flight will not store its state."""
         key = (owner, sequence_id)
         with self._cond:
-            known = self._sequences.pop(key, None) is not None
-            if key in self._busy:
-                self._dropped_in_flight.add(key)
-                known = True
-            return known or key in self._pending
+            # a frame of it running (here or on another replica) answers but keeps no state
+            known = self.store.delete(key)
+            return known or key in self._busy or key in self._pending
 
     def has_sequence(self, owner: str, sequence_id: str) -> bool:
-        with self._cond:
-            return (owner, sequence_id) in self._sequences
+        return self.store.exists((owner, sequence_id))
 
     def evict_idle(self, now: float | None = None) -> int:
+        """Drop sequences idle for ``sequence_idle_timeout_s`` (a shared store: its TTL)."""
         now = self.clock() if now is None else now
-        limit = self.options.sequence_idle_timeout_s
         with self._cond:
-            idle = [k for k, s in self._sequences.items()
-                    if now - s.last_used > limit and k not in self._busy and k not in self._pending
-                    and k not in self._holds]
-            for k in idle:
-                del self._sequences[k]
-        if idle:
-            log.info("evicted %d idle sequence(s)", len(idle))
-        return len(idle)
+            keep = set(self._busy) | set(self._pending) | set(self._holds)
+            n = self.store.evict_idle(now, self.options.sequence_idle_timeout_s, keep)
+        if n:
+            log.info("evicted %d idle sequence(s)", n)
+        return n
 
     @property
     def queue_depth(self) -> int:
@@ -473,7 +491,10 @@ class Engine:
 
     @property
     def active_sequences(self) -> int:
-        return len(self._sequences)
+        try:
+            return self.store.count()
+        except ServingError:  # the shared store is down: /readyz says so
+            return -1
 
     # -- internals ---------------------------------------------------------------------
     def _instance_of(self, key) -> int:
@@ -505,7 +526,19 @@ class Engine:
                 log.exception("sequence janitor round failed")
                 time.sleep(0.1)
 
+    def _store_done(self, item: _Item) -> None:
+        """Give back the frame's ticket and lease (if still held) without storing anything."""
+        if item.key is None or (item.grant is None and item.ticket is None):
+            return
+        grant, ticket, item.grant, item.ticket = item.grant, item.ticket, None, None
+        try:
+            self.store.release(item.key, grant, ticket, None, self.clock())
+        except Exception as exc:  # noqa: BLE001 - the lease and ticket expire by themselves
+            log.warning("frame %s: releasing its sequence lease failed: %r",
+                        item.req.request_id, exc)
+
     def _resolve(self, item: _Item, result: FrameResult, outcome: str) -> None:
+        self._store_done(item)
         self.metrics.count_frame(outcome)
         try:
             item.future.set_result(result)
@@ -516,6 +549,7 @@ class Engine:
         """Remove a waiting item and answer it with ``exc`` (lock held)."""
         self._queue.pop(item.id, None)
         self._unpend(item)
+        self._store_done(item)
         outcome = {409: "stale", 504: "timeout", 503: "rejected", 499: "cancelled"}.get(
             getattr(exc, "status", 500), "error")
         self.metrics.count_frame(outcome)
@@ -557,7 +591,10 @@ class Engine:
                     continue
                 item.taken = now
                 try:
-                    if item.key is not None and not self._decide_sequence(item, now):
+                    decision = True if item.key is None else self._decide_sequence(item, now)
+                    if decision is None:  # another replica has the sequence: stays queued
+                        continue
+                    if not decision:
                         rescan = True
                         continue
                 except Exception as exc:  # noqa: BLE001 - this frame fails, the batcher goes on
@@ -572,40 +609,86 @@ class Engine:
                     self._busy.add(item.key)
                 batch.append(item)
 
-    def _decide_sequence(self, item: _Item, now: float) -> bool:
-        """Pick the state a sequence frame runs with; False if answered without the model."""
-        req = item.req
+    def _decide_sequence(self, item: _Item, now: float) -> bool | None:
+        """Take the sequence's lease and pick the state a frame runs with (loaded later, outside
+        the lock); False if answered without the model, None if the sequence is busy at
+        another replica (or an older frame of it is pending there): the frame waits."""
+        req, key = item.req, item.key
         ts = int(req.timestamp_us)
-        seq = self._sequences.get(item.key)
+        if item.grant is None:
+            grant = self.store.acquire(key, ts, item.ticket,
+                                       max(0.001, item.deadline - now) + LEASE_MARGIN_S)
+            if grant is None:
+                self._store_blocked = True
+                return None
+            item.grant = grant
+        meta = item.grant.meta
+        if meta is not None and (meta.owner, meta.sequence_id) != key:
+            log.warning("sequence record of another owner under this key: ignored")
+            meta = None
+        item.state, item.needs_state = None, False
         if req.sequence_start:
-            item.state, item.state_valid = None, False
+            item.state_valid = False
             return True
-        if seq is None:
-            item.state, item.state_valid, item.reset_reason = None, False, "unknown_sequence"
+        if meta is None:
+            item.state_valid, item.reset_reason = False, "unknown_sequence"
             return True
-        if ts < seq.last_ts:
+        if meta.version != self.model_version:  # written by another model: refused, flagged
+            log.warning("sequence %r: state of model version %s refused (this replica runs %s)",
+                        req.sequence_id, meta.version, self.model_version)
+            item.state_valid, item.reset_reason = False, "model_version"
+            return True
+        if ts < meta.last_ts:
             self._fail(item, StaleFrame(
-                f"timestamp_us: {ts} is older than the last applied frame ({seq.last_ts}) of "
+                f"timestamp_us: {ts} is older than the last applied frame ({meta.last_ts}) of "
                 f"sequence {req.sequence_id!r}"))
             return False
-        if ts == seq.last_ts:  # a retry: the same answer again, the state unchanged
-            self._queue.pop(item.id, None)
-            self._unpend(item)
-            seq.last_used = now
-            self._resolve(item, replace(seq.last_result, replayed=True,
-                                        queue_ms=(now - item.enqueued) * 1e3, inference_ms=0.0),
-                          "replayed")
-            return False
-        dt = (ts - seq.last_ts) / 1e6
-        if dt > self.options.sequence_max_gap_s:
-            item.state, item.state_valid, item.reset_reason = None, False, "gap"
+        if ts == meta.last_ts:  # a retry: the same answer again, the state unchanged
+            loaded = self.store.load_result(key, item.grant)
+            if loaded is not None:
+                outputs, scalars = loaded
+                self._queue.pop(item.id, None)
+                self._unpend(item)
+                grant, ticket, item.grant, item.ticket = item.grant, item.ticket, None, None
+                self.store.release(key, grant, ticket, self.options.sequence_idle_timeout_s, now)
+                self._resolve(item, FrameResult(
+                    outputs=outputs, **dict(scalars, replayed=True,
+                                            queue_ms=(now - item.enqueued) * 1e3,
+                                            inference_ms=0.0)), "replayed")
+                return False
+            item.state_valid, item.reset_reason = False, "unknown_sequence"  # deleted meanwhile
             return True
-        item.state, item.state_valid, item.dt = seq.state, True, dt
+        dt = (ts - meta.last_ts) / 1e6
+        if dt > self.options.sequence_max_gap_s:
+            item.state_valid, item.reset_reason = False, "gap"
+            return True
+        item.needs_state, item.state_valid, item.dt = True, True, dt
         return True
+
+    def _load_states(self, batch: list[_Item]) -> list[_Item]:
+        """Load the state of the frames that continue a sequence (outside the engine lock);
+        a frame whose load fails fails alone. Returns the frames that go on."""
+        ok = []
+        for item in batch:
+            if item.needs_state:
+                try:
+                    state = self.store.load_state(item.key, item.grant)
+                except Exception as exc:  # noqa: BLE001 - this frame fails, the batch goes on
+                    self._finish_failed([item], exc)
+                    continue
+                item.needs_state = False
+                if state is None:  # dropped between the lease and the load
+                    item.state_valid, item.dt, item.reset_reason = False, 0.0, "unknown_sequence"
+                item.state = state
+            ok.append(item)
+        return ok
 
     def _next_wait(self, now: float) -> float:
         deadlines = [it.deadline for it in self._queue.values()]
         nearest = min(deadlines) - now if deadlines else 0.5
+        if self._store_blocked:  # a frame waits for another replica's lease
+            self._store_blocked = False
+            nearest = min(nearest, 0.005)
         return max(0.001, min(0.5, nearest))
 
     def _form_batch(self, instance: int) -> list[_Item] | None:
@@ -654,7 +737,6 @@ class Engine:
         with self._cond:
             for item in self._in_hand[instance]:
                 self._busy.discard(item.key)
-                self._dropped_in_flight.discard(item.key)
                 if not item.future.done():
                     self._fail(item, exc)
             self._in_hand[instance] = []
@@ -687,6 +769,9 @@ class Engine:
         return out, new_state, seconds
 
     def _run_batch(self, instance: int, planner, batch: list[_Item]) -> None:
+        batch = self._load_states(batch)
+        if not batch:
+            return
         try:
             groups = [(batch, *self._plan(instance, planner, batch))]
         except Exception as exc:
@@ -705,15 +790,16 @@ class Engine:
             self._commit(instance, items, out, new_state, seconds)
 
     def _finish_failed(self, items: list[_Item], exc: Exception) -> None:
-        if isinstance(exc, ValueError):
-            err: Exception = InvalidFrame(str(exc))
+        if isinstance(exc, ServingError):
+            err: Exception = exc
+        elif isinstance(exc, ValueError):
+            err = InvalidFrame(str(exc))
         else:
             log.error("planner failed: %r", exc)
             err = ServingError(f"inference failed: {type(exc).__name__}")
         with self._cond:
             for item in items:
                 self._busy.discard(item.key)
-                self._dropped_in_flight.discard(item.key)
                 self._fail(item, err)
             self._cond.notify_all()
 
@@ -723,31 +809,34 @@ class Engine:
                 self.metrics.count_experts(self.expert_names, out["expert_active"])
         except Exception:  # noqa: BLE001 - a metric never costs an answer
             log.exception("expert metrics failed")
+        now = self.clock()
+        answers = []
+        for r, item in enumerate(items):  # the store writes happen outside the engine lock
+            try:
+                answers.append((item, self._commit_one(instance, item, r, len(items), out,
+                                                       new_state, seconds, now), None))
+            except Exception as exc:  # noqa: BLE001 - this frame fails, the others commit
+                if not isinstance(exc, ServingError):
+                    log.error("frame %s: commit failed: %r", item.req.request_id, exc)
+                    exc = ServingError(f"internal error while answering the frame "
+                                       f"({type(exc).__name__})")
+                answers.append((item, None, exc))
         with self._cond:
-            now = self.clock()
-            for r, item in enumerate(items):
-                key = item.key
-                self._busy.discard(key)
-                dropped = key in self._dropped_in_flight
-                self._dropped_in_flight.discard(key)
-                try:
-                    self._commit_one(instance, item, r, len(items), out, new_state, seconds,
-                                     now, dropped)
-                except Exception as exc:  # noqa: BLE001 - this frame fails, the others commit
-                    if not isinstance(exc, ServingError):
-                        log.error("frame %s: commit failed: %r", item.req.request_id, exc)
-                        exc = ServingError(f"internal error while answering the frame "
-                                           f"({type(exc).__name__})")
+            for item, result, exc in answers:
+                self._busy.discard(item.key)
+                if exc is None:
+                    self._resolve(item, result, "ok")
+                else:
                     self._fail(item, exc)
             self._cond.notify_all()
 
-    def _commit_one(self, instance, item, r, size, out, new_state, seconds, now, dropped):
+    def _commit_one(self, instance, item, r, size, out, new_state, seconds, now) -> FrameResult:
         key, req = item.key, item.req
         if now > item.deadline:  # too late: the answer is not given, the state not kept
             raise DeadlineExceeded("planning finished after the deadline")
         outputs = {k: v[r].copy() for k, v in out.items()}
         state = ({k: v[r:r + 1].copy() for k, v in new_state.items()}
-                 if key is not None and not dropped and not req.sequence_end else None)
+                 if key is not None and not req.sequence_end else None)
         for group, arrays in (("output", outputs), ("state", state or {})):
             for name, a in arrays.items():
                 if a.dtype.kind in "fc" and not np.isfinite(a).all():
@@ -761,10 +850,15 @@ class Engine:
             reset_reason=item.reset_reason, dt_s=item.dt,
             queue_ms=(item.taken - item.enqueued) * 1e3, inference_ms=seconds * 1e3,
             batch_size=size, instance=instance)
-        if key is not None and not dropped:
-            if req.sequence_end:
-                self._sequences.pop(key, None)
-            else:
-                self._sequences[key] = _Sequence(state=state, last_ts=int(req.timestamp_us),
-                                                 last_result=result, last_used=now)
-        self._resolve(item, result, "ok")
+        if key is not None:  # state None (sequence_end): the record is dropped
+            grant, ticket = item.grant, item.ticket
+            outcome = self.store.commit(key, grant, ticket, int(req.timestamp_us),
+                                        self.model_version, state, outputs, _scalars(result),
+                                        self.options.sequence_idle_timeout_s, now)
+            item.grant = item.ticket = None  # the commit freed both, whatever its outcome
+            if outcome == "lost":
+                raise SequenceConflict(
+                    f"sequence_id: the lease of sequence {req.sequence_id!r} ran out before "
+                    "this frame's answer was stored (a stalled replica); nothing was applied, "
+                    "send the frame again")
+        return result

@@ -21,6 +21,7 @@ from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
 from serving.frames import ByteBudget, DecodeLimits, decode_frame
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
+from serving.state_store import open_store
 
 log = logging.getLogger("prismad.serving")
 
@@ -89,6 +90,7 @@ class PlanService:
         self.admit_limit = config.requests_in_flight_limit()
         self.in_flight = 0  # inference requests admitted (event loop only)
         self.metrics.bind_service(self)
+        self.store = open_store(config.state_store, config.state_store_prefix)  # connects lazily
         self.engine: Engine | None = None
         self.ready = False
         self.error: str | None = None
@@ -97,7 +99,11 @@ class PlanService:
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self, background: bool = True) -> None:
-        """Load (unless given), warm up, then accept frames; /readyz follows ``ready``."""
+        """Load (unless given), warm up, then accept frames; /readyz follows ``ready``.
+        While it is ready or loading, a second call does nothing (a Ray Serve replica loads in
+        its constructor, then the app's lifespan calls this again)."""
+        if self.ready or (self._loader is not None and self._loader.is_alive()):
+            return
         if background:
             self._loader = threading.Thread(target=self._load, name="prismad-loader", daemon=True)
             self._loader.start()
@@ -108,12 +114,13 @@ class PlanService:
         try:
             t0 = time.perf_counter()
             planners = self._planners if self._planners is not None else load_planners(self.config)
-            engine = Engine(planners, EngineOptions.from_config(self.config), self.metrics)
+            engine = Engine(planners, EngineOptions.from_config(self.config), self.metrics,
+                            store=self.store)
             b = self.budget
             log.info("model %s (%s backend, config %s); thread budget %d: %d instance(s) x %d "
-                     "model threads + %d decode threads", engine.model_id, engine.backend,
-                     engine.cfg.name, b["total"], b["instances"], b["threads_per_instance"],
-                     b["decode_workers"])
+                     "model threads + %d decode threads; sequence state: %s", engine.model_id,
+                     engine.backend, engine.cfg.name, b["total"], b["instances"],
+                     b["threads_per_instance"], b["decode_workers"], self.store.describe())
             if self.config.warmup:
                 engine.warmup()
             self.engine = engine.start()
@@ -135,6 +142,7 @@ class PlanService:
         if self.engine is not None:
             self.engine.stop(drain=True, timeout=self.config.graceful_shutdown_s)
         self.decode_pool.shutdown(wait=False, cancel_futures=True)
+        self.store.close()
 
     # -- shared by the adapters --------------------------------------------------------
     def require_engine(self) -> Engine:
