@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-nuscenes clean
+.PHONY: setup demo test test-deps test-nuscenes test-ray clean
 
 setup: $(STAMP)
 
@@ -19,9 +19,28 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/prismad demo --out runs/demo
 
-test: setup
-	$(BIN)/python -m pytest tests --ignore=tests/nuscenes
+test: setup test-deps
+	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray"
 	$(MAKE) test-nuscenes
+	$(MAKE) test-ray
+
+# The sequence-store tests start a real redis-server (Debian's package) on a loopback port;
+# without the binary they are skipped, saying so. Installed here where apt-get can.
+test-deps:
+	command -v redis-server >/dev/null 2>&1 || \
+	  (apt-get update -qq && apt-get install -y -qq redis-server) >/dev/null 2>&1 || \
+	  echo "redis-server not installed: the Redis sequence-store tests will be skipped"
+
+# Ray Serve (the 'ray' extra, ~350 MB) goes into .venv only for this target: 2 replicas on a
+# shared Redis, sequences over HTTP, a replica killed mid-run (tests/test_serving_ray.py).
+RSTAMP := $(VENV)/.ray-installed
+
+$(RSTAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[ray]'
+	touch $(RSTAMP)
+
+test-ray: $(RSTAMP) test-deps
+	$(BIN)/python -m pytest tests/test_serving_ray.py -m ray
 
 # nuScenes tests in their own venv: nuscenes-devkit pins numpy < 2 and some of its releases pull
 # the full opencv-python (its import needs libGL, absent on a fresh Debian, and it clashes with

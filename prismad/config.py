@@ -88,6 +88,34 @@ class MapConfig:
 
 
 @dataclass
+class DiffusionConfig:
+    """The truncated-diffusion plan decoder (``planner.kind = "diffusion"``, DiffusionDrive).
+
+    Plan modes start from the shared k-means plan anchors in normalised coordinates
+    ((xy - norm_center) / norm_scale, clamped to [-1, 1]). Training noises them to a timestep
+    below ``trunc_steps`` of a ``train_timesteps`` scaled-linear schedule (truncated: a small
+    share of the schedule, so denoising starts near the anchors) and the cascade decoder
+    predicts the clean plan (DDIM ``prediction_type = sample``). Inference noises the anchors
+    to ``infer_timesteps[0]`` with one fixed noise sample (from ``seed``; the same for every
+    expert, row and frame, so mode i means the same everywhere and a frame always gives the
+    same plan) and takes one deterministic DDIM step per entry of ``infer_timesteps``.
+    """
+
+    train_timesteps: int = 1000
+    beta_start: float = 0.00085
+    beta_end: float = 0.012
+    trunc_steps: int = 50  # training timesteps 0 .. trunc_steps - 1 (5 % of the schedule)
+    infer_timesteps: tuple[int, ...] = (10, 0)  # 2 DDIM steps (DiffusionDrive's roll-out)
+    cascade_layers: int = 2  # decoder layers per denoising step, each refining the last
+    seed: int = 0  # of the inference noise sample (a buffer of the model)
+    norm_center: tuple[float, ...] = (24.0, 0.0)  # metres, ego frame (x forward, y left)
+    norm_scale: tuple[float, ...] = (26.0, 20.0)
+
+
+PLANNER_KINDS = ("anchor", "diffusion")
+
+
+@dataclass
 class PlannerConfig:
     """One motion-planning expert (all three share this architecture)."""
 
@@ -103,6 +131,10 @@ class PlannerConfig:
     num_commands: int = 3
     decouple_attn: bool = True
     ffn_dims: int = 512
+    # plan decoder: "anchor" (SparseDrive: offsets from the k-means anchors) or "diffusion"
+    # (DiffusionDrive: truncated diffusion from the same anchors, settings in ``diffusion``)
+    kind: str = "anchor"
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
 
 @dataclass
@@ -166,6 +198,20 @@ class ModelConfig:
             raise ValueError("backbone.block must be 'basic' or 'bottleneck'")
         if self.neck.num_levels < 1 or self.neck.num_levels > 4:
             raise ValueError("neck.num_levels must be 1..4")
+        if self.planner.kind not in PLANNER_KINDS:
+            raise ValueError(f"planner.kind must be one of {PLANNER_KINDS}, got {self.planner.kind!r}")
+        dc = self.planner.diffusion
+        if not 0 < dc.trunc_steps <= dc.train_timesteps:
+            raise ValueError("planner.diffusion.trunc_steps must be in (0, train_timesteps]")
+        ts = list(dc.infer_timesteps)
+        if not ts or any(not 0 <= t < dc.trunc_steps for t in ts) or any(a <= b for a, b in zip(ts, ts[1:])):
+            raise ValueError("planner.diffusion.infer_timesteps must be decreasing, in [0, trunc_steps)")
+        if not 0 < dc.beta_start < dc.beta_end < 1:
+            raise ValueError("planner.diffusion needs 0 < beta_start < beta_end < 1")
+        if dc.cascade_layers < 1:
+            raise ValueError("planner.diffusion.cascade_layers must be at least 1")
+        if len(dc.norm_center) != 2 or len(dc.norm_scale) != 2 or min(dc.norm_scale) <= 0:
+            raise ValueError("planner.diffusion.norm_center / norm_scale: two values, scales > 0")
         return self
 
     # -- JSON round-trip ---------------------------------------------------------------

@@ -26,6 +26,12 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     logging.basicConfig(level=cfg.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if cfg.ray:  # replicas on Ray Serve (serving/ray_app.py)
+        try:
+            from serving import ray_app
+        except ImportError as exc:
+            raise UserError(f"--ray needs Ray Serve ({exc}): pip install 'prismad[ray]'") from None
+        return ray_app.run(cfg)
     import uvicorn
 
     from serving.app import create_app

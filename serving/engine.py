@@ -271,9 +271,10 @@ class Engine:
                     restarted += 1
         return restarted
 
-    def health(self) -> tuple[bool, str]:
+    def health(self, include_store: bool = True) -> tuple[bool, str]:
         """(healthy, reason): every worker alive and none inside one model call for longer
-        than ``request_timeout_s``; the janitor (deadlines, eviction, restarts) alive."""
+        than ``request_timeout_s``; the janitor (deadlines, eviction, restarts) alive; a shared
+        state store reachable (unless ``include_store`` is False)."""
         if self._janitor_thread is None:
             return False, "the engine is not running"
         now = self.clock()
@@ -288,7 +289,7 @@ class Engine:
                                 f"(over request_timeout_s {self.options.request_timeout_s:g})")
         if not self._janitor_thread.is_alive():
             problems.append("the sequence janitor is not running")
-        if self.store.shared:
+        if include_store and self.store.shared:
             ok, reason = self.store.ping()
             if not ok:
                 problems.append(reason)
@@ -392,6 +393,18 @@ class Engine:
             if req.hold is not None:
                 req.hold.release()
         return item.future
+
+    def submit_all(self, reqs: list[FrameRequest]) -> list:
+        """Queue frames together (none is taken before all are queued): a Future per frame,
+        or the :class:`ServingError` that refused it."""
+        out: list = []
+        with self._cond:
+            for req in reqs:
+                try:
+                    out.append(self.submit(req))
+                except ServingError as exc:
+                    out.append(exc)
+        return out
 
     def _known(self, key) -> bool:
         return (key in self._pending or key in self._busy or key in self._holds

@@ -40,6 +40,24 @@ def compute_anchors(model, dataset) -> dict:
         for c in range(cfg.num_det_classes)))}
 
 
+def check_same_perception(cfg, init_cfg, init) -> None:
+    """``cfg`` may differ from the checkpoint's config in its plan decoder only (kind and its
+    settings; name): the perception, its cache and the rest of the planner are the checkpoint's."""
+    from prismad.errors import UserError
+
+    def rest(c):
+        d = c.to_dict()
+        d.pop("name")
+        d["planner"] = {k: v for k, v in d["planner"].items() if k not in ("kind", "diffusion")}
+        return d
+
+    a, b = rest(cfg), rest(init_cfg)
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise UserError(f"{init}: its config differs from --config in {', '.join(diff)} "
+                        "(only the plan decoder, planner.kind, may change on a trained perception)")
+
+
 def _head_trainer(args, cfg, train_set, out, sc, init):
     """A trainer over cached perception outputs, with validation on cached val perception."""
     from prismad.checkpoint import load_state_dict, read_config
@@ -50,7 +68,11 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
     if sc.stage == 1:  # continue the base planner of a stage-1 checkpoint, with its config
         if not any(k.startswith("base_planner.") for k in load_state_dict(init)):
             raise UserError(f"{init}: not a stage-1 checkpoint (no base planner)")
-        cfg = read_config(init)
+        init_cfg = read_config(init)
+        if cfg.planner.kind == init_cfg.planner.kind:
+            cfg = init_cfg
+        else:  # another plan decoder on this checkpoint's perception (e.g. a diffusion planner)
+            check_same_perception(cfg, init_cfg, init)
     trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size)
     if args.val_scenes:
         val_set = open_split(args.data, "val", cfg, args.val_scenes)

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from prismad.config import EGO_STATUS_DIM, ModelConfig
+from prismad.model.diffusion import DiffusionPlanDecoder
 from prismad.model.layers import FFN, Attention, mlp
 
 
@@ -53,18 +54,25 @@ class PlanningExpert(nn.Module):
         self.layers = nn.ModuleList(ExpertLayer(cfg) for _ in range(p.num_layers))
         self.ego_pos = nn.Parameter(torch.zeros(d))  # the ego query's position embedding
         self.motion_anchor_encoder = mlp(p.motion_steps * 2, d, d, num_hidden=1)
-        self.plan_anchor_encoder = mlp(p.plan_steps * 2, d, d, num_hidden=1)
+        # (modules are created in the same order as before the diffusion kind existed, so an
+        # anchor planner's initial weights from a seed are unchanged)
+        if p.kind == "anchor":
+            self.plan_anchor_encoder = mlp(p.plan_steps * 2, d, d, num_hidden=1)
         self.motion_reg = mlp(d, d, p.motion_steps * 2, num_hidden=2, norm=False)
         self.motion_cls = mlp(d, d, 1, num_hidden=2)
-        self.plan_reg = mlp(d, d, p.plan_steps * 2, num_hidden=2, norm=False)
-        self.plan_cls = mlp(d, d, 1, num_hidden=2)
+        if p.kind == "anchor":
+            self.plan_reg = mlp(d, d, p.plan_steps * 2, num_hidden=2, norm=False)
+            self.plan_cls = mlp(d, d, 1, num_hidden=2)
         self.status_reg = mlp(d, d, EGO_STATUS_DIM, num_hidden=2)
+        if p.kind == "diffusion":  # truncated diffusion from the same anchors (DiffusionDrive)
+            self.plan_decoder = DiffusionPlanDecoder(cfg)
 
     def forward(self, inputs: dict) -> dict:
         """inputs (all rows of this expert): agent_feat/agent_pos [B, A, D], ego_feat [B, 1, D],
         agent_hist [B, T, A, D] + mask, ego_hist [B, T, 1, D] + mask, tokens/token_pos [B, K, D],
         motion_anchor [B, A, M, S, 2] (agent frame), agent_yaw [B, A] (sin, cos in [..., 2]),
-        agent_center [B, A, 2], plan_anchor [C, M, S, 2]."""
+        agent_center [B, A, 2], plan_anchor [C, M, S, 2]; diffusion planners also plan_noise
+        [B, C, M, S, 2] and, in training, plan_t [B] (prismad/model/diffusion.py)."""
         agent, ego = inputs["agent_feat"], inputs["ego_feat"]
         b, a, _ = agent.shape
         query = torch.cat([agent, ego], 1)
@@ -87,12 +95,21 @@ class PlanningExpert(nn.Module):
         motion = torch.stack([x, y], -1) + inputs["agent_center"][:, :, None, None]
         motion_score = self.motion_cls(mq).squeeze(-1)  # [B, A, M]
 
-        # Plan decoder: ego query + plan anchor embedding for every (command, mode).
         p_anchor = inputs["plan_anchor"]  # [C, M, S, 2]
-        pq = ego_q[:, :, None] + self.plan_anchor_encoder(p_anchor.flatten(-2)).flatten(0, 1)[None, None]
-        pq = pq.view(b, *p_anchor.shape[:2], -1)
-        plan = p_anchor[None] + self.plan_reg(pq).view(b, *p_anchor.shape)
-        plan_score = self.plan_cls(pq).squeeze(-1)  # [B, C, M]
+        extra = {}
+        if self.p.kind == "diffusion":
+            # Diffusion decoder: the anchors noised with the frame's noise sample, denoised by
+            # the cascade cross-attending to this expert's own group X_e.
+            dec = self.plan_decoder(ego_q, inputs["tokens"], inputs["token_pos"], p_anchor,
+                                    inputs["plan_noise"], inputs.get("plan_t"))
+            plan, plan_score = dec["plan"], dec["plan_score"]
+            extra["plan_cascade"] = dec["plan_cascade"]
+        else:
+            # Plan decoder: ego query + plan anchor embedding for every (command, mode).
+            pq = ego_q[:, :, None] + self.plan_anchor_encoder(p_anchor.flatten(-2)).flatten(0, 1)[None, None]
+            pq = pq.view(b, *p_anchor.shape[:2], -1)
+            plan = p_anchor[None] + self.plan_reg(pq).view(b, *p_anchor.shape)
+            plan_score = self.plan_cls(pq).squeeze(-1)  # [B, C, M]
         return {
             "motion": motion,
             "motion_score": motion_score,
@@ -100,4 +117,5 @@ class PlanningExpert(nn.Module):
             "plan_score": plan_score,
             "ego_status": self.status_reg(ego_q[:, 0]),
             "ego_feat": ego_q[:, 0],
+            **extra,
         }

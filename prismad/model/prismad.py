@@ -37,6 +37,10 @@ class PrismAD(nn.Module):
         # Shared k-means anchors (the training step computes them from data and stores them).
         self.register_buffer("motion_anchors", default_motion_anchors(cfg))
         self.register_buffer("plan_anchors", default_plan_anchors(cfg))
+        if cfg.planner.kind == "diffusion":
+            # the one noise sample every diffusion planner starts inference from (seeded; the
+            # same for every expert, row and frame: deterministic plans, mode i alike everywhere)
+            self.register_buffer("plan_noise", default_plan_noise(cfg))
         self.stage = 3
         self.fusion = "router"  # or "uniform": equal weights over the top-K (ablation)
         self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
@@ -320,7 +324,23 @@ class PrismAD(nn.Module):
             "agent_yaw": agents["sincos"],
             "agent_center": agents["anchor"][..., 0:2],
             "plan_anchor": self.plan_anchors,
+            **self._plan_noise(ego_token.shape[0]),
         }
+
+    def _plan_noise(self, batch: int) -> dict:
+        """Diffusion planners: the noise sample (and, training, the timesteps) of each row,
+        drawn here once for all experts, so every expert denoises the same noisy anchors.
+        Training (stages 1-2): fresh truncated noise per row from torch's RNG; otherwise the
+        model's fixed sample (``plan_noise``)."""
+        if self.cfg.planner.kind != "diffusion":
+            return {}
+        planners = [self.base_planner] if self.stage == 1 else list(self.experts)
+        if self.stage in (1, 2) and planners[0] is not None and planners[0].training:
+            schedule = planners[0].plan_decoder.schedule
+            dev = self.plan_anchors.device
+            return {"plan_noise": torch.randn((batch, *self.plan_anchors.shape), device=dev),
+                    "plan_t": schedule.sample_timesteps(batch, device=dev)}
+        return {"plan_noise": self.plan_noise.expand(batch, *self.plan_noise.shape)}
 
     def _select_map(self, map_: dict) -> dict:
         m = self.cfg.num_map_out
@@ -444,6 +464,14 @@ def default_plan_anchors(cfg: ModelConfig) -> torch.Tensor:
     for k in (-0.12, 0.12, 0.0):  # RIGHT, LEFT, STRAIGHT (y left)
         per_cmd.append(torch.stack([_arc(v, k * 6.0 / max(v, 6.0), t) for v in speeds]))
     return torch.stack(per_cmd).contiguous()
+
+
+def default_plan_noise(cfg: ModelConfig) -> torch.Tensor:
+    """[commands, modes, steps, 2] standard normal noise from ``planner.diffusion.seed``."""
+    p = cfg.planner
+    g = torch.Generator(device="cpu").manual_seed(int(p.diffusion.seed))
+    noise = torch.randn((p.num_commands, p.plan_modes, p.plan_steps, 2), generator=g, device="cpu")
+    return noise.to(torch.empty(0).device)
 
 
 def _arc(speed: float, curvature: float, t: torch.Tensor) -> torch.Tensor:

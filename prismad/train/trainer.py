@@ -159,6 +159,9 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
                      **plan_loss(e["plan"], e["plan_score"], *plan_args),
                      **status_loss(e["ego_status"], batch["gt_ego_status"])}
             terms.update({f"{name}/{k}": v for k, v in parts.items()})
+            # a diffusion planner's earlier cascade layers learn the same way (DiffusionDrive)
+            for j, (plan, score) in enumerate(e.get("plan_cascade", ())):
+                terms.update({f"{name}/cascade{j}/{k}": v for k, v in plan_loss(plan, score, *plan_args).items()})
     else:
         f = fused
         terms.update({f"fused/{k}": v for k, v in motion_loss(f["motion"], f["motion_prob"], *args, probs=True).items()})
