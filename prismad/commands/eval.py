@@ -76,8 +76,9 @@ def evaluate(args) -> dict:
 
         result["tsne"] = tsne_report(
             model, data, args.tsne, max_frames=args.tsne_frames, max_scenes=args.max_scenes,
-            title=f"t-SNE of the experts' output ego tokens: {cfg.name}, synthetic "
-                  f"{args.split}" if args.data.startswith("synthetic") else "")
+            title=f"t-SNE of the experts' output ego tokens: {cfg.name} "
+                  f"({'/'.join(Path(args.checkpoint).parts[-2:])}), {args.data.split(':')[0]} "
+                  f"{args.split}")
     return result
 
 

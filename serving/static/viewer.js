@@ -10,7 +10,7 @@
 
 (() => {
   const CAMERAS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT",
-                   "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"];  // DESIGN order
+                   "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"];  // docs/ARCHITECTURE.md §2 order
   const EXPERTS = ["interaction", "geometry", "intent"];
   const COMMANDS = ["right", "left", "straight"];
   const HEADS = ["motion", "planning"];
