@@ -46,6 +46,8 @@ def run(args) -> int:
         "max_queue_size %d, instances %d, api keys %s)", cfg.host, cfg.port, cfg.max_batch_size,
         cfg.max_queue_delay_ms, cfg.max_queue_size, cfg.instances,
         "on" if service.api_keys else "off")
+    if cfg.viewer:
+        logging.getLogger("prismad.serving").info("viewer: http://%s:%d/viewer", cfg.host, cfg.port)
     # uvicorn handles SIGTERM: it stops accepting, lets in-flight requests finish, then the
     # app's lifespan drains the engine. Afterwards uvicorn re-raises the signal it caught so
     # the previous handler runs: a handler that only records it makes a clean drain exit 0

@@ -76,6 +76,12 @@
       setStatus("ready", "idle");
       return true;
     } catch (err) {
+      if (err.status === 503) {  // still loading or warming up: ask again shortly
+        $("model-info").textContent = "model: loading…";
+        setStatus("waiting for the model to load");
+        await new Promise((r) => setTimeout(r, 2000));
+        return loadModel();
+      }
       $("model-info").textContent = "model: not available";
       showError(err);
       return false;
