@@ -48,12 +48,15 @@ def load_planners(config: ServingConfig) -> list:
     from prismad.checkpoint import DIGEST, verify_weights
     from prismad.planner import TorchPlanner
 
+    digest, verified = None, True
     if not path.is_dir() or (path / "model.safetensors").is_file():
         digest, verified = verify_weights(path)  # a mismatch: ValueError, one line
-        if not verified:
-            log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "
-                        "save the checkpoint again to add one", path, DIGEST, digest[:12])
-    return [TorchPlanner.from_checkpoint(path, threads=threads) for _ in range(config.instances)]
+    # loaded before the warning, so an unreadable file fails in one line with nothing before it
+    planners = [TorchPlanner.from_checkpoint(path, threads=threads) for _ in range(config.instances)]
+    if not verified:
+        log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "
+                    "save the checkpoint again to add one", path, DIGEST, digest[:12])
+    return planners
 
 
 def load_api_keys(path: str | Path) -> dict[str, str]:
