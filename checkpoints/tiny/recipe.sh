@@ -42,6 +42,7 @@ else
   heads tiny "$RUNS/planner"
   heads configs/tiny_no_ego_status.json "$RUNS/noego"
 fi
+if [[ "${CONTROLS:-1}" == 0 ]]; then echo "recipe: controls skipped (CONTROLS=0)"; exit 0; fi
 step single60 $P train --config tiny --data "$DATA" --stage 1 --init "$RUNS/stage1" --freeze-perception \
   --epochs 60 --out "$RUNS/single60" --threads "$T" --resume
 step gating $P train --config tiny --data "$DATA" --stage 3 --init "$RUNS/planner/stage2" --freeze-perception \
