@@ -29,6 +29,11 @@ Strict order, never twice, across replicas. The mechanism is a **per-sequence le
    nothing and is answered 409, so a frame never applies twice. ``release`` frees a lease
    without writing (replays, stale frames, failures).
 
+State and last answer are blobs beside the record, written with plain ``SET``s in the commit's
+pipeline (one round trip; the script only swaps the record's pointers to them, so megabytes
+never pass through Lua), and each replica keeps the states it committed (by blob key, unique
+per commit, so a cached state is never stale) for the next frame if it stays there.
+
 A sequence deleted while one of its frames runs (``DELETE`` on any replica) leaves a tombstone
 under the lease's token: that frame is answered but its state is not kept, as in one process.
 
@@ -45,6 +50,7 @@ per-owner and global index keys beside the sequence's own keys).
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import logging
@@ -159,6 +165,7 @@ class Grant:
     token: str
     meta: SequenceMeta | None  # None: no record (new, expired or deleted)
     record: object = None  # the memory store's record (its state, its result)
+    blobs: tuple = ()  # Redis: the keys of the record's state and answer blobs
 
 
 class SequenceStore:
@@ -350,32 +357,45 @@ end
 local cur = redis.call('GET', KEYS[2])
 if cur and cur ~= ARGV[1] then return {0, 'leased'} end
 redis.call('SET', KEYS[2], ARGV[1], 'PX', tonumber(ARGV[3]))
-local meta = redis.call('HGET', KEYS[1], 'meta')
-return {1, meta or ''}
+local rec = redis.call('HMGET', KEYS[1], 'meta', 'state_key', 'outputs_key')
+return {1, rec[1] or '', rec[2] or '', rec[3] or ''}
 """
 
-# KEYS: record, lease, pending, tomb, owner index, global index
-# ARGV: token, ticket, expected ts ('' none), new ts, ttl_ms, seq hash, mode ('put'|'del'),
-#       meta, state, outputs
+# KEYS: record, lease, pending, tomb, owner index, global index, new state blob, new answer blob
+# ARGV: token, ticket, expected ts ('' none), new ts, ttl_ms, seq hash, mode ('put'|'del'), meta,
+#       this sequence's blob key prefix (only blobs under it are ever deleted)
+# The blobs were written beside the record (plain SETs in the same pipeline: no megabytes
+# through Lua); the script only swaps the record's pointers to them, or drops them.
 _LUA_COMMIT = _LUA_COMMON + """
+local function own(k) return k and string.sub(k, 1, #ARGV[9]) == ARGV[9] end
+local function drop_new()
+  if ARGV[7] == 'put' then redis.call('DEL', KEYS[7], KEYS[8]) end
+end
 if ARGV[2] ~= '' then redis.call('ZREM', KEYS[3], ARGV[2]) end
-if redis.call('GET', KEYS[2]) ~= ARGV[1] then return 'lost' end
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then drop_new() return 'lost' end
 redis.call('DEL', KEYS[2])
 if redis.call('GET', KEYS[4]) == ARGV[1] then
   redis.call('DEL', KEYS[4])
+  drop_new()
   return 'deleted'
 end
 local cur = redis.call('HGET', KEYS[1], 'ts') or ''
-if cur ~= ARGV[3] then return 'lost' end
+if cur ~= ARGV[3] then drop_new() return 'lost' end
+local old = redis.call('HMGET', KEYS[1], 'state_key', 'outputs_key')
 if ARGV[7] == 'del' then
   redis.call('DEL', KEYS[1])
+  for _, k in ipairs(old) do if own(k) then redis.call('DEL', k) end end
   redis.call('ZREM', KEYS[5], ARGV[6])
   redis.call('ZREM', KEYS[6], ARGV[6])
   return 'ok'
 end
 local ttl = tonumber(ARGV[5])
-redis.call('HSET', KEYS[1], 'ts', ARGV[4], 'meta', ARGV[8], 'state', ARGV[9], 'outputs', ARGV[10])
+redis.call('HSET', KEYS[1], 'ts', ARGV[4], 'meta', ARGV[8], 'state_key', KEYS[7],
+           'outputs_key', KEYS[8])
 redis.call('PEXPIRE', KEYS[1], ttl)
+redis.call('PEXPIRE', KEYS[7], ttl)
+redis.call('PEXPIRE', KEYS[8], ttl)
+for i, k in ipairs(old) do if own(k) and k ~= KEYS[6 + i] then redis.call('DEL', k) end end
 local exp = now_ms() + ttl
 redis.call('ZADD', KEYS[5], exp, ARGV[6])
 redis.call('PEXPIRE', KEYS[5], ttl + 60000)
@@ -394,6 +414,9 @@ end
 if ARGV[3] ~= '' and redis.call('EXISTS', KEYS[1]) == 1 then
   local ttl = tonumber(ARGV[3])
   redis.call('PEXPIRE', KEYS[1], ttl)
+  for _, k in ipairs(redis.call('HMGET', KEYS[1], 'state_key', 'outputs_key')) do
+    if k then redis.call('PEXPIRE', k, ttl) end
+  end
   local exp = now_ms() + ttl
   redis.call('ZADD', KEYS[5], exp, ARGV[4])
   redis.call('ZADD', KEYS[6], exp, ARGV[4])
@@ -401,8 +424,11 @@ end
 return 1
 """
 
-# KEYS: record, lease, tomb, owner index, global index ; ARGV: seq hash
+# KEYS: record, lease, tomb, owner index, global index ; ARGV: seq hash, blob key prefix
 _LUA_DELETE = """
+for _, k in ipairs(redis.call('HMGET', KEYS[1], 'state_key', 'outputs_key')) do
+  if k and string.sub(k, 1, #ARGV[2]) == ARGV[2] then redis.call('DEL', k) end
+end
 local existed = redis.call('DEL', KEYS[1])
 redis.call('ZREM', KEYS[4], ARGV[1])
 redis.call('ZREM', KEYS[5], ARGV[1])
@@ -438,13 +464,19 @@ class RedisSequenceStore(SequenceStore):
     name = "redis"
 
     def __init__(self, url: str, prefix: str = DEFAULT_PREFIX, client=None,
-                 socket_timeout_s: float = 5.0):
+                 socket_timeout_s: float = 5.0, cache_mb: float = 64.0):
         try:
             import redis
         except ImportError:
             raise ValueError("--state-store redis:// needs the redis client: "
                              "pip install 'prismad[redis]'") from None
         self.url, self.prefix = url, prefix
+        # States this replica committed, by blob key (unique per commit, so never stale): the
+        # next frame of a sequence that stays on this replica skips the download.
+        self._cache: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
+        self._cache_lock = threading.Lock()
+        self.cache_hits = self.cache_misses = 0
         self._redis_errors = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
         self.client = client or redis.Redis.from_url(
             url, socket_timeout=socket_timeout_s, socket_connect_timeout=socket_timeout_s,
@@ -464,6 +496,9 @@ class RedisSequenceStore(SequenceStore):
                    "tomb": f"{p}tomb:{h}", "owner": f"{p}owner:{owner_hash(key[0])}",
                    "all": f"{p}all"}
 
+    def _blob_prefix(self, h: str) -> str:
+        return f"{self.prefix}blob:{h}:"
+
     def _call(self, what: str, fn, *args, **kw):
         try:
             return fn(*args, **kw)
@@ -482,43 +517,80 @@ class RedisSequenceStore(SequenceStore):
     def acquire(self, key, ts, ticket, lease_s):
         _, k = self._keys(key)
         token = uuid.uuid4().hex
-        ok, meta = self._call("acquire", self._acquire, keys=[k["rec"], k["lease"], k["pend"]],
-                              args=[token, str(int(ts)), max(1, int(lease_s * 1000))])
-        if not int(ok):
+        res = self._call("acquire", self._acquire, keys=[k["rec"], k["lease"], k["pend"]],
+                         args=[token, str(int(ts)), max(1, int(lease_s * 1000))])
+        if not int(res[0]):  # [0, 'pending' | 'leased']
             return None
+        _, meta, state_key, outputs_key = res
         if not meta:
             return Grant(token, None)
         doc = json.loads(meta)
         return Grant(token, SequenceMeta(doc["owner"], doc["sequence_id"], int(doc["ts"]),
-                                         doc["version"], doc.get("result", {})))
+                                         doc["version"], doc.get("result", {})),
+                     blobs=(state_key, outputs_key))
 
-    def load_state(self, key, grant):
-        _, k = self._keys(key)
-        blob = self._call("load", self.client.hget, k["rec"], "state")
+    def _blob(self, grant, i):
+        if grant.meta is None or not grant.blobs or not grant.blobs[i]:
+            return None
+        blob = self._call("load", self.client.get, grant.blobs[i])
         return None if blob is None else unpack_arrays(blob)
 
+    def _remember(self, blob_key: str, state: dict) -> None:
+        size = state_bytes(state)
+        if size > self._cache_limit:
+            return
+        with self._cache_lock:
+            self._cache[blob_key] = state
+            self._cache_bytes += size
+            while self._cache_bytes > self._cache_limit:
+                _, old = self._cache.popitem(last=False)
+                self._cache_bytes -= state_bytes(old)
+
+    def load_state(self, key, grant):
+        if grant.meta is not None and grant.blobs and grant.blobs[0]:
+            name = grant.blobs[0]
+            name = name.decode() if isinstance(name, bytes) else name
+            with self._cache_lock:
+                state = self._cache.pop(name, None)  # its sequence moves on: one use
+                if state is not None:
+                    self._cache_bytes -= state_bytes(state)
+            if state is not None:
+                self.cache_hits += 1
+                return state
+            self.cache_misses += 1
+        return self._blob(grant, 0)
+
     def load_result(self, key, grant):
-        _, k = self._keys(key)
-        blob = self._call("load", self.client.hget, k["rec"], "outputs")
-        if blob is None or grant.meta is None:
-            return None
-        return unpack_arrays(blob), grant.meta.result
+        outputs = self._blob(grant, 1)
+        return None if outputs is None else (outputs, grant.meta.result)
 
     def commit(self, key, grant, ticket, ts, version, state, outputs, result, ttl_s, now):
         h, k = self._keys(key)
         expected = "" if grant.meta is None else str(grant.meta.last_ts)
-        if state is None:
-            args = [grant.token, ticket or "", expected, str(int(ts)), 0, h, "del", "", "", ""]
-        else:
+        ttl_ms = max(1, int(ttl_s * 1000))
+        blob_s, blob_o = (f"{self._blob_prefix(h)}{grant.token}:{part}" for part in "so")
+        keys = [k["rec"], k["lease"], k["pend"], k["tomb"], k["owner"], k["all"], blob_s, blob_o]
+
+        def run():
+            if state is None:
+                return self._commit(keys=keys, args=[grant.token, ticket or "", expected,
+                                                     str(int(ts)), 0, h, "del", "",
+                                                     self._blob_prefix(h)])
             meta = json.dumps({"owner": key[0], "sequence_id": key[1], "ts": int(ts),
                                "version": version, "result": result}, separators=(",", ":"))
-            args = [grant.token, ticket or "", expected, str(int(ts)),
-                    max(1, int(ttl_s * 1000)), h, "put", meta, pack_arrays(state),
-                    pack_arrays(outputs)]
-        out = self._call("commit", self._commit, keys=[k["rec"], k["lease"], k["pend"],
-                                                       k["tomb"], k["owner"], k["all"]],
-                         args=args)
-        return out.decode() if isinstance(out, bytes) else str(out)
+            pipe = self.client.pipeline(transaction=False)  # one round trip
+            pipe.set(blob_s, pack_arrays(state), px=ttl_ms)
+            pipe.set(blob_o, pack_arrays(outputs), px=ttl_ms)
+            self._commit(keys=keys, args=[grant.token, ticket or "", expected, str(int(ts)),
+                                          ttl_ms, h, "put", meta, self._blob_prefix(h)],
+                          client=pipe)
+            return pipe.execute()[-1]
+
+        out = self._call("commit", run)
+        out = out.decode() if isinstance(out, bytes) else str(out)
+        if out == "ok" and state is not None and self._cache_limit:
+            self._remember(blob_s, state)
+        return out
 
     def release(self, key, grant, ticket, touch_ttl_s, now):
         h, k = self._keys(key)
@@ -530,7 +602,8 @@ class RedisSequenceStore(SequenceStore):
     def delete(self, key):
         h, k = self._keys(key)
         n = self._call("delete", self._delete, keys=[k["rec"], k["lease"], k["tomb"],
-                                                     k["owner"], k["all"]], args=[h])
+                                                     k["owner"], k["all"]],
+                       args=[h, self._blob_prefix(h)])
         return int(n) > 0
 
     def exists(self, key):

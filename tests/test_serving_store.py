@@ -211,7 +211,8 @@ def test_engine_killed_mid_sequence_other_continues(planner, xs_cfg, store_url, 
 
 
 def test_engine_stopped_between_frames_other_continues(planner, xs_cfg, store_url):
-    a, b = engine_on(store_url(), planner), engine_on(store_url(), planner)
+    sb = store_url()
+    a, b = engine_on(store_url(), planner), engine_on(sb, planner)
     rows = frames(xs_cfg, 4, seed=75)
     ts = [i * STEP for i in range(4)]
     try:
@@ -221,6 +222,9 @@ def test_engine_stopped_between_frames_other_continues(planner, xs_cfg, store_ur
         with pytest.raises(StaleFrame):  # B knows the sequence's last timestamp too
             send(b, rows[0], "z", ts[1] - 1).result(20)
         again = send(b, rows[3], "z", ts[3]).result(20)
+        blobs = sb.client.keys(f"{sb.prefix}blob:*")
+        assert len(blobs) == 2  # the last frame's state and answer; older ones are gone
+        assert b.end_sequence("", "z") and not sb.client.keys(f"{sb.prefix}*")
     finally:
         a.stop()
         b.stop()
