@@ -1,4 +1,4 @@
-"""``prismad bench fps|http|preprocess|faults|gemm``: the benchmarks on the command line."""
+"""``prismad bench fps|http|preprocess|faults|state|scale|gemm``: the benchmarks on the command line."""
 
 from __future__ import annotations
 
@@ -124,6 +124,42 @@ def _gemm(args) -> int:
     return 0
 
 
+def _state(args) -> int:
+    from benchmarks.common import parse_choice_list
+    from benchmarks.state_store import run_state, state_markdown
+    from prismad.errors import write_json
+
+    report = run_state(configs=tuple(parse_choice_list(args.configs, "--configs",
+                                                       ("xs", "tiny", "paper"))),
+                       iters=args.iters, engine_config=args.engine_config or None,
+                       engine_frames=args.engine_frames, threads=args.threads,
+                       redis_url=args.redis_url, note=args.note, log=_log)
+    text = state_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text + "\n")
+    return 0
+
+
+def _scale(args) -> int:
+    from benchmarks.common import parse_choice_list, parse_int_list
+    from benchmarks.ray_scale import run_scale, scale_markdown
+    from prismad.errors import write_json
+
+    report = run_scale(model=args.model, config=args.config, backend=args.backend,
+                       replicas=tuple(parse_int_list(args.replicas, "--replicas", 1, 64)),
+                       batching=tuple(parse_choice_list(args.batching, "--batching",
+                                                        ("engine", "serve"))),
+                       concurrency=args.concurrency, duration_s=args.duration_s,
+                       height=args.height, width=args.width, replica_cpus=args.replica_cpus,
+                       threads=args.threads, redis_url=args.redis_url, note=args.note, log=_log)
+    text = scale_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text + "\n")
+    return 0
+
+
 def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks: FPS per top-K, HTTP load, preprocessing",
                        description="Benchmarks of PrismAD on this machine. Each writes a JSON "
@@ -246,6 +282,50 @@ def register(sub) -> None:
     x.add_argument("--json", metavar="PATH", help="write the report here")
     x.add_argument("--markdown", metavar="PATH", help="write the table here")
     x.set_defaults(func=_faults)
+
+    st = bench.add_parser(
+        "state", help="bytes per sequence and store work per frame, memory vs Redis",
+        description="Sizes of a sequence's state and last answer per config (from the tensor "
+                    "interface, no model run), the sequence store's work per frame against the "
+                    "in-memory store and a Redis on loopback (started for the run unless "
+                    "--redis-url), and the added latency per frame through the engine.")
+    st.add_argument("--configs", default="tiny,paper", help="comma list of xs, tiny, paper")
+    st.add_argument("--iters", type=int, default=200, help="frames per store (paper: a quarter)")
+    st.add_argument("--engine-config", default="tiny", help="config of the end-to-end engine "
+                    "comparison (random weights; empty: skip it)")
+    st.add_argument("--engine-frames", type=int, default=60)
+    st.add_argument("--threads", type=int, default=1)
+    st.add_argument("--redis-url", default=None, help="a running Redis (loopback) instead of "
+                    "a redis-server started for the run")
+    st.add_argument("--note", default=None)
+    st.add_argument("--json", metavar="PATH")
+    st.add_argument("--markdown", metavar="PATH")
+    st.set_defaults(func=_state)
+
+    sc = bench.add_parser(
+        "scale", help="Ray Serve throughput at one concurrency per replica count and batcher",
+        description="Starts Ray and a Redis on this machine, deploys serving.ray_app with each "
+                    "replica count (and each batching: the engine's own batcher or Ray Serve's "
+                    "@serve.batch) and drives POST /v1/plan with whole sequences at "
+                    "--concurrency clients (loopback only).")
+    sc.add_argument("--model", default=None, help="checkpoint directory or .onnx file "
+                    "(default: a seeded random model of --config, saved for the run)")
+    sc.add_argument("--config", default="tiny", help="config of the random model")
+    sc.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
+    sc.add_argument("--replicas", default="1,2", help="comma list of replica counts")
+    sc.add_argument("--batching", default="engine,serve", help="engine, serve or both")
+    sc.add_argument("--concurrency", type=int, default=16)
+    sc.add_argument("--duration-s", type=float, default=20.0, help="seconds per level")
+    sc.add_argument("--height", type=int, default=900, help="height of the JPEGs sent")
+    sc.add_argument("--width", type=int, default=1600, help="width of the JPEGs sent")
+    sc.add_argument("--replica-cpus", type=float, default=1.0, help="CPUs Ray reserves per "
+                    "replica")
+    sc.add_argument("--threads", type=int, default=1, help="--threads of each replica")
+    sc.add_argument("--redis-url", default=None)
+    sc.add_argument("--note", default=None)
+    sc.add_argument("--json", metavar="PATH")
+    sc.add_argument("--markdown", metavar="PATH")
+    sc.set_defaults(func=_scale)
 
     g = bench.add_parser("gemm", help="the machine's fp32 GEMM peak (torch.mm)",
                          description="Best GFLOP/s of square torch.mm over a few sizes: the peak "
