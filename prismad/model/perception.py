@@ -30,38 +30,97 @@ _BOX_FIX_POINTS = torch.tensor(
 )
 
 
+DEFORMABLE_IMPLS = ("fast", "fast_gather", "reference")
+
+
+def feature_table(feature_maps) -> tuple[torch.Tensor, tuple[tuple[int, int], ...]]:
+    """The image features as one channels-last table for :class:`DeformableAggregation`'s
+    fast path: rows ``((b * Ncam + cam) * S + level offset + y * w + x)``, ``S`` the pixels of
+    all levels of one camera, columns the channels; and the ``(h, w)`` of each level.
+
+    The encoder's features are channels-last in memory already (the uint8 NHWC frames make
+    every convolution run and return NHWC), so each level is a view and the one copy is the
+    concatenation; the model builds the table once per frame for both sparse heads."""
+    b, ncam, c = feature_maps[0].shape[:3]
+    parts = [f.permute(0, 1, 3, 4, 2).reshape(b, ncam, -1, c) for f in feature_maps]
+    table = torch.cat(parts, 2) if len(parts) > 1 else parts[0]
+    return table.reshape(-1, c), tuple((int(f.shape[-2]), int(f.shape[-1])) for f in feature_maps)
+
+
 class DeformableAggregation(nn.Module):
     """Samples multi-view, multi-level image features at projected 3D key points.
 
     Each instance predicts softmax weights over (camera, level, point) per channel group from
-    its feature, its anchor embedding and a camera embedding; features are sampled with
-    ``grid_sample`` and summed with those weights. Pure PyTorch (no custom kernel).
+    its feature, its anchor embedding and a camera embedding; features are sampled bilinearly
+    (``grid_sample``'s zero padding, ``align_corners=False``) and summed with those weights.
+    Pure PyTorch (no custom kernel).
+
+    ``impl``:
+
+    - ``"reference"``: the original formulation, kept for the parity tests: ``grid_sample`` of
+      every key point in every camera at every level, then an ``einsum`` with the weights
+      (which copies the whole sampled tensor [B, Ncam, C, N, P] per level).
+    - ``"fast"`` (default), the same sums: a key point that projects behind a camera or
+      outside it (beyond the bilinear footprint of the coarsest level) contributes exactly zero
+      there, and most points are seen by one or two of the six cameras, so only the visible
+      (point, camera) pairs are sampled. Their bilinear corners (``grid_sample``'s own
+      arithmetic: ``ix = (gx + 1) * w / 2 - 0.5``, corners outside a level weigh 0) and the
+      softmax weights become per-row weights of one ``embedding_bag`` over the channels-last
+      feature table (:func:`feature_table`), one bag per (channel group, instance): gather,
+      weight and sum in one kernel, nothing [B, Ncam, C, N, P]-sized is materialised. The
+      weight logits use the linearity of ``weights_fc`` (``W (f + a + cam) = W (f + a) + W cam``):
+      one [B, N, D] and one [B, Ncam, D] product instead of [B, N, Ncam, D]. While exporting
+      to ONNX (``embedding_bag`` has no fused ONNX form), or with ``"fast_gather"`` (the
+      export's formulation run eagerly, for its tests), the same visible samples go through
+      ``Gather`` (corner rows) ``-> Mul, ReduceSum`` (softmax x bilinear weights per group)
+      ``-> ScatterND(add)`` (into the instances).
     """
 
-    def __init__(self, dims: int, num_groups: int, num_cams: int, num_levels: int, num_points: int):
+    def __init__(self, dims: int, num_groups: int, num_cams: int, num_levels: int, num_points: int,
+                 impl: str = "fast"):
         super().__init__()
         self.dims, self.num_groups = dims, num_groups
         self.num_cams, self.num_levels, self.num_points = num_cams, num_levels, num_points
         self.camera_encoder = mlp(12, dims, dims, num_hidden=1)
         self.weights_fc = nn.Linear(dims, num_groups * num_levels * num_points)
         self.output_proj = nn.Linear(dims, dims)
+        self.impl = impl
 
-    def forward(self, feature, anchor_embed, key_points, feature_maps, ego2img, image_wh):
+    @property
+    def impl(self) -> str:
+        return self._impl
+
+    @impl.setter
+    def impl(self, value: str) -> None:
+        if value not in DEFORMABLE_IMPLS:
+            raise ValueError(f"impl must be one of {DEFORMABLE_IMPLS}, got {value!r}")
+        self._impl = value
+
+    def forward(self, feature, anchor_embed, key_points, feature_maps, ego2img, image_wh, table=None):
         """feature/anchor_embed [B, N, D]; key_points [B, N, P, 3] (ego frame);
-        feature_maps: list over levels of [B, Ncam, C, h, w]; ego2img [B, Ncam, 4, 4]."""
-        b, n, _ = feature.shape
-        ncam, nlev, npts, g = self.num_cams, self.num_levels, self.num_points, self.num_groups
+        feature_maps: list over levels of [B, Ncam, C, h, w]; ego2img [B, Ncam, 4, 4];
+        ``table``: :func:`feature_table` of ``feature_maps`` if the caller has it (fast path)."""
+        if self._impl == "reference":
+            return self._forward_reference(feature, anchor_embed, key_points, feature_maps, ego2img, image_wh)
+        if table is None:
+            table = feature_table(feature_maps)
+        return self._forward_fast(feature, anchor_embed, key_points, table, ego2img, image_wh)
+
+    def _camera_embed(self, ego2img, image_wh):
+        b = ego2img.shape[0]
         w_img, h_img = image_wh
         # Camera embedding from the resolution-normalised projection (first 3 rows).
         scale = torch.tensor([1.0 / w_img, 1.0 / h_img, 1.0, 1.0], dtype=ego2img.dtype, device=ego2img.device)
-        proj = (ego2img * scale[:, None])[:, :, :3, :].reshape(b, ncam, 12)
-        cam_embed = self.camera_encoder(proj)  # [B, Ncam, D]
-        query = (feature + anchor_embed)[:, :, None] + cam_embed[:, None]  # [B, N, Ncam, D]
-        weights = self.weights_fc(query).view(b, n, ncam, g, nlev, npts)
-        weights = weights.permute(0, 1, 3, 2, 4, 5).reshape(b, n, g, ncam * nlev * npts)
-        weights = weights.softmax(-1).view(b, n, g, ncam, nlev, npts)
+        proj = (ego2img * scale[:, None])[:, :, :3, :].reshape(b, self.num_cams, 12)
+        return self.camera_encoder(proj)  # [B, Ncam, D]
 
-        # Project key points into every camera: [B, Ncam, N * P, 2] in [-1, 1].
+    def _grid(self, key_points, ego2img, image_wh, with_front: bool = False):
+        """Key points in every camera, normalised to [-1, 1] (``grid_sample``'s convention),
+        [B, Ncam, N * P, 2]; points behind (or on) the image plane are put at -2 (outside).
+        ``with_front``: also the mask [B, Ncam, N * P] of the points in front."""
+        b, n, npts, _ = key_points.shape
+        ncam = self.num_cams
+        w_img, h_img = image_wh
         pts = key_points.reshape(b, 1, n * npts, 3)
         pts_h = torch.cat([pts, torch.ones_like(pts[..., :1])], -1)
         cam_pts = torch.einsum("bcij,bcpj->bcpi", ego2img, pts_h.expand(b, ncam, n * npts, 4))
@@ -69,8 +128,21 @@ class DeformableAggregation(nn.Module):
         uv = cam_pts[..., :2] / depth.clamp(min=1e-5)[..., None]
         grid = torch.stack([uv[..., 0] / w_img * 2 - 1, uv[..., 1] / h_img * 2 - 1], -1)
         # Points behind (or on) the image plane must not sample anything: push them outside.
-        grid = torch.where((depth > 0.1)[..., None], grid, torch.full_like(grid, -2.0))
-        grid = grid.reshape(b * ncam, n * npts, 1, 2)
+        front = depth > 0.1
+        grid = torch.where(front[..., None], grid, torch.full_like(grid, -2.0))
+        return (grid, front) if with_front else grid
+
+    def _forward_reference(self, feature, anchor_embed, key_points, feature_maps, ego2img, image_wh):
+        b, n, _ = feature.shape
+        ncam, nlev, npts, g = self.num_cams, self.num_levels, self.num_points, self.num_groups
+        cam_embed = self._camera_embed(ego2img, image_wh)  # [B, Ncam, D]
+        query = (feature + anchor_embed)[:, :, None] + cam_embed[:, None]  # [B, N, Ncam, D]
+        weights = self.weights_fc(query).view(b, n, ncam, g, nlev, npts)
+        weights = weights.permute(0, 1, 3, 2, 4, 5).reshape(b, n, g, ncam * nlev * npts)
+        weights = weights.softmax(-1).view(b, n, g, ncam, nlev, npts)
+
+        # Project key points into every camera: [B, Ncam, N * P, 2] in [-1, 1].
+        grid = self._grid(key_points, ego2img, image_wh).reshape(b * ncam, n * npts, 1, 2)
 
         c = self.dims
         out = feature.new_zeros(b, g, c // g, n)
@@ -83,6 +155,89 @@ class DeformableAggregation(nn.Module):
             out = out + torch.einsum("bkgcnp,bkgnp->bgcn", sampled, wl)
         out = out.reshape(b, c, n).transpose(1, 2)
         return self.output_proj(out)
+
+    def _forward_fast(self, feature, anchor_embed, key_points, table, ego2img, image_wh):
+        table, level_hw = table
+        b, n, npts, _ = key_points.shape
+        ncam, nlev, g, c = self.num_cams, self.num_levels, self.num_groups, self.dims
+        cg, lp = c // g, nlev * npts
+        dev = feature.device
+        # softmax weights over (camera, level, point) per group: [B, N, G, Ncam * L * P]
+        cam_embed = self._camera_embed(ego2img, image_wh)
+        wf = self.weights_fc(feature + anchor_embed).view(b, n, g, 1, lp)
+        wc = F.linear(cam_embed, self.weights_fc.weight).view(b, ncam, g, lp).transpose(1, 2)
+        att = (wf + wc[:, None]).reshape(b, n, g, ncam * lp).softmax(-1)
+
+        grid, front = self._grid(key_points, ego2img, image_wh, with_front=True)  # [B, Ncam, N * P, 2]
+        gx, gy = grid[..., 0], grid[..., 1]
+        # a sample touches some level iff it touches the coarsest one: |g| < 1 + 1 / size
+        # (bilinear footprint with align_corners=False); a margin keeps borderline points in
+        # (their corners outside a level weigh 0 below)
+        h_min, w_min = min(h for h, _ in level_hw), min(w for _, w in level_hw)
+        mx, my = 1.0 + 1.5 / w_min, 1.0 + 1.5 / h_min
+        vis = front & (gx > -mx) & (gx < mx) & (gy > -my) & (gy < my)
+        # the visible (b, n, p, cam) in that order: the samples of each instance are adjacent
+        vis = vis.view(b, ncam, n, npts).permute(0, 2, 3, 1)
+        idx = vis.nonzero()
+        kb, kn, kp, kc = idx.unbind(1)
+        k = idx.shape[0]
+        sg = grid.reshape(-1, 2).index_select(0, (kb * ncam + kc) * (n * npts) + kn * npts + kp)
+        sgx, sgy = sg[:, 0], sg[:, 1]
+        # each sample's weights [K, G, L] straight from the flat softmax
+        base = (kb * n + kn) * (g * ncam * lp) + kc * lp + kp
+        offs = (torch.arange(g, device=dev) * (ncam * lp))[:, None] + torch.arange(nlev, device=dev)[None] * npts
+        satt = att.reshape(-1)[base[:, None, None] + offs[None]]
+
+        # bilinear corners per level, as grid_sample computes them (zero padding)
+        s_tot = sum(h * w for h, w in level_hw)
+        cam_row = (kb * ncam + kc) * s_tot
+        rows, bws, off = [], [], 0
+        for h, w in level_hw:
+            ix = (sgx + 1) * (w / 2) - 0.5
+            iy = (sgy + 1) * (h / 2) - 0.5
+            x0f, y0f = ix.floor(), iy.floor()
+            wx1, wy1 = ix - x0f, iy - y0f
+            wx0, wy0 = 1 - wx1, 1 - wy1
+            x0, y0 = x0f.long(), y0f.long()
+            xs = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)
+            ys = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
+            bw = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], 1)
+            inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+            bws.append(torch.where(inside, bw, torch.zeros_like(bw)))
+            rows.append(cam_row[:, None] + off + ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1))
+            off += h * w
+        rows = torch.stack(rows, 1)  # [K, L, 4] table rows
+        bw = torch.stack(bws, 1)  # [K, L, 4] bilinear weights (0 outside a level)
+        groups = torch.arange(g, device=dev)
+        if self._impl == "fast_gather" or torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting():
+            # ONNX: Gather the corners' rows [K, L * 4, G, C/G] -> Mul by (softmax x bilinear)
+            # weights per group -> ReduceSum over levels and corners -> ScatterND(add) into
+            # the instances
+            corners = table.index_select(0, rows.reshape(-1)).view(k, nlev * 4, g, cg)
+            wk = (satt.transpose(1, 2)[:, :, None, :] * bw[..., None]).reshape(k, nlev * 4, g, 1)
+            per_sample = (corners * wk.to(table.dtype)).sum(1).reshape(k, c)
+            out = table.new_zeros(b * n, c).index_add(0, kb * n + kn, per_sample).view(b, n, c)
+        else:
+            # one bag per (group, instance), bags in (group, b, n) order; rows of C/G channels
+            ind = rows[None] * g + groups[:, None, None, None]  # [G, K, L, 4]
+            psw = satt.transpose(0, 1)[..., None] * bw[None]  # [G, K, L, 4]
+            counts = vis.sum((2, 3)).reshape(-1)  # samples per instance
+            starts = counts.cumsum(0) - counts
+            bags = (groups[:, None] * (k * nlev * 4) + starts[None] * (nlev * 4)).reshape(-1)
+            out = F.embedding_bag(ind.reshape(-1), table.reshape(-1, cg), bags, mode="sum",
+                                  per_sample_weights=psw.reshape(-1).to(table.dtype))
+            out = out.view(g, b, n, cg).permute(1, 2, 0, 3).reshape(b, n, c)
+        return self.output_proj(out.to(feature.dtype))
+
+
+def set_deformable_impl(module: nn.Module, impl: str) -> int:
+    """Switch every :class:`DeformableAggregation` under ``module`` to ``impl``; returns how many."""
+    count = 0
+    for m in module.modules():
+        if isinstance(m, DeformableAggregation):
+            m.impl = impl
+            count += 1
+    return count
 
 
 @dataclass
@@ -176,7 +331,7 @@ class DecoderLayer(nn.Module):
         self.quality = mlp(d, d, 2, num_hidden=2) if kind.with_quality else None
 
     def forward(self, feature, anchor, anchor_embed, feature_maps, ego2img, image_wh,
-                temp_feature=None, temp_embed=None, temp_valid=None, self_mask=None):
+                temp_feature=None, temp_embed=None, temp_valid=None, self_mask=None, table=None):
         if self.temporal:
             t = self.temp_attn(feature, temp_feature, query_pos=anchor_embed, key_pos=temp_embed)
             # rows without a previous frame ignore the (zeroed) temporal instances
@@ -186,7 +341,7 @@ class DecoderLayer(nn.Module):
                                                key_mask=self_mask)
             feature = self.norm_attn(feature)
         kp = self.key_points(anchor, feature)
-        agg = self.deformable(feature, anchor_embed, kp, feature_maps, ego2img, image_wh)
+        agg = self.deformable(feature, anchor_embed, kp, feature_maps, ego2img, image_wh, table=table)
         feature = self.norm_ffn(self.ffn(torch.cat([feature, agg], -1)))
         anchor = anchor + self.reg(feature + anchor_embed)
         logits = self.cls(feature)
@@ -250,11 +405,17 @@ class SparseHead(nn.Module):
             for i in range(hc.num_layers)
         )
 
+    @property
+    def needs_table(self) -> bool:
+        """Whether some layer's deformable aggregation reads :func:`feature_table`."""
+        return any(layer.deformable.impl != "reference" for layer in self.layers)
+
     def _warp(self, anchor, prev2cur, dt):
         return warp_boxes(anchor, prev2cur, dt) if self.kind_name == "box" else warp_polylines(anchor, prev2cur)
 
-    def forward(self, feature_maps, ego2img, image_wh, bank, prev2cur, dt, valid):
-        """bank: dict(feat [B, Nt, D], anchor [B, Nt, A], conf [B, Nt]) already sanitised.
+    def forward(self, feature_maps, ego2img, image_wh, bank, prev2cur, dt, valid, table=None):
+        """bank: dict(feat [B, Nt, D], anchor [B, Nt, A], conf [B, Nt]) already sanitised;
+        ``table``: :func:`feature_table` of ``feature_maps`` (built here when not given).
 
         Returns per-layer (logits, anchor, quality) for the losses, the final instances, and the new bank.
         """
@@ -266,12 +427,15 @@ class SparseHead(nn.Module):
         temp_feature = bank["feat"]
         temp_embed = self.anchor_encoder(temp_anchor)
 
+        if table is None and self.needs_table:
+            table = feature_table(feature_maps)
         outputs = []
         slot = None
         for i, layer in enumerate(self.layers):
             embed = self.anchor_encoder(anchor)
             if i == 0:
-                feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh)
+                feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
+                                                         table=table)
                 outputs.append((logits, anchor, quality))
                 # Merge: carried instances first (if any), then the best current ones.
                 conf = logits.sigmoid().amax(-1)
@@ -286,7 +450,7 @@ class SparseHead(nn.Module):
                 slot = torch.where((ar < nt) & valid[:, None], ar, torch.full_like(ar, -1))
                 continue
             feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
-                                                     temp_feature, temp_embed, valid)
+                                                     temp_feature, temp_embed, valid, table=table)
             outputs.append((logits, anchor, quality))
 
         if len(self.layers) == 1:  # no temporal layer: order is the first layer's
@@ -328,11 +492,12 @@ class SparseHead(nn.Module):
         no_temp = torch.zeros(b, dtype=torch.bool, device=dn_valid.device)
         temp = feature.new_zeros(b, 1, feature.shape[-1])
         anchor, outputs = dn_anchor, []
+        table = feature_table(feature_maps) if self.needs_table else None
         for i, layer in enumerate(self.layers):
             embed = self.anchor_encoder(anchor)
             extra = () if i == 0 else (temp, temp, no_temp)
             feature, anchor, logits, quality = layer(feature, anchor, embed, feature_maps, ego2img, image_wh,
-                                                     *extra, self_mask=mask)
+                                                     *extra, self_mask=mask, table=table)
             outputs.append((logits, anchor, quality))
         return outputs
 
