@@ -50,3 +50,12 @@ if [ "${PAPER:-1}" != 0 ]; then
         --json "$OUT/fps_paper_head.json" --markdown "$OUT/fps_paper_head.md" \
         --plot "$OUT/fps_paper_head.png"
 fi
+
+# 5. The sequence store (memory vs a loopback Redis: needs redis-server) and Ray Serve replicas
+#    (needs the 'ray' extra: make test-ray installs it); SCALE=0 skips both.
+if [ "${SCALE:-1}" != 0 ]; then
+    "$BIN/prismad" bench state ${NOTE:+--note "$NOTE"} \
+        --json "$OUT/state_store.json" --markdown "$OUT/state_store.md"
+    "$BIN/prismad" bench scale --duration-s 30 ${NOTE:+--note "$NOTE"} \
+        --json "$OUT/ray_scale_tiny.json" --markdown "$OUT/ray_scale_tiny.md"
+fi
