@@ -44,7 +44,7 @@ class Schedule:
 
     def __init__(self, dc: DiffusionConfig):
         betas = torch.linspace(dc.beta_start ** 0.5, dc.beta_end ** 0.5, dc.train_timesteps,
-                               dtype=torch.float64) ** 2
+                               dtype=torch.float64, device="cpu") ** 2  # (also under a meta device)
         self.alphas_cumprod = torch.cumprod(1.0 - betas, 0)
         self._alpha_bar = self.alphas_cumprod.tolist()  # Python floats: constants when traced
         self.trunc_steps = dc.trunc_steps
