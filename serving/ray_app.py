@@ -59,7 +59,8 @@ def _replica_id() -> str:
 
 
 class _ReplicaHeader:
-    """ASGI middleware: ``x-prismad-replica`` on every answer."""
+    """ASGI middleware: ``x-prismad-replica`` on every answer; the app's ``x-request-id`` is
+    left to Ray's proxy, which adds the same id (it passes its own in), so it is not doubled."""
 
     def __init__(self, app, name: str):
         self.app, self.name = app, name.encode("latin-1", "replace")
@@ -70,7 +71,8 @@ class _ReplicaHeader:
 
         async def send_named(message):
             if message["type"] == "http.response.start":
-                message["headers"] = list(message.get("headers", [])) + [
+                message["headers"] = [(k, v) for k, v in message.get("headers", [])
+                                      if k.lower() != b"x-request-id"] + [
                     (b"x-prismad-replica", self.name)]
             await send(message)
 
