@@ -442,9 +442,10 @@ end
 return existed
 """
 
-# KEYS: index ; ARGV: none
+# KEYS: index ; ARGV: 'members' or 'count'
 _LUA_COUNT = _LUA_COMMON + """
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', now_ms())
+if ARGV[1] == 'count' then return redis.call('ZCARD', KEYS[1]) end
 return redis.call('ZRANGE', KEYS[1], 0, -1)
 """
 
@@ -612,12 +613,12 @@ class RedisSequenceStore(SequenceStore):
 
     def live_count(self, owner, local_keys):
         _, k = self._keys((owner, ""))
-        stored = self._call("count", self._count, keys=[k["owner"]], args=[])
+        stored = self._call("count", self._count, keys=[k["owner"]], args=["members"])
         stored = {m.decode() if isinstance(m, bytes) else m for m in stored}
         return len(stored | {seq_hash(x) for x in local_keys if x[0] == owner})
 
     def count(self):
-        return len(self._call("count", self._count, keys=[f"{self.prefix}all"], args=[]))
+        return int(self._call("count", self._count, keys=[f"{self.prefix}all"], args=["count"]))
 
     def ping(self):
         try:

@@ -27,7 +27,7 @@ from serving.engine import Engine, EngineOptions, FrameRequest
 from serving.errors import StaleFrame, TooManySequences
 from serving.state_store import (MemorySequenceStore, RedisSequenceStore, model_version,
                                  pack_arrays, seq_hash, unpack_arrays)
-from tests.redis_helpers import redis_server  # noqa: F401 - the fixture
+from tests.redis_helpers import redis_server  # noqa: F401,F811 - the fixture
 from tests.serving_helpers import encoded_frame, multipart_files, plan_direct, reference_inputs
 from tests.test_serving_engine import RecordingPlanner, assert_same, frames, run_alone
 
