@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import platform
 from pathlib import Path
@@ -44,6 +45,57 @@ from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_sp
 
 from export.onnx_export import (EXTRA_OUTPUTS, META_PREFIX, graph_digest, metadata_digest,
                                 read_metadata)
+
+log = logging.getLogger("prismad.onnx")
+
+# short names for ``providers`` (``--providers`` of serve and bench)
+PROVIDER_NAMES = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "trt": "TensorrtExecutionProvider",
+}
+# ``providers=None`` / "auto": CUDA when this onnxruntime has it (onnxruntime-gpu), else the
+# CPU. TensorRT only when asked for: it builds an engine per input shape at first use, and
+# ONNX Runtime runs the nodes TensorRT cannot take (NonZero, the experts' If) on CUDA anyway.
+AUTO_PROVIDERS = ("CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+def choose_providers(requested=None, available=None) -> list[str]:
+    """The execution providers to ask ONNX Runtime for, in order: ``requested`` (names or
+    short names, a list or a comma string; None or "auto": :data:`AUTO_PROVIDERS`) that this
+    onnxruntime has, then the CPU. A requested provider it lacks is logged (one warning line
+    naming what is available) and skipped: the model still runs, on what is left."""
+    if available is None:
+        import onnxruntime as ort
+
+        available = ort.get_available_providers()
+    if requested is None or requested == "auto" or requested == ["auto"]:
+        wanted, explicit = list(AUTO_PROVIDERS), False
+    else:
+        items = requested.split(",") if isinstance(requested, str) else list(requested)
+        wanted, explicit = [], True
+        for item in items:
+            item = str(item).strip()
+            if item:
+                wanted.append(PROVIDER_NAMES.get(item.lower(), item))
+    chosen = [p for p in dict.fromkeys(wanted) if p in available]
+    missing = [p for p in dict.fromkeys(wanted) if p not in available]
+    if "CPUExecutionProvider" not in chosen:
+        chosen.append("CPUExecutionProvider")
+    if missing and explicit:
+        log.warning("onnxruntime %s has no %s (available: %s): running on %s",
+                    _ort_version(), ", ".join(missing), ", ".join(available), chosen[0])
+    return chosen
+
+
+def _ort_version() -> str:
+    try:
+        import onnxruntime as ort
+
+        return ort.__version__
+    except ImportError:  # pragma: no cover
+        return "?"
 
 
 def available_cpus() -> int:
@@ -101,11 +153,16 @@ class OrtPlanner:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin_wait else "0")
         so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-        self.providers = providers or ["CPUExecutionProvider"]
+        # what was asked for (None: CUDA when available, else the CPU), what the session got
+        self.providers_requested = providers
+        self.providers = choose_providers(providers)
 
         self.cache_path = None
         self.cache_hit = False
         source: bytes | str = data
+        # the optimised-graph cache holds CPU kernels' layouts: CPU sessions only
+        if self.providers != ["CPUExecutionProvider"]:
+            cache = False
         if cache:
             folder = Path(cache_dir) if cache_dir else self.path.parent
             self.cache_path = folder / (f"{self.path.stem}.opt-ort{ort.__version__}-{cpu_key()}-"
@@ -132,6 +189,12 @@ class OrtPlanner:
             raise ValueError(f"{self.path}: ONNX Runtime cannot load the model: {exc}") from exc
         if not self.cache_hit and self.cache_path is not None and tmp is not None and tmp.is_file():
             _publish_cache(tmp, self.cache_path)
+        # the provider that runs the graph (ONNX Runtime drops what it cannot create)
+        self.session_providers = list(self.session.get_providers())
+        self.execution_provider = self.session_providers[0] if self.session_providers else "?"
+        if self.execution_provider != self.providers[0]:
+            log.warning("%s: %s could not start; running on %s", self.path.name, self.providers[0],
+                        self.execution_provider)
         self._check_session()
         self._state_names = [s.name for s in state_specs(self.cfg)]
         self._output_names = [o.name for o in self.session.get_outputs()]

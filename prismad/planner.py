@@ -20,17 +20,28 @@ class TorchPlanner:
     backend = "torch"
 
     def __init__(self, model, execution: str = "sparse", device: str = "cpu", threads: int | None = None,
-                 model_id: str | None = None):
+                 model_id: str | None = None, compile: bool = False, precision: str = "fp32"):
+        """``device``: cpu, cuda[:N] or auto (CUDA when available); ``compile``: the forward
+        pass through ``torch.compile`` (compiled at the first calls of each batch size);
+        ``precision`` ``"bf16"``: under ``torch.autocast`` (float outputs come back as fp32)."""
+        from prismad.devices import autocast, resolve_device
+
         if execution not in ("sparse", "dense"):
             raise ValueError("execution must be 'sparse' or 'dense'")
         if threads:
             torch.set_num_threads(threads)
-        self.model = model.to(device).eval()
+        self.device = resolve_device(str(device))
+        self.model = model.to(self.device).eval()
         self.cfg: ModelConfig = model.cfg
         self.execution = execution
-        self.device = torch.device(device)
         self.model_id = model_id or f"prismad-{self.cfg.name}"
         self.expert_names = EXPERT_NAMES
+        self.precision = precision
+        self._autocast = lambda: autocast(self.device, precision)
+        self.compiled = bool(compile)
+        self._forward = torch.compile(self.model) if compile else self.model
+        # what /v1/model reports as running the model
+        self.execution_provider = f"torch-{self.device.type}" + ("-compile" if compile else "")
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs) -> "TorchPlanner":
@@ -53,7 +64,9 @@ class TorchPlanner:
         dev = self.device
         t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
         t_state = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
-        with torch.inference_mode():
-            out, new_state, _ = self.model(t_in, t_state, execution=self.execution)
-        return ({k: v.cpu().numpy() for k, v in out.items()},
-                {k: v.cpu().numpy() for k, v in new_state.items()})
+        with torch.inference_mode(), self._autocast():
+            out, new_state, _ = self._forward(t_in, t_state, execution=self.execution)
+
+        def host(v):
+            return (v.float() if v.is_floating_point() and v.dtype != torch.float32 else v).cpu().numpy()
+        return ({k: host(v) for k, v in out.items()}, {k: host(v) for k, v in new_state.items()})

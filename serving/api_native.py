@@ -247,4 +247,5 @@ async def model_metadata(request: Request, _: str = Depends(authenticate)) -> Mo
                          cameras=list(CAMERA_NAMES), image_height=cfg.image_height,
                          image_width=cfg.image_width, experts=list(engine.expert_names),
                          default_top_k=cfg.default_top_k, use_ego_status=cfg.use_ego_status,
-                         commands=list(COMMANDS), max_batch_size=service.config.max_batch_size)
+                         commands=list(COMMANDS), max_batch_size=service.config.max_batch_size,
+                         execution_provider=getattr(engine.planners[0], "execution_provider", None))

@@ -26,6 +26,13 @@ class ServingConfig:
     model: str = _opt("", "checkpoint directory (torch) or .onnx file (onnx)")
     backend: str = _opt("auto", "onnx, torch, or auto (onnx for a .onnx file or a directory "
                         "holding model.onnx, else torch)", ("auto", "onnx", "torch"))
+    device: str = _opt("auto", "torch backend: cpu, cuda or cuda:N (auto: cuda when available)")
+    compile: bool = _opt(False, "torch backend: run the model through torch.compile (compiled "
+                         "at the warm-up batch sizes)")
+    providers: str = _opt("auto", "onnx backend: comma list of ONNX Runtime execution providers "
+                          "(cpu, cuda, tensorrt or full names); auto: cuda when this onnxruntime "
+                          "has it, else cpu; an unavailable one is logged and skipped; "
+                          "/v1/model names the one that runs")
     instances: int = _opt(1, "model instances, each with its own batcher worker; sequences "
                           "are pinned to an instance by id")
     threads: int = _opt(0, "thread budget shared by the model instances and the decode pool "

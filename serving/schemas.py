@@ -210,3 +210,6 @@ class ModelMetadata(BaseModel):
     use_ego_status: bool
     commands: list[str]
     max_batch_size: int
+    # what runs the model: torch-cpu / torch-cuda (-compile), or the ONNX Runtime execution
+    # provider (CPUExecutionProvider, CUDAExecutionProvider, ...)
+    execution_provider: str | None = None

@@ -42,7 +42,8 @@ def load_planners(config: ServingConfig) -> list:
             raise ValueError(f"the onnx backend is not available ({exc}); "
                              "use --backend torch with a checkpoint directory") from None
         onnx = path / "model.onnx" if path.is_dir() else path
-        return [OrtPlanner(str(onnx), threads=threads) for _ in range(config.instances)]
+        return [OrtPlanner(str(onnx), threads=threads, providers=config.providers)
+                for _ in range(config.instances)]
     if path.suffix == ".onnx":
         raise ValueError(f"{path}: an .onnx file needs --backend onnx")
     from prismad.checkpoint import DIGEST, verify_weights
@@ -52,7 +53,8 @@ def load_planners(config: ServingConfig) -> list:
     if not path.is_dir() or (path / "model.safetensors").is_file():
         digest, verified = verify_weights(path)  # a mismatch: ValueError, one line
     # loaded before the warning, so an unreadable file fails in one line with nothing before it
-    planners = [TorchPlanner.from_checkpoint(path, threads=threads) for _ in range(config.instances)]
+    planners = [TorchPlanner.from_checkpoint(path, threads=threads, device=config.device,
+                                             compile=config.compile) for _ in range(config.instances)]
     if not verified:
         log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "
                     "save the checkpoint again to add one", path, DIGEST, digest[:12])

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from prismad.config import EXPERT_NAMES
+from prismad.devices import add_device_arguments
 
 
 def _markdown_table(title: str, header: list[str], rows: list[list]) -> str:
@@ -33,8 +34,11 @@ def evaluate(args) -> dict:
     from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, perception_quality,
                                        routing_summary, score_all_subsets)
 
+    from prismad.devices import resolve_device
+
     untrained_router = bool(getattr(args, "allow_untrained_router", False))
-    model = load_model(args.checkpoint, stages=(2, 3) if untrained_router else (3,))
+    args.device = str(resolve_device(getattr(args, "device", None)))  # auto: CUDA when available
+    model = load_model(args.checkpoint, args.device, stages=(2, 3) if untrained_router else (3,))
     cfg = model.cfg
     model.fusion = args.fusion
     data = open_split(args.data, args.split, cfg, args.num_scenes)
@@ -64,7 +68,7 @@ def evaluate(args) -> dict:
         result["blind"] = score_all_subsets(blind_plans(blind, gt["command"], gt["ego_status"]), gt)
         stage1 = Path(args.stage1) if args.stage1 else Path(args.checkpoint).parent / "stage1"
         if (stage1 / "model.safetensors").is_file():
-            base = load_model(stage1, stages=(1,))  # its single base planner (model.stage 1)
+            base = load_model(stage1, args.device, stages=(1,))  # its single base planner (model.stage 1)
             rec1 = collect(base, data, max_scenes=args.max_scenes)
             result["stage1_single_planner"] = score_all_subsets(rec1["plan"], gt)
     if args.ablations:
@@ -99,7 +103,7 @@ def ablations(model, data, gt, args, params) -> dict:
     if args.gating_checkpoint:  # a separate stage-3 training without router noise
         from prismad.checkpoint import load_model
 
-        gating = load_model(args.gating_checkpoint)
+        gating = load_model(args.gating_checkpoint, getattr(args, "device", "cpu"))
         rec = collect(gating, data, top_k=3, max_scenes=args.max_scenes, progress=False)
         out["fusion"].append({"fusion": "gating (trained without noise)", **score(rec["plan"], gt)})
     for k in (1, 2, 3):
@@ -115,6 +119,7 @@ def plots(model, data, rec, gt, args) -> list[str]:
     import torch
 
     from prismad.eval.plots import bev_figure
+    from prismad.devices import to_device
     from prismad.train.trainer import collate, model_inputs
 
     out_dir = Path(args.plot)
@@ -135,12 +140,12 @@ def plots(model, data, rec, gt, args) -> list[str]:
         with torch.no_grad():
             for f in range(frame + 1):
                 item = data[scene * fps + f]
-                batch = collate([item])
+                batch = to_device(collate([item]), model.plan_anchors.device)
                 inputs = model_inputs(batch, args.top_k)
-                state["valid"] = torch.tensor([f > 0])
+                state["valid"] = torch.tensor([f > 0], device=model.plan_anchors.device)
                 out, state, _ = model(inputs, state)
         frame_np = data.targets(frame_idx)
-        outputs = {k: v[0].numpy() for k, v in out.items()}
+        outputs = {k: v[0].cpu().numpy() for k, v in out.items()}
         cmd = ["right", "left", "straight"][int(frame_np["command"])]
         title = f"{name}: scene {scene} frame {frame}, command {cmd}"
         paths.append(str(bev_figure(frame_np, outputs, out_dir / f"bev_{name}_{scene}_{frame}.png", title)))
@@ -222,6 +227,7 @@ def register(sub) -> None:
         "blind planner (command + ego status MLP) and the stage-1 single planner; --ablations "
         "the paper's expert / fusion / top-K tables.")
     p.add_argument("--checkpoint", required=True, help="checkpoint directory (stage 3)")
+    add_device_arguments(p, precision=False)
     p.add_argument("--allow-untrained-router", action="store_true",
                    help="accept a stage-2 checkpoint, evaluated as the mixture with its never-trained "
                    "router (the JSON and the tables say so); otherwise only stage 3 is accepted")

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from prismad.config import get_config
+from prismad.devices import add_device_arguments
 
 # The tiny preset's schedule (the values the shipped checkpoint was trained with).
 TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 1, 1), "lanes": 32}
@@ -73,7 +74,8 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
             cfg = init_cfg
         else:  # another plan decoder on this checkpoint's perception (e.g. a diffusion planner)
             check_same_perception(cfg, init_cfg, init)
-    trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size)
+    trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size,
+                          device=getattr(args, "device_resolved", None), precision=args.precision)
     if args.val_scenes:
         val_set = open_split(args.data, "val", cfg, args.val_scenes)
         trainer.val_fn = head_val_callback(trainer.model, val_set)
@@ -85,9 +87,16 @@ def _run(args) -> int:
     from prismad.commands.data_access import open_split, val_callback
     from prismad.train.trainer import StageConfig, Trainer, init_distributed
 
+    from prismad.devices import resolve_device
+
     cfg = get_config(args.config)
     if args.threads:
         torch.set_num_threads(args.threads)
+    try:
+        device = resolve_device(args.device)  # auto: CUDA when available
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    args.device_resolved = device
     if args.stage not in ("1", "2", "3", "all"):
         raise UserError("--stage must be 1, 2, 3 or all")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
@@ -96,7 +105,7 @@ def _run(args) -> int:
     defaults = TINY_DEFAULTS if cfg.name in ("tiny", "xs") else {"lr": 1e-4, "epochs": (24, 24, 5)}
     lr = args.lr if args.lr is not None else defaults["lr"]
     lanes = args.lanes or defaults.get("lanes", 8)
-    distributed = init_distributed()
+    distributed = init_distributed(device)  # NCCL on CUDA, gloo on the CPU
     out = Path(args.out)
     train_set = open_split(args.data, "train", cfg, args.num_scenes)
     # (with --freeze-perception, validation runs on cached val perception instead: _head_trainer)
@@ -120,7 +129,8 @@ def _run(args) -> int:
         else:
             # stage 1 from --init: the weights that fit this config (e.g. another config's
             # perception, without its ego-status layers), and that checkpoint's anchors
-            trainer = Trainer(cfg, train_set, out, sc, init_from=init, val_fn=val_fn)
+            trainer = Trainer(cfg, train_set, out, sc, init_from=init, val_fn=val_fn, device=device,
+                              precision=args.precision)
         resumed = args.resume and trainer.try_resume()
         if stage == 1 and not resumed and init is None:
             report["anchors"] = compute_anchors(trainer.model, train_set)
@@ -166,6 +176,7 @@ def register(sub) -> None:
     p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
     p.add_argument("--threads", type=int, help="intra-op threads (default: torch's choice)")
+    add_device_arguments(p)
     p.add_argument("--resume", action="store_true", help="continue from OUT/stageN/train_state.pt")
     p.add_argument("--no-perception-aux", action="store_true",
                    help="stages 1-2 with perception: no query denoising and no dense image supervision "

@@ -38,12 +38,15 @@ def run_sequences(model, dataset, top_k: int = 3, expert_mask=(True, True, True)
     Yields ``(slots, batch, state, out, aux)`` per step; ``state`` is what the step read."""
     schedule = lane_schedule(dataset.scene_frames if scenes is None else scenes, lanes, seed=0, epoch=0,
                              shuffle=False)
-    carried = model.initial_state(lanes)
+    from prismad.devices import to_device
+
+    carried = model.initial_state(lanes)  # on the model's device, as every batch below
+    dev = model.plan_anchors.device
     for slots in tqdm(schedule, desc=desc, disable=not progress, dynamic_ncols=True, leave=False):
-        lane_idx = torch.tensor([s.lane for s in slots])
-        batch = collate([dataset[s.index] for s in slots])
+        lane_idx = torch.tensor([s.lane for s in slots], device=dev)
+        batch = to_device(collate([dataset[s.index] for s in slots]), dev)
         st = {k: v[lane_idx] for k, v in carried.items()}
-        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots])
+        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots], device=dev)
         out, new_state, aux = model(model_inputs(batch, top_k, expert_mask), st, execution=execution)
         for k, v in new_state.items():
             carried[k][lane_idx] = v
@@ -68,7 +71,7 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
             instances.extend(_instances(aux, len(slots)))
         rec["index"].append(np.array([s.index for s in slots]))
         for k in ("plan", "route_motion", "route_plan", "expert_active"):
-            rec[k].append(out[k].numpy())
+            rec[k].append(out[k].cpu().numpy())
     result = {k: np.concatenate(v) for k, v in rec.items()}
     order = np.argsort(result["index"], kind="stable")
     result = {k: v[order] for k, v in result.items()}
@@ -84,6 +87,7 @@ def _instances(aux: dict, b: int) -> list[dict]:
     d_xy, d_lab, d_conf = det["anchor"][..., :2], det["logits"].argmax(-1), det["conf"]
     m_pts = map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2)
     m_lab, m_conf = map_["logits"].argmax(-1), map_["conf"]
+    d_xy, d_lab, d_conf, m_pts, m_lab, m_conf = (t.cpu() for t in (d_xy, d_lab, d_conf, m_pts, m_lab, m_conf))
     return [{"det_xy": d_xy[i].numpy(), "det_label": d_lab[i].numpy(), "det_score": d_conf[i].numpy(),
              "map_pts": m_pts[i].numpy(), "map_label": m_lab[i].numpy(), "map_score": m_conf[i].numpy()}
             for i in range(b)]

@@ -52,7 +52,7 @@ def collect_expert_tokens(model, dataset, max_scenes: int | None = None, progres
             if len(experts) != len(EXPERT_NAMES) or any(e is None for e in experts):
                 raise ValueError("the t-SNE needs the three experts' tokens: a stage-2 or "
                                  "stage-3 model")
-            tokens.append(torch.stack([e["ego_feat"] for e in experts]).float().numpy())
+            tokens.append(torch.stack([e["ego_feat"] for e in experts]).float().cpu().numpy())
             index.extend(s.index for s in slots)
     tokens = np.concatenate(tokens, 1)
     order = np.argsort(index, kind="stable")

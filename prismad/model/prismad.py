@@ -193,7 +193,8 @@ class PrismAD(nn.Module):
             w_motion = w_plan = torch.full(expert_mask.shape, 1.0 / 3, device=expert_mask.device)
         else:  # stage 1: the single base planner stands in the interaction expert's place
             logits = None
-            active_m = active_p = torch.zeros_like(expert_mask) | torch.tensor([True, False, False])
+            active_m = active_p = torch.zeros_like(expert_mask) | torch.tensor([True, False, False],
+                                                                               device=expert_mask.device)
             w_motion = w_plan = active_m.float()
         executed = active_m | active_p
 

@@ -49,6 +49,8 @@ def check_routing_inputs(top_k: torch.Tensor, expert_mask: torch.Tensor) -> None
         raise ValueError("top_k must be [B] and expert_mask [B, 3]")
     if top_k.shape[0] != expert_mask.shape[0]:
         raise ValueError("top_k and expert_mask must have the same batch size")
+    if top_k.device.type == "meta" or expert_mask.device.type == "meta":
+        return  # shapes only: meta tensors have no values (the meta-device tests)
     bad_k = (top_k < 1) | (top_k > 3)
     if bool(bad_k.any()):
         row = int(bad_k.nonzero()[0, 0])

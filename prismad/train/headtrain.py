@@ -64,6 +64,7 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
         _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], labels)
         rec = {**perception_record(aux, sanitize_state(st, st["valid"])), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
+        rec = {k: v.cpu() for k, v in rec.items()}  # the cache lives on the host
         for k, v in rec.items():
             if k not in store:
                 store[k] = torch.zeros((n, *v.shape[1:]), dtype=v.dtype)
@@ -98,8 +99,9 @@ def load_or_build_cache(model, dataset, cache_root: str | Path | None = None, la
 def head_forward(model, frames: dict, top_k: int, execution: str = "sparse"):
     """The planning step (``PrismAD.plan_step``) on a batch of cached frames, every expert allowed."""
     b = frames["command"].shape[0]
-    top = torch.full((b,), int(top_k), dtype=torch.long)
-    mask = torch.ones((b, 3), dtype=torch.bool)
+    dev = frames["command"].device
+    top = torch.full((b,), int(top_k), dtype=torch.long, device=dev)
+    mask = torch.ones((b, 3), dtype=torch.bool, device=dev)
     return plan_step_from(model, frames, frames["command"], frames["ego_status"], top, mask, execution)
 
 
@@ -118,10 +120,10 @@ def head_plans(model, cache: dict, top_k: int = 3, batch_size: int = 256) -> np.
     n = len(cache["command"])
     plans = []
     for start in range(0, n, batch_size):
-        frames = {k: v[start:start + batch_size] for k, v in cache.items()}
+        frames = {k: v[start:start + batch_size].to(model.plan_anchors.device) for k, v in cache.items()}
         step = head_forward(model, frames, top_k)
         plan, _, _ = select_command(step["fused"]["plan"], step["fused"]["plan_prob"], frames["command"])
-        plans.append(plan.numpy())
+        plans.append(plan.cpu().numpy())
     model.train(was_training)
     return np.concatenate(plans)
 
@@ -157,7 +159,7 @@ class HeadTrainer(Trainer):
 
     def train_step(self, rows) -> dict:
         index = torch.as_tensor(rows)
-        frames = {k: v[index] for k, v in self.cache.items()}
+        frames = {k: v[index].to(self.device, non_blocking=True) for k, v in self.cache.items()}
         self.model.train()
         for module in self.model.perception_modules():
             module.eval()

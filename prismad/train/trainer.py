@@ -73,13 +73,25 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def init_distributed() -> bool:
-    """Join a ``torchrun`` process group when launched by it (gloo on CPU, NCCL on GPU)."""
+def init_distributed(device=None) -> bool:
+    """Join a ``torchrun`` process group when launched by it: NCCL when training on CUDA (each
+    process on the GPU ``LOCAL_RANK``), gloo on the CPU. ``device``: what the model trains on
+    (default: the CPU)."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
         return dist.is_initialized()
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend=backend)
+    cuda = device is not None and torch.device(device).type == "cuda"
+    if cuda:
+        torch.cuda.set_device(local_device(device))
+    dist.init_process_group(backend="nccl" if cuda else "gloo")
     return True
+
+
+def local_device(device=None) -> torch.device:
+    """The device of this process: under ``torchrun`` on CUDA, ``cuda:LOCAL_RANK``."""
+    dev = torch.device(device or "cpu")
+    if dev.type == "cuda" and dev.index is None and "LOCAL_RANK" in os.environ:
+        return torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    return dev
 
 
 def collate(items: list[dict]) -> dict:
@@ -98,9 +110,10 @@ def model_inputs(batch: dict, top_k: int, expert_mask=(True, True, True)) -> dic
     from prismad.data.dataset import INPUT_KEYS
 
     b = batch["images"].shape[0]
+    dev = batch["images"].device  # routing inputs on the batch's device
     inputs = {k: batch[k] for k in INPUT_KEYS}
-    inputs["top_k"] = torch.full((b,), int(top_k), dtype=torch.long)
-    inputs["expert_mask"] = torch.tensor([list(expert_mask)] * b, dtype=torch.bool)
+    inputs["top_k"] = torch.full((b,), int(top_k), dtype=torch.long, device=dev)
+    inputs["expert_mask"] = torch.tensor([list(expert_mask)] * b, dtype=torch.bool, device=dev)
     return inputs
 
 
@@ -170,16 +183,27 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
 
 
 class Trainer:
+    """``device``: where the model, its batches and the lane states live (default: the CPU;
+    under ``torchrun`` on CUDA each process takes ``cuda:LOCAL_RANK``); ``precision``
+    ``"bf16"``: the forward pass and the losses under ``torch.autocast`` (fp32 weights and
+    optimiser)."""
+
     def __init__(self, model_cfg: ModelConfig, train_set, out_dir: str | Path, sc: StageConfig,
-                 init_from: str | Path | None = None, val_fn=None, progress: bool = True):
+                 init_from: str | Path | None = None, val_fn=None, progress: bool = True,
+                 device=None, precision: str = "fp32"):
+        from prismad.devices import autocast
+
         self.sc = sc
         self.data = train_set
         self.out = Path(out_dir) / f"stage{sc.stage}"
         self.rank, self.world = _dist_info()
         self.progress = progress and self.rank == 0
         self.val_fn = val_fn
+        self.device = local_device(device)
+        self.precision = precision
+        autocast(self.device, precision)  # checks the name
         torch.manual_seed(sc.seed)
-        self.model = self._build_model(model_cfg, init_from)
+        self.model = self._build_model(model_cfg, init_from).to(self.device)
         self.model.set_stage(sc.stage)
         if sc.freeze_perception:
             for module in self.model.perception_modules():
@@ -191,15 +215,19 @@ class Trainer:
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         # training-only perception supervision: its head is saved with the optimiser state
         self.dense_head = None
-        self.aux_gen = torch.Generator().manual_seed(sc.seed + 1)
+        # (on the device: the denoising queries are drawn there)
+        gen_device = self.device if self.device.type != "meta" else "cpu"
+        self.aux_gen = torch.Generator(device=gen_device).manual_seed(sc.seed + 1)
         if sc.stage in (1, 2) and sc.perception_aux and not sc.freeze_perception:
-            self.dense_head = DenseAuxHead(model_cfg)
+            self.dense_head = DenseAuxHead(model_cfg).to(self.device)
             self.params += list(self.dense_head.parameters())
         self.optimizer = torch.optim.AdamW(self.params, lr=sc.lr, weight_decay=sc.weight_decay)
         self.ddp = None
         if self.world > 1:
             # a batch without GT boxes leaves some branches without gradient
-            self.ddp = torch.nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
+                                                                 find_unused_parameters=True)
         self.step = 0
         self.epoch = 0
         self.pos = 0  # step within the epoch
@@ -256,12 +284,15 @@ class Trainer:
 
         self.model.load_state_dict(load_state_dict(self.out), strict=True)
         state = torch.load(path, map_location="cpu", weights_only=True)
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])  # (moves its tensors to the params')
         self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
         torch.set_rng_state(state["rng"])
-        self.lane_state = state["lane_state"]
+        self.lane_state = {k: v.to(self.device) for k, v in state["lane_state"].items()}
         if "aux_gen" in state:
-            self.aux_gen.set_state(state["aux_gen"])
+            try:
+                self.aux_gen.set_state(state["aux_gen"])
+            except RuntimeError:  # saved on another device kind: the stream restarts from the seed
+                pass
         if self.dense_head is not None and "dense_head" in state:
             self.dense_head.load_state_dict(state["dense_head"])
         return True
@@ -282,21 +313,26 @@ class Trainer:
         return len(self.epoch_schedule(0))
 
     def train_step(self, slots) -> dict:
-        lanes = torch.tensor([s.lane for s in slots])
-        batch = collate([self.data[s.index] for s in slots])
+        from prismad.devices import autocast, to_device
+
+        dev = self.device
+        lanes = torch.tensor([s.lane for s in slots], device=dev)
+        batch = to_device(collate([self.data[s.index] for s in slots]), dev)
         state = {k: v[lanes] for k, v in self.lane_state.items()}
-        state["valid"] = state["valid"] & ~torch.tensor([s.first for s in slots])
+        state["valid"] = state["valid"] & ~torch.tensor([s.first for s in slots], device=dev)
         inputs = model_inputs(batch, self.sc.train_top_k if self.sc.stage == 3 else 3)
         self.model.train()
         fwd = self.ddp if self.ddp is not None else self.model
-        out, new_state, aux = fwd(inputs, state)
         aux_on = self.sc.perception_aux and not self.sc.freeze_perception
         if self.dense_head is not None:
             self.dense_head.train()
-        logs = self.optimise(stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
-                                          denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen))
+        with autocast(dev, self.precision):
+            out, new_state, aux = fwd(inputs, state)
+            terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
+                                 denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen)
+        logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
-            self.lane_state[k][lanes] = v.detach()
+            self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
         return logs
 
     def optimise(self, terms: dict) -> dict:
