@@ -690,6 +690,9 @@ def test_client_gone_mid_upload_is_499_without_traceback(srv, normal_answer, cap
     _, http, port = srv
     before = metric(http, "prismad_client_disconnects_total", route="/v1/plan")
     caplog.set_level(logging.INFO)
+    # the access log at INFO even when an earlier in-process closed-loop run quieted the
+    # service loggers (prismad closed-loop sets prismad.serving to WARNING)
+    caplog.set_level(logging.INFO, logger="prismad.serving")
     for _ in range(5):
         s = open_socket(port)
         s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
@@ -715,6 +718,9 @@ def test_client_gone_while_queued_drops_its_frame(ckpt, planner, caplog):
     rec = RecordingPlanner(planner)
     app = create_app(fault_config(ckpt, max_batch_size=1), planners=[rec])
     caplog.set_level(logging.INFO)
+    # the access log at INFO even when an earlier in-process closed-loop run quieted the
+    # service loggers (prismad closed-loop sets prismad.serving to WARNING)
+    caplog.set_level(logging.INFO, logger="prismad.serving")
     with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as http:
         engine = app.state.service.engine
         assert app.state.service.wait_ready(60)
@@ -753,6 +759,9 @@ def test_client_gone_while_queued_drops_its_frame(ckpt, planner, caplog):
 # -- logs --------------------------------------------------------------------------------------
 def test_log_fields_cannot_forge_a_line(srv, caplog):
     caplog.set_level(logging.INFO)
+    # the access log at INFO even when an earlier in-process closed-loop run quieted the
+    # service loggers (prismad closed-loop sets prismad.serving to WARNING)
+    caplog.set_level(logging.INFO, logger="prismad.serving")
     forged = "x\nrid=forged POST /v1/plan 200 1.0ms key=admin"
     r = post_v1(srv[1], NORMAL, {"command": 2, "sequence_id": forged, "timestamp_us": 0})
     assert r.status_code == 200
