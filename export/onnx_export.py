@@ -310,6 +310,13 @@ def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: b
                         optimize=optimize, verbose=False)
                     proto = program.model_proto
                 else:
+                    # TorchScript traces the fast aggregation's data-dependent sample count as a
+                    # constant: the legacy graph takes the reference aggregation (same values)
+                    from prismad.model.perception import DeformableAggregation
+
+                    for m in model.modules():
+                        if isinstance(m, DeformableAggregation):
+                            m.impl = "reference"
                     buf = io.BytesIO()
                     axes = {n: {0: "B"} for n in names_in + names_out[:-1]}
                     torch.onnx.export(wrapper, args, buf, dynamo=False, input_names=names_in,
