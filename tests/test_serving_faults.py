@@ -542,7 +542,10 @@ def test_admission_503_before_decode_and_everyone_admitted_answered(ckpt, planne
         with ThreadPoolExecutor(3) as pool:
             held = [pool.submit(post_v1, http, NORMAL, {"command": 2}) for _ in range(3)]
             t0 = time.time()
-            while service.in_flight < 3 and time.time() - t0 < 10:
+            # admitted before their bodies are read: wait until all three are decoded too
+            # (one in the model, two queued), or a late decode moves the sum below
+            while ((service.in_flight < 3 or service.engine.queue_depth < 2)
+                   and time.time() - t0 < 30):
                 time.sleep(0.01)
             decoded = service.metrics.decode_seconds._sum.get()
             r = post_v1(http, NORMAL, {"command": 2})
@@ -722,8 +725,8 @@ def test_client_gone_while_queued_drops_its_frame(ckpt, planner, caplog):
     # service loggers (prismad closed-loop sets prismad.serving to WARNING)
     caplog.set_level(logging.INFO, logger="prismad.serving")
     with live_server(app) as url, httpx.Client(base_url=url, timeout=30) as http:
-        engine = app.state.service.engine
         assert app.state.service.wait_ready(60)
+        engine = app.state.service.engine  # set once loaded
         rec.gate, rec.entered = gate, threading.Event()
         rec.batch_sizes.clear()
         with ThreadPoolExecutor(1) as pool:
