@@ -62,7 +62,7 @@ def check_same_perception(cfg, init_cfg, init) -> None:
 def _head_trainer(args, cfg, train_set, out, sc, init):
     """A trainer over cached perception outputs, with validation on cached val perception."""
     from prismad.checkpoint import load_state_dict, read_config
-    from prismad.cli import UserError
+    from prismad.errors import UserError
     from prismad.commands.data_access import open_split
     from prismad.train.headtrain import HeadTrainer, head_val_callback
 
@@ -83,7 +83,7 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
 
 
 def _run(args) -> int:
-    from prismad.cli import UserError, write_json
+    from prismad.errors import UserError, write_json
     from prismad.commands.data_access import open_split, val_callback
     from prismad.train.trainer import StageConfig, Trainer, init_distributed
 

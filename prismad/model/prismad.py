@@ -1,7 +1,7 @@
 """PrismAD: sparse perception -> semantic partition -> three planning experts -> router -> fusion.
 
-``PrismAD.forward(inputs, state)`` is a pure function of the DESIGN §4 inputs and temporal
-state; it returns the DESIGN §4 outputs, the new state and auxiliary tensors for training.
+``PrismAD.forward(inputs, state)`` is a pure function of the docs/ARCHITECTURE.md §4 inputs and temporal
+state; it returns the docs/ARCHITECTURE.md §4 outputs, the new state and auxiliary tensors for training.
 """
 
 from __future__ import annotations

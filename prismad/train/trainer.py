@@ -106,7 +106,7 @@ def collate(items: list[dict]) -> dict:
 
 
 def model_inputs(batch: dict, top_k: int, expert_mask=(True, True, True)) -> dict:
-    """The model's DESIGN §4 inputs from a collated dataset batch, with routing for every row."""
+    """The model's docs/ARCHITECTURE.md §4 inputs from a collated dataset batch, with routing for every row."""
     from prismad.data.dataset import INPUT_KEYS
 
     b = batch["images"].shape[0]
