@@ -20,7 +20,7 @@ def _write(path, text: str) -> None:
 
 def _fps(args) -> int:
     from benchmarks.common import parse_choice_list, parse_int_list
-    from benchmarks.fps import BACKENDS, EXECUTIONS, fps_markdown, fps_plot, rederive, run_fps
+    from benchmarks.fps import EXECUTIONS, fps_markdown, fps_plot, parse_backends, rederive, run_fps
     from prismad.errors import write_json
 
     if args.from_json:  # re-render a saved report (figures recomputed from its raw calls)
@@ -34,7 +34,7 @@ def _fps(args) -> int:
         return 0
     report = run_fps(
         config=args.config, checkpoint=args.checkpoint,
-        backends=tuple(parse_choice_list(args.backend, "--backend", BACKENDS)),
+        backends=tuple(parse_backends(args.backend)),
         executions=tuple(parse_choice_list(args.execution, "--execution", EXECUTIONS)),
         top_ks=tuple(parse_int_list(args.top_k, "--top-k", 1, 3)),
         batch_sizes=tuple(parse_int_list(args.batch_sizes, "--batch-sizes", 1, 4096)),
@@ -113,6 +113,25 @@ def _faults(args) -> int:
     return 0
 
 
+def _precision(args) -> int:
+    from benchmarks.precision import precision_markdown, run_precision
+    from prismad.errors import write_json
+
+    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
+    bad = [p for p in precisions if p not in ("fp32", "fp16", "int8")]
+    if bad:
+        raise ValueError(f"--precisions: {bad[0]!r} is not one of fp32, fp16, int8")
+    report = run_precision(args.checkpoint, precisions, split=args.split, num_scenes=args.num_scenes,
+                           threads=args.threads or 1, iters=args.iters, warmup=args.warmup,
+                           speed_config=args.speed_config, workdir=args.workdir,
+                           calibration_frames=args.calibration_frames, note=args.note, log=_log)
+    text = precision_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text)
+    return 0
+
+
 def _gemm(args) -> int:
     from benchmarks.common import available_cpus, gemm_peak
     from prismad.errors import write_json
@@ -180,7 +199,11 @@ def register(sub) -> None:
                    "(default: the checkpoint's, else tiny)")
     f.add_argument("--checkpoint", metavar="PATH", help="checkpoint directory (default: a "
                    "seeded random initialisation of --config, saved under --workdir)")
-    f.add_argument("--backend", default="torch,onnx", help="comma list of torch, onnx")
+    f.add_argument("--backend", default="torch,onnx",
+                   help="comma list of torch, onnx, each with optional variants: torch:reference "
+                   "(the reference deformable aggregation: a row of the speed-up), torch:compile "
+                   "(torch.compile), onnx:reference, onnx:fp16, onnx:int8 (prismad export "
+                   "--precision), onnx:cuda, onnx:tensorrt (execution providers)")
     f.add_argument("--execution", default="sparse,dense", help="comma list of sparse, dense")
     f.add_argument("--top-k", default="1,2,3", help="comma list of 1, 2, 3")
     f.add_argument("--batch-sizes", default="1,8", help="comma list of batch sizes")
@@ -192,7 +215,8 @@ def register(sub) -> None:
     f.add_argument("--scenes", type=int, default=None, help="scenes rendered (default: one per "
                    "lane, lanes = the largest batch size)")
     f.add_argument("--threads", type=int, default=0, help="threads (0: the CPUs available)")
-    f.add_argument("--device", default="cpu", help="cpu or cuda[:N] (torch backend)")
+    f.add_argument("--device", default="auto", help="cpu or cuda[:N] (default: cuda when "
+                   "available); on cuda the onnx rows ask for the CUDA execution provider")
     f.add_argument("--precision", default="fp32", choices=("fp32", "fp16", "bf16"),
                    help="autocast precision on CUDA")
     f.add_argument("--parts", default="model,head", help="comma list: model (the full model) "
@@ -326,6 +350,28 @@ def register(sub) -> None:
     sc.add_argument("--json", metavar="PATH")
     sc.add_argument("--markdown", metavar="PATH")
     sc.set_defaults(func=_scale)
+
+    r = bench.add_parser(
+        "precision", help="the ONNX export at fp32 / fp16 / int8: speed and accuracy change",
+        description="Export CHECKPOINT at each precision (prismad export --precision), time the "
+                    "full model per precision in one interleaved bench fps run, and run each "
+                    "file over synthetic val scenes: L2, collision, detection and map mAP "
+                    "against fp32; the experts' If gates checked in every variant.")
+    r.add_argument("--checkpoint", required=True, help="stage-3 checkpoint (accuracy and speed)")
+    r.add_argument("--precisions", default="fp32,fp16,int8")
+    r.add_argument("--split", default="val", choices=("val", "test", "turning"))
+    r.add_argument("--num-scenes", type=int, default=10, help="scenes of the split (40 frames each)")
+    r.add_argument("--threads", type=int, default=1)
+    r.add_argument("--iters", type=int, default=20, help="timed calls per precision")
+    r.add_argument("--warmup", type=int, default=2)
+    r.add_argument("--speed-config", default=None, help="also time this config with random "
+                   "weights (e.g. paper)")
+    r.add_argument("--calibration-frames", type=int, default=8)
+    r.add_argument("--workdir", default="runs/bench")
+    r.add_argument("--note", default=None)
+    r.add_argument("--json", metavar="PATH")
+    r.add_argument("--markdown", metavar="PATH")
+    r.set_defaults(func=_precision)
 
     g = bench.add_parser("gemm", help="the machine's fp32 GEMM peak (torch.mm)",
                          description="Best GFLOP/s of square torch.mm over a few sizes: the peak "

@@ -297,26 +297,31 @@ def ort_session_options(threads: int):
     return so
 
 
-def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print) -> tuple[Path, dict]:
+def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print, deformable: str = "fast",
+                   precision: str = "fp32") -> tuple[Path, dict]:
     """The ONNX export of ``checkpoint`` (reused when an earlier run exported the same weights
     in the current form: ``prismad.expert_gates`` says how many experts sit in an If, 2 in a
-    sparse export since the interaction expert runs in the main graph, 3 before that)."""
+    sparse export since the interaction expert runs in the main graph, 3 before that; and the
+    same deformable aggregation and precision)."""
     from export.onnx_export import GATED_EXPERTS, export_checkpoint
     from export.ort_planner import OrtPlanner
     from prismad.checkpoint import weights_hash
 
     digest = weights_hash(checkpoint)
-    path = workdir / f"model_{digest[:12]}_{execution}.onnx"
+    suffix = ("_ref" if deformable == "reference" else "") + ("" if precision == "fp32" else f"_{precision}")
+    path = workdir / f"model_{digest[:12]}_{execution}{suffix}.onnx"
     gates = str(len(GATED_EXPERTS)) if execution == "sparse" else "0"
     try:
-        if OrtPlanner(path, weights_sha256=digest, execution=execution,
-                      cache=False).metadata.get("expert_gates") == gates:
+        meta = OrtPlanner(path, weights_sha256=digest, execution=execution, cache=False).metadata
+        # (exports made before the key existed traced the reference aggregation)
+        if (meta.get("expert_gates") == gates and meta.get("deformable", "reference") == deformable
+                and meta.get("precision", "fp32") == precision):
             return path, {"path": str(path), "export_s": None, "reused": True}
     except (OSError, ValueError):
         pass
-    log(f"exporting {execution} ONNX model to {path} ...")
+    log(f"exporting {execution} ONNX model ({precision}, {deformable} deformable aggregation) to {path} ...")
     t0 = time.perf_counter()
-    info = export_checkpoint(checkpoint, path, execution=execution)
+    info = export_checkpoint(checkpoint, path, execution=execution, deformable=deformable, precision=precision)
     return path, {"path": str(path), "export_s": round(time.perf_counter() - t0, 1),
                   "exporter": info["exporter"], "reused": False}
 

@@ -40,6 +40,36 @@ from benchmarks.common import (FrameSource, Stream, available_cpus, exported_mod
 
 EXECUTIONS = ("sparse", "dense")
 BACKENDS = ("torch", "onnx")
+# a backend row may carry variants, ``base:variant[:variant]``: e.g. ``torch:reference`` (the
+# reference deformable aggregation, for the speed-up within one run), ``torch:compile``
+# (torch.compile), ``onnx:int8`` / ``onnx:fp16`` (prismad export --precision), ``onnx:cuda`` /
+# ``onnx:tensorrt`` (execution providers), ``onnx:reference``
+VARIANTS = {"torch": ("reference", "compile"),
+            "onnx": ("reference", "fp16", "int8", "cuda", "tensorrt")}
+
+
+def parse_backends(text: str) -> list[str]:
+    """Comma list of ``torch``/``onnx`` with optional ``:variant`` suffixes (:data:`VARIANTS`)."""
+    out = []
+    for item in str(text).split(","):
+        item = item.strip()
+        if not item:
+            continue
+        base, *mods = item.split(":")
+        if base not in VARIANTS or any(m not in VARIANTS[base] for m in mods) or len(set(mods)) != len(mods):
+            raise ValueError(f"--backend: {item!r}: use torch or onnx, with variants "
+                             + "; ".join(f"{b}:{'|'.join(v)}" for b, v in VARIANTS.items()))
+        if "fp16" in mods and "int8" in mods:
+            raise ValueError(f"--backend: {item!r}: one precision per row")
+        out.append(item)
+    if not out:
+        raise ValueError("--backend: expected at least one backend")
+    return list(dict.fromkeys(out))
+
+
+def backend_parts(label: str) -> tuple[str, set]:
+    base, *mods = label.split(":")
+    return base, set(mods)
 _COMPONENTS = ("encoder", "det_head", "map_head", "ego_encoder", "partition", "router",
                "experts.0", "experts.1", "experts.2")
 
@@ -100,7 +130,8 @@ class AutocastPlanner:
         t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
         t_st = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
         with torch.inference_mode(), torch.autocast(dev.type, dtype=self.dtype):
-            out, new_state, _ = self.planner.model(t_in, t_st, execution=self.execution)
+            forward = getattr(self.planner, "_forward", self.planner.model)  # (torch.compile'd)
+            out, new_state, _ = forward(t_in, t_st, execution=self.execution)
 
         def conv(d):
             return {k: (v.float() if v.is_floating_point() else v).cpu().numpy() for k, v in d.items()}
@@ -211,7 +242,31 @@ def rederive(report: dict) -> dict:
     for r in report["rows"]:
         derive_row(r, peak)
     report["sparse_efficiency"] = sparse_efficiency(report["rows"])
+    report["variant_speedup"] = variant_speedup(report["rows"])
     return report
+
+
+def variant_speedup(rows: list[dict]) -> list[dict]:
+    """FPS of each backend variant over its base row (``torch`` over ``torch:reference``, i.e.
+    the fast deformable aggregation over the reference one; ``onnx:int8`` over ``onnx``; ...),
+    per (part, execution, top-K, batch): ratios within one run."""
+    by_key = {(r["part"], r["backend"], r["execution"], r["top_k"], r["batch_size"]): r for r in rows}
+    out = []
+    for (part, backend, execution, k, batch), r in by_key.items():
+        base, mods = backend_parts(backend)
+        if "reference" in mods:  # the reference is the base of the fast row
+            fast = by_key.get((part, ":".join([base] + sorted(mods - {"reference"})), execution, k, batch))
+            if fast is not None:
+                out.append({"part": part, "row": fast["backend"], "over": backend, "execution": execution,
+                            "top_k": k, "batch_size": batch, "speedup": round(fast["fps"] / r["fps"], 3),
+                            "fps": fast["fps"], "fps_over": r["fps"]})
+        elif mods:
+            plain = by_key.get((part, base, execution, k, batch))
+            if plain is not None:
+                out.append({"part": part, "row": backend, "over": base, "execution": execution,
+                            "top_k": k, "batch_size": batch, "speedup": round(r["fps"] / plain["fps"], 3),
+                            "fps": r["fps"], "fps_over": plain["fps"]})
+    return out
 
 
 def _bootstrap_efficiency(ms1, ms3, flop_saving: float, n: int = 2000, seed: int = 0):
@@ -300,12 +355,11 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     from prismad.interface import empty_state
     from prismad.planner import TorchPlanner
 
-    if device != "cpu" and not device.startswith("cuda"):
-        raise ValueError(f"--device must be cpu or cuda[:N], got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
-    if device.startswith("cuda") and "onnx" in backends:
-        raise ValueError("the onnx backend runs on the CPU here: use --backend torch with --device cuda")
+    from prismad.devices import resolve_device
+    from prismad.model.perception import set_deformable_impl
+
+    device = str(resolve_device(device))  # auto: CUDA when available
+    backends = tuple(parse_backends(",".join(backends)))
     if precision not in ("fp32", "fp16", "bf16"):
         raise ValueError("--precision must be fp32, fp16 or bf16")
     if precision != "fp32" and not device.startswith("cuda"):
@@ -333,24 +387,42 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     sync = torch.cuda.synchronize if device.startswith("cuda") else None
     cast = _precision_dtype(precision)
 
-    planners, exports = {}, {}
+    planners, exports, providers = {}, {}, {}
+    ref_model = None
     for backend in (backends if full else ()):
+        base, mods = backend_parts(backend)
+        impl = "reference" if "reference" in mods else "fast"
         for execution in executions:
-            if backend == "torch":
-                p = TorchPlanner(model, execution=execution, device=device)
+            if base == "torch":
+                m = model
+                if impl == "reference":
+                    if ref_model is None:
+                        import copy
+
+                        ref_model = copy.deepcopy(model)
+                        set_deformable_impl(ref_model, "reference")
+                    m = ref_model
+                p = TorchPlanner(m, execution=execution, device=device, compile="compile" in mods)
                 planners[(backend, execution)] = AutocastPlanner(p, cast) if cast else p
+                providers[backend] = p.execution_provider
             else:
-                path, info = exported_model(ckpt, execution, workdir, log)
-                exports[f"model_{execution}"] = info
-                planners[(backend, execution)] = OrtPlanner(path, threads=threads,
-                                                            cache_dir=workdir / "ort_cache")
+                prec = "int8" if "int8" in mods else "fp16" if "fp16" in mods else "fp32"
+                path, info = exported_model(ckpt, execution, workdir, log, deformable=impl, precision=prec)
+                exports[f"model_{execution}" + "".join(f"_{v}" for v in sorted(mods - {"cuda", "tensorrt"}))] = info
+                want = (["tensorrt", "cuda", "cpu"] if "tensorrt" in mods else
+                        ["cuda", "cpu"] if "cuda" in mods or device.startswith("cuda") else ["cpu"])
+                op = OrtPlanner(path, threads=threads, cache_dir=workdir / "ort_cache", providers=want)
+                planners[(backend, execution)] = op
+                providers[backend] = op.execution_provider
     head_runners = {}
+    # the planning head has no deformable aggregation and no conv: its rows are the plain backends
+    head_backends = [b for b in backends if b in BACKENDS]
     if head:
         from benchmarks.head import HEAD_GRAPH_VERSION, OrtHead, TorchHead, export_head
         from prismad.checkpoint import weights_hash
 
         digest = weights_hash(ckpt)[:12]
-        for backend in backends:
+        for backend in head_backends:
             for execution in executions:
                 if backend == "torch":
                     ac = (lambda: torch.autocast(torch.device(device).type, dtype=cast)) if cast else None
@@ -410,7 +482,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                         *[torch.from_numpy(hin[n]).to(device) for n in HEAD_INPUTS]))
                     flops[("head", execution, k, batch)] = total / batch
             hstreams = {(b, e, k, batch): _HeadStream(head_runners[(b, e)], cache, k)
-                        for b in backends for e in executions for k in top_ks}
+                        for b in head_backends for e in executions for k in top_ks}
             _interleave(hstreams, iters, warmup, block, sync, log, f"head b{batch}", max_seconds)
             for key, s in hstreams.items():
                 rows.append(_row(key, s, cfg, params, flops, peak["gflops"], block, "head"))
@@ -418,9 +490,13 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     prof = None
     if profile and full:
         inputs, _ = src.batch(0, 1, 3)
-        prof = profile_top_ops(model, inputs, empty_state(cfg, 1))
+        prof = profile_top_ops(model, inputs, empty_state(cfg, 1), top=8)
         log("top operators (self time, one batch-1 top-3 forward): " + ", ".join(
             f"{o['op']} {o['share']:.0%}" for o in prof["top_ops"]))
+        if ref_model is not None:  # before / after: the reference deformable aggregation too
+            prof["reference"] = profile_top_ops(ref_model, inputs, empty_state(cfg, 1), top=8)
+            log("reference deformable aggregation: " + ", ".join(
+                f"{o['op']} {o['share']:.0%}" for o in prof["reference"]["top_ops"]))
 
     # the peak again at the end: the best of both is the machine's peak, the pair shows drift
     peak_after = gemm_peak(threads, device)["gflops"]
@@ -430,6 +506,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
         for r in rows:
             derive_row(r, peak_after)
     eff = sparse_efficiency(rows)
+    speedup = variant_speedup(rows)
     report = {
         "benchmark": "fps",
         "config": cfg.name,
@@ -439,6 +516,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
         "settings": {"backends": list(backends), "executions": list(executions),
                      "top_k": list(top_ks), "batch_sizes": list(batch_sizes), "iters": iters,
                      "warmup": warmup, "block": block, "threads": threads, "device": device,
+                     "providers": providers,
                      "precision": precision, "frames_per_lane": src.frames,
                      "lanes": src.lanes, "parts": list(parts)},
         "note": note,
@@ -450,6 +528,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
         "exports": exports,
         "rows": rows,
         "sparse_efficiency": eff,
+        "variant_speedup": speedup,
         "profile": prof,
     }
     report["machine"]["load_after"] = machine_info(threads, device)["load"]
@@ -539,14 +618,30 @@ def fps_markdown(report: dict) -> str:
                 f"| {e['efficiency'] if e['efficiency'] is not None else 'n/a'} "
                 f"| {f'{rng[0]} .. {rng[1]}' if rng else ''} |")
         lines.append("")
+    if report.get("variant_speedup"):
+        lines += ["## Variants against their base row (FPS ratio within this run)", "",
+                  "`torch` over `torch:reference` is the fast deformable aggregation over the "
+                  "reference one (grid_sample + einsum); `onnx:int8` over `onnx` the int8 export "
+                  "over fp32; and so on.", "",
+                  "| Part | Row | over | Execution | Top-K | Batch | FPS | FPS (base) | speed-up |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for s in sorted(report["variant_speedup"], key=lambda s: (s["part"] != "model", s["row"], s["over"],
+                                                                  s["execution"] != "sparse", s["batch_size"],
+                                                                  s["top_k"])):
+            lines.append(f"| {s['part']} | `{s['row']}` | `{s['over']}` | {s['execution']} | {s['top_k']} "
+                         f"| {s['batch_size']} | {s['fps']:.3f} | {s['fps_over']:.3f} | **{s['speedup']:.2f}x** |")
+        lines.append("")
     prof = report.get("profile")
     if prof:
-        lines += ["## Where the time goes (torch.profiler, one batch-1 top-3 sparse forward, "
-                  f"{prof['forward_s']} s)", "", "| Operator | self CPU ms | share of op time | calls |",
-                  "|---|---|---|---|"]
-        for o in prof["top_ops"]:
-            lines.append(f"| `{o['op']}` | {o['self_cpu_ms']} | {o['share'] * 100:.1f}% | {o['calls']} |")
-        lines.append("")
+        for title, p in (("", prof), (", reference deformable aggregation", prof.get("reference"))):
+            if not p:
+                continue
+            lines += [f"## Where the time goes (torch.profiler, one batch-1 top-3 sparse forward{title}, "
+                      f"{p['forward_s']} s)", "", "| Operator | self CPU ms | share of op time | calls |",
+                      "|---|---|---|---|"]
+            for o in p["top_ops"]:
+                lines.append(f"| `{o['op']}` | {o['self_cpu_ms']} | {o['share'] * 100:.1f}% | {o['calls']} |")
+            lines.append("")
     return "\n".join(lines)
 
 

@@ -40,10 +40,12 @@ def _run(args) -> int:
         raise UserError("--opset must be between 17 and 23")
     t0 = time.perf_counter()
     report = export_checkpoint(args.checkpoint, args.out, execution=args.execution,
-                               opset=args.opset or 20, exporter=args.exporter)
+                               opset=args.opset or 20, exporter=args.exporter,
+                               precision=args.precision, calibration_frames=args.calibration_frames)
     report["export_seconds"] = round(time.perf_counter() - t0, 2)
     print(f"wrote {report['path']} ({report['bytes'] / 1e6:.2f} MB, {report['execution']} experts, "
-          f"{report['exporter']} exporter, opset {report['opset']}, {report['export_seconds']} s)")
+          f"{report['precision']}, {report['exporter']} exporter, opset {report['opset']}, "
+          f"{report['export_seconds']} s)")
     for err in report["fallback_errors"]:
         print(f"  (fell back: {err})", file=sys.stderr)
     if args.verify:
@@ -68,6 +70,12 @@ def register(sub) -> None:
                    help="checkpoint directory or model.safetensors")
     p.add_argument("--out", required=True, metavar="PATH", help="ONNX file to write")
     p.add_argument("--execution", choices=("sparse", "dense"), default="sparse")
+    p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32",
+                   help="fp16: half precision (graph inputs/outputs fp32); int8: ONNX Runtime static "
+                   "quantisation (QDQ) of the backbone and neck, calibrated on synthetic frames; the "
+                   "experts' If gates and expert_rows as in fp32")
+    p.add_argument("--calibration-frames", type=int, default=8,
+                   help="int8: synthetic val frames the activation ranges are calibrated on")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (17-23, default 20)")
     p.add_argument("--exporter", choices=("auto", "dynamo", "legacy"), default="auto",
                    help="auto: torch.export (dynamo), falling back to the TorchScript exporter")

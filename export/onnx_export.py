@@ -330,17 +330,29 @@ def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: b
 
 
 def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = DEFAULT_OPSET,
-                weights_sha256: str | None = None, exporter: str = "auto", optimize: bool = True) -> dict:
+                weights_sha256: str | None = None, exporter: str = "auto", optimize: bool = True,
+                precision: str = "fp32", deformable: str = "fast", calibration_frames: int = 8) -> dict:
     """Export ``model`` (a stage-3 :class:`PrismAD`) to ``out``; return a summary dict.
 
     ``weights_sha256``: hash of the checkpoint's weights file (``prismad.checkpoint.weights_hash``);
     from an in-memory model it defaults to a hash of the state dict. ``exporter``: ``auto``
     (dynamo, falling back to the legacy TorchScript exporter), ``dynamo`` or ``legacy``.
+    ``precision``: ``fp32``; ``fp16`` (every float tensor in half precision except the graph's
+    inputs and outputs, ops ONNX Runtime has no half kernel for on the CPU kept in fp32); or
+    ``int8`` (ONNX Runtime static quantisation, QDQ format, of the backbone's and neck's
+    convolutions: int8 per-channel weights, uint8 activations calibrated (min/max) on
+    ``calibration_frames`` synthetic val frames). The experts' ``If`` gates and ``expert_rows``
+    are the same in every variant. ``deformable``: the deformable aggregation traced (``fast``,
+    or ``reference`` for comparisons).
     """
     import onnx
 
     if execution not in ("sparse", "dense"):
         raise ValueError("execution must be 'sparse' or 'dense'")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}")
+    if deformable not in ("fast", "reference"):
+        raise ValueError("deformable must be 'fast' or 'reference'")
     if exporter not in ("auto", "dynamo", "legacy"):
         raise ValueError("exporter must be 'auto', 'dynamo' or 'legacy'")
     if getattr(model, "stage", 3) != 3:
@@ -348,7 +360,15 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if not 17 <= int(opset) <= 23:
         raise ValueError("opset must be between 17 and 23")
     cfg = model.cfg
-    proto, kind, fallback_errors = _to_onnx_proto(model, execution, int(opset), exporter, optimize)
+    from prismad.model.perception import DeformableAggregation, set_deformable_impl
+
+    impls = [m.impl for m in model.modules() if isinstance(m, DeformableAggregation)]
+    set_deformable_impl(model, deformable)
+    try:
+        proto, kind, fallback_errors = _to_onnx_proto(model, execution, int(opset), exporter, optimize)
+    finally:
+        for m, impl in zip((m for m in model.modules() if isinstance(m, DeformableAggregation)), impls):
+            m.impl = impl
     weights_sha256 = weights_sha256 or state_dict_sha256(model)
     _check_names(proto, cfg)
     _strip_trace_metadata(proto.graph)
@@ -356,6 +376,15 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if kind == "dynamo" and execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
         raise RuntimeError(f"the sparse export has If nodes for experts {sorted(gates)}, "
                            f"expected {list(GATED_EXPERTS)}")
+    quant = {}
+    if precision == "fp16":
+        proto, quant = to_fp16(proto, cfg)
+    elif precision == "int8":
+        proto, quant = quantize_int8(proto, cfg, frames=calibration_frames)
+    if precision != "fp32":  # the gates must survive the conversion, names and all
+        names = sorted(n.name for n in proto.graph.node if n.op_type == "If")
+        if names != sorted(g.name for g in gates.values()):
+            raise RuntimeError(f"the {precision} graph lost the experts' If gates ({names})")
 
     import torch
 
@@ -372,6 +401,8 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "exporter": kind,
         "expert_gates": str(len(gates)),
         "torch_version": torch.__version__,
+        "precision": precision,
+        "deformable": deformable,
     }
     proto.producer_name = "prismad"
     proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
@@ -398,7 +429,244 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "interface_version": INTERFACE_VERSION,
         "nodes": len(proto.graph.node),
         "expert_if_nodes": len(gates),
+        "precision": precision,
+        "deformable": deformable,
+        **({"quantization": quant} if quant else {}),
     }
+
+
+# -- precision variants ------------------------------------------------------------------------
+PRECISIONS = ("fp32", "fp16", "int8")
+
+
+# ops kept fp32 in the fp16 variant besides onnxruntime's defaults: ONNX Runtime's CPU provider
+# has no half ScatterND/ScatterElements with reduction (the deformable aggregation's index_add);
+# the experts' If (about 1 % of the FLOPs) keeps its branches fp32, its inputs cast back
+FP16_FP32_OPS = ("ScatterND", "ScatterElements", "If")
+
+
+def _detach_branches(graph) -> dict:
+    """Take the If nodes' branches out of ``graph`` (the converter would half them), each
+    node's implicit inputs (outer values its branches read) made explicit extra inputs, so the
+    converter casts them back to fp32 like the node's own inputs."""
+    saved = {}
+    for node in graph.node:
+        if node.op_type != "If":
+            continue
+        implicit = sorted(_subgraph_uses(node))
+        attrs = [a for a in node.attribute if a.HasField("g")]
+        keep = [_copy_attr(a) for a in node.attribute if not a.HasField("g")]
+        branches = [(a.name, _copy_graph(a.g)) for a in attrs]
+        saved[node.name] = (len(node.input), implicit, branches)
+        del node.attribute[:]
+        node.attribute.extend(keep)
+        node.input.extend(implicit)
+    return saved
+
+
+def _copy_attr(a):
+    c = type(a)()
+    c.CopyFrom(a)
+    return c
+
+
+def _copy_graph(g):
+    c = type(g)()
+    c.CopyFrom(g)
+    return c
+
+
+def _attach_branches(graph, saved: dict) -> None:
+    """Undo :func:`_detach_branches` on the converted graph: the branches read the (fp32)
+    cast outputs the converter put in front of the extra inputs."""
+    from onnx import helper
+
+    for node in graph.node:
+        if node.name not in saved:
+            continue
+        n_own, implicit, branches = saved[node.name]
+        rename = {old: new for old, new in zip(implicit, list(node.input)[n_own:]) if old != new}
+        del node.input[n_own:]
+        for name, g in branches:
+            if rename:
+                _rename_uses(g, rename)
+            node.attribute.append(helper.make_attribute(name, g))
+
+
+def _rename_uses(graph, rename: dict) -> None:
+    own = ({i.name for i in graph.input} | {i.name for i in graph.initializer}
+           | {o for n in graph.node for o in n.output})
+    here = {k: v for k, v in rename.items() if k not in own}
+    if not here:
+        return
+    for n in graph.node:
+        n.input[:] = [here.get(i, i) for i in n.input]
+        for a in n.attribute:
+            for g in ([a.g] if a.HasField("g") else []) + list(a.graphs):
+                _rename_uses(g, here)
+    for o in graph.output:
+        if o.name in here:  # an output that is an outer value: pass it through a node
+            raise RuntimeError(f"branch output {o.name} is an outer value")
+
+
+def to_fp16(proto, cfg: ModelConfig, max_tries: int = 12):
+    """The graph in half precision (``onnxruntime.transformers.float16``; inputs and outputs
+    stay fp32). Ops without a half kernel on ONNX Runtime's CPU provider stay fp32:
+    :data:`FP16_FP32_OPS` (the experts' If branches whole), and any other the converted graph
+    fails on when loaded and run at top-1 and top-3 (its error names the op, then blocked)."""
+    import copy
+    import re
+
+    import onnxruntime as ort
+    from onnxruntime.transformers.float16 import DEFAULT_OP_BLOCK_LIST, convert_float_to_float16
+
+    blocked = list(DEFAULT_OP_BLOCK_LIST) + list(FP16_FP32_OPS)
+    so = ort.SessionOptions()
+    so.log_severity_level = 4
+    inputs, state = numpy_example(cfg, 2)
+    feeds = dict(inputs, **{"state_" + k: v for k, v in state.items()})
+    for _ in range(max_tries):
+        work = copy.deepcopy(proto)
+        saved = _detach_branches(work.graph)
+        half = convert_float_to_float16(work, keep_io_types=True, op_block_list=blocked,
+                                        disable_shape_infer=True)
+        _attach_branches(half.graph, saved)
+        toposort(half.graph)  # (the converter appends the input casts after their users)
+        del half.graph.value_info[:]  # (stale types around the fp32 islands; ORT infers them)
+        try:
+            sess = ort.InferenceSession(half.SerializeToString(), so, providers=["CPUExecutionProvider"])
+            for k in (1, 3):
+                feeds["top_k"] = np.full_like(feeds["top_k"], k)
+                sess.run(None, feeds)
+            return half, {"fp32_ops": sorted(set(blocked) - set(DEFAULT_OP_BLOCK_LIST))}
+        except Exception as exc:  # noqa: BLE001 - ORT's own exception types
+            text = str(exc)
+            m = (re.search(r"implementation for (\w+)\(", text) or re.search(r"with (\w+) opset", text)
+                 or re.search(r"running (\w+) node", text))
+            if not m or m.group(1) in blocked:
+                raise RuntimeError(f"fp16 graph does not run: {text.splitlines()[0][:300]}") from None
+            blocked.append(m.group(1))
+    raise RuntimeError("fp16 graph does not run (too many ops without half kernels)")
+
+
+def _subgraph_uses(node) -> set:
+    """Outer-scope values a node's sub-graphs read (implicit inputs)."""
+    used = set()
+    for attr in node.attribute:
+        for g in ([attr.g] if attr.HasField("g") else []) + list(attr.graphs):
+            own = ({i.name for i in g.input} | {i.name for i in g.initializer}
+                   | {o for n in g.node for o in n.output})
+            for n in g.node:
+                used |= {i for i in n.input if i and i not in own}
+                used |= {i for i in _subgraph_uses(n) if i not in own}
+            used |= {o.name for o in g.output if o.name not in own}
+    return used
+
+
+def toposort(graph) -> None:
+    """Order ``graph``'s nodes (and its sub-graphs') so every node follows the producers of
+    its inputs, including the outer values its sub-graphs read; otherwise as they were."""
+    import heapq
+
+    nodes = list(graph.node)
+    producer = {o: i for i, n in enumerate(nodes) for o in n.output if o}
+    deps = []
+    for i, n in enumerate(nodes):
+        names = {x for x in n.input if x} | _subgraph_uses(n)
+        deps.append({producer[x] for x in names if x in producer and producer[x] != i})
+        for attr in n.attribute:
+            for g in ([attr.g] if attr.HasField("g") else []) + list(attr.graphs):
+                toposort(g)
+    users = [[] for _ in nodes]
+    for i, d in enumerate(deps):
+        for j in d:
+            users[j].append(i)
+    left = [len(d) for d in deps]
+    ready = [i for i, c in enumerate(left) if c == 0]
+    heapq.heapify(ready)
+    order = []
+    while ready:
+        i = heapq.heappop(ready)
+        order.append(i)
+        for u in users[i]:
+            left[u] -= 1
+            if left[u] == 0:
+                heapq.heappush(ready, u)
+    if len(order) != len(nodes):
+        raise RuntimeError("the graph has a cycle")
+    del graph.node[:]
+    graph.node.extend(nodes[i] for i in order)
+
+
+def encoder_conv_nodes(graph) -> list[str]:
+    """The Conv nodes of the backbone and the neck (module scope ``model.encoder``)."""
+    names = []
+    for node in graph.node:
+        if node.op_type != "Conv":
+            continue
+        scopes = " ".join(p.value for p in node.metadata_props if p.key in _KEEP_NODE_META)
+        if "encoder" in scopes or not scopes:  # (a graph without scopes: every main-graph Conv)
+            names.append(node.name)
+    return names
+
+
+def calibration_feeds(cfg: ModelConfig, frames: int = 8):
+    """``frames`` synthetic val frames (scene order, the temporal state carried by feeding
+    each frame with an empty state marked invalid: the encoder's activations do not depend on
+    it) as ONNX Runtime feeds."""
+    from prismad.data.dataset import WorldDataset
+    from prismad.interface import empty_state
+
+    scenes = max(1, min(4, frames))
+    ds = WorldDataset("val", scenes, cfg.image_height, cfg.image_width, keep_scenes=1)
+    state = {"state_" + k: v for k, v in empty_state(cfg, 1).items()}
+    per_scene = max(1, frames // scenes)
+    feeds = []
+    for i in range(frames):
+        scene, f = i % scenes, (i // scenes) * max(1, ds.frames_per_scene // per_scene)
+        item = ds.numpy_item(ds.index(scene, f % ds.frames_per_scene))
+        x = {k: np.ascontiguousarray(np.asarray(item[k])[None]) for k in
+             ("images", "ego2img", "command", "ego_status", "ego2world", "dt")}
+        x["dt"] = x["dt"].astype(np.float32)
+        x["command"] = x["command"].astype(np.int64)
+        x["top_k"] = np.full(1, 3, np.int64)
+        x["expert_mask"] = np.ones((1, 3), np.bool_)
+        feeds.append({**x, **state})
+    return feeds
+
+
+def quantize_int8(proto, cfg: ModelConfig, frames: int = 8):
+    """ONNX Runtime static quantisation (QDQ) of the encoder's convolutions, calibrated on
+    synthetic frames; the rest of the graph (heads, experts, If gates) stays fp32."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
+                                          QuantType, quantize_static)
+
+    nodes = encoder_conv_nodes(proto.graph)
+    if not nodes:
+        raise RuntimeError("no encoder Conv nodes to quantise")
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(calibration_feeds(cfg, frames))
+
+        def get_next(self):
+            return next(self.it, None)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        onnx.save(proto, str(src))
+        quantize_static(str(src), str(dst), Reader(), quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=["Conv"], nodes_to_quantize=nodes, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax,
+                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+        out = onnx.load(str(dst))
+    toposort(out.graph)  # (the quantiser's order ignores what the If branches read)
+    return out, {"quantized_convs": len(nodes), "calibration_frames": frames, "format": "QDQ",
+                 "activations": "uint8 (min/max)", "weights": "int8 per channel"}
 
 
 _KEEP_NODE_META = ("namespace", "pkg.torch.onnx.name_scopes")

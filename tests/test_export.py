@@ -414,3 +414,52 @@ def test_profile_skipped_experts_never_run(exported, xs_cfg, tmp_path):
     # and in all: top-1 ran at least two experts' kernels fewer than top-3 (some fused kernels
     # inside the branches carry ONNX Runtime's own names, so count them as well)
     assert total1 + 2 * (n_expert - 5) <= total3
+
+
+@pytest.fixture(scope="session")
+def exported_precisions(xs_checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx_prec")
+    return {p: export_checkpoint(xs_checkpoint, out / f"xs_sparse_{p}.onnx", precision=p, calibration_frames=2)
+            for p in ("fp16", "int8")}
+
+
+@pytest.mark.parametrize("precision", ["fp16", "int8"])
+def test_precision_variants_keep_the_expert_gates(exported_precisions, ort_sparse, xs_cfg, precision):
+    """fp16 / int8 exports: the experts' If gates (geometry, intent) and expert_rows as in
+    fp32, a top-1 batch skips both inside the graph, and the outputs stay near fp32's."""
+    info = exported_precisions[precision]
+    assert info["precision"] == precision and info["expert_if_nodes"] == 2
+    model = onnx.load(info["path"])
+    ifs = sorted(n.name for n in model.graph.node if n.op_type == "If")
+    assert ifs == ["expert_geometry_if", "expert_intent_if"]
+    if precision == "int8":
+        ops = {n.op_type for n in model.graph.node}
+        assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+        assert info["quantization"]["quantized_convs"] > 0
+    planner = OrtPlanner(info["path"], config="xs", cache=False, threads=1)
+    assert planner.metadata["precision"] == precision
+    inputs = np_batch(xs_cfg, 4, seed=3, top_k=[1, 1, 1, 1])
+    got, _ = planner.plan(inputs, planner.initial_state(4))
+    assert planner.expert_rows == [4, 0, 0]
+    ref, _ = ort_sparse.plan(inputs, ort_sparse.initial_state(4))
+    assert np.isfinite(got["plan"]).all()
+    assert float(np.abs(got["plan"] - ref["plan"]).max()) < 0.5  # random weights: a loose bound
+    inputs = np_batch(xs_cfg, 4, seed=4, top_k=[3, 3, 3, 3])
+    planner.plan(inputs, planner.initial_state(4))
+    assert planner.expert_rows == [4, 4, 4]
+
+
+def test_provider_list_falls_back_to_the_cpu(exported, caplog):
+    import logging
+
+    import onnxruntime as ort
+
+    with caplog.at_level(logging.WARNING, logger="prismad.onnx"):
+        planner = OrtPlanner(exported["sparse"]["path"], config="xs", threads=1,
+                             providers=["tensorrt", "cuda", "cpu"])
+    available = ort.get_available_providers()
+    if "CUDAExecutionProvider" not in available:
+        assert planner.execution_provider == "CPUExecutionProvider"
+        assert "CUDAExecutionProvider" in caplog.text and "running on CPUExecutionProvider" in caplog.text
+    assert planner.execution_provider in available
+    assert planner.session_providers[-1] == "CPUExecutionProvider"
