@@ -23,7 +23,7 @@ PRECISIONS = ("fp32", "fp16", "int8")
 
 def _run_split(planner, dataset, lanes: int = 8, top_k: int = 3, log=print) -> dict:
     """Every frame of ``dataset`` through ``planner`` on sequence lanes, the state carried."""
-    from prismad.train.lanes import lane_schedule
+    from prismad.sequences import lane_schedule
 
     schedule = lane_schedule(dataset.scene_frames, lanes, seed=0, epoch=0, shuffle=False)
     state = planner.initial_state(lanes)

@@ -227,7 +227,8 @@ def test_training_step_matches_reference():
     from prismad.data.dataset import WorldDataset
     from prismad.train.losses import weighted_total
     from prismad.train.perception_aux import DenseAuxHead
-    from prismad.train.trainer import collate, model_inputs, stage_losses
+    from prismad.sequences import collate, model_inputs
+    from prismad.train.trainer import stage_losses
 
     cfg = get_config("xs")
     data = WorldDataset("train", 1, cfg.image_height, cfg.image_width, keep_scenes=1)

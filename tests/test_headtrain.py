@@ -20,7 +20,8 @@ from prismad.train.headtrain import (
     load_or_build_cache,
     perception_hash,
 )
-from prismad.train.trainer import StageConfig, Trainer, collate, model_inputs, stage_losses
+from prismad.sequences import collate, model_inputs
+from prismad.train.trainer import StageConfig, Trainer, stage_losses
 
 
 @pytest.fixture(scope="module")

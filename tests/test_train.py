@@ -13,9 +13,9 @@ import torch
 from prismad.config import get_config
 from prismad.data.dataset import WorldDataset
 from prismad.model.prismad import PrismAD
-from prismad.train.lanes import lane_schedule
+from prismad.sequences import collate, lane_schedule
 from prismad.train.losses import weighted_total
-from prismad.train.trainer import StageConfig, Trainer, collate, stage_losses
+from prismad.train.trainer import StageConfig, Trainer, stage_losses
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -120,7 +120,7 @@ def plots(model, data, rec, gt, args) -> list[str]:
 
     from prismad.eval.plots import bev_figure
     from prismad.devices import to_device
-    from prismad.train.trainer import collate, model_inputs
+    from prismad.sequences import collate, model_inputs
 
     out_dir = Path(args.plot)
     paths = []

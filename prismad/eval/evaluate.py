@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from prismad.config import EXPERT_NAMES
 from prismad.eval.metrics import OpenLoopMetrics, trajectory_collisions, valid_sample_mask
-from prismad.train.lanes import lane_schedule
-from prismad.train.trainer import collate, model_inputs
+from prismad.sequences import run_sequences
 
 PLAN_STEPS = 6
 
@@ -27,30 +25,6 @@ def _mask_from_names(names: list[str] | None) -> list[bool]:
     if unknown:
         raise ValueError(f"unknown expert(s) {sorted(unknown)}: choose from {list(EXPERT_NAMES)}")
     return [n in names for n in EXPERT_NAMES]
-
-
-@torch.no_grad()
-def run_sequences(model, dataset, top_k: int = 3, expert_mask=(True, True, True), lanes: int = 8,
-                  execution: str = "sparse", scenes: list[list[int]] | None = None, progress: bool = True,
-                  desc: str = "eval"):
-    """Run ``model`` over the scenes (default: all of ``dataset``'s) on sequence lanes, the
-    temporal state carried frame by frame (reset at each scene's first frame), as in serving.
-    Yields ``(slots, batch, state, out, aux)`` per step; ``state`` is what the step read."""
-    schedule = lane_schedule(dataset.scene_frames if scenes is None else scenes, lanes, seed=0, epoch=0,
-                             shuffle=False)
-    from prismad.devices import to_device
-
-    carried = model.initial_state(lanes)  # on the model's device, as every batch below
-    dev = model.plan_anchors.device
-    for slots in tqdm(schedule, desc=desc, disable=not progress, dynamic_ncols=True, leave=False):
-        lane_idx = torch.tensor([s.lane for s in slots], device=dev)
-        batch = to_device(collate([dataset[s.index] for s in slots]), dev)
-        st = {k: v[lane_idx] for k, v in carried.items()}
-        st["valid"] = st["valid"] & ~torch.tensor([s.first for s in slots], device=dev)
-        out, new_state, aux = model(model_inputs(batch, top_k, expert_mask), st, execution=execution)
-        for k, v in new_state.items():
-            carried[k][lane_idx] = v
-        yield slots, batch, st, out, aux
 
 
 @torch.no_grad()

@@ -40,7 +40,7 @@ def collect_expert_tokens(model, dataset, max_scenes: int | None = None, progres
     dataset ``index`` [N], in index order."""
     import torch
 
-    from prismad.eval.evaluate import run_sequences
+    from prismad.sequences import run_sequences
 
     scenes = dataset.scene_frames[:max_scenes] if max_scenes else None
     tokens, index = [], []

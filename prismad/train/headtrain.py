@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from prismad.eval.evaluate import ground_truth, run_sequences, score
+from prismad.eval.evaluate import ground_truth, score
+from prismad.sequences import run_sequences
 from prismad.model.fusion import select_command
 from prismad.model.prismad import perception_record, plan_step_from, sanitize_state
 from prismad.train.losses import detection_loss, labels_in_range

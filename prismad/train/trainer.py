@@ -26,7 +26,7 @@ from tqdm import tqdm
 from prismad.checkpoint import load_model, save_checkpoint
 from prismad.config import EXPERT_NAMES, ModelConfig
 from prismad.model.prismad import PrismAD
-from prismad.train.lanes import lane_schedule
+from prismad.sequences import collate, lane_schedule, model_inputs
 from prismad.train.perception_aux import (
     DenseAuxHead,
     box_denoising_loss,
@@ -92,29 +92,6 @@ def local_device(device=None) -> torch.device:
     if dev.type == "cuda" and dev.index is None and "LOCAL_RANK" in os.environ:
         return torch.device("cuda", int(os.environ["LOCAL_RANK"]))
     return dev
-
-
-def collate(items: list[dict]) -> dict:
-    out = {}
-    for k in items[0]:
-        v = items[0][k]
-        if isinstance(v, torch.Tensor):
-            out[k] = torch.stack([it[k] for it in items])
-        elif isinstance(v, (int, float, bool)):
-            out[k] = torch.tensor([it[k] for it in items])
-    return out
-
-
-def model_inputs(batch: dict, top_k: int, expert_mask=(True, True, True)) -> dict:
-    """The model's docs/ARCHITECTURE.md §4 inputs from a collated dataset batch, with routing for every row."""
-    from prismad.data.dataset import INPUT_KEYS
-
-    b = batch["images"].shape[0]
-    dev = batch["images"].device  # routing inputs on the batch's device
-    inputs = {k: batch[k] for k in INPUT_KEYS}
-    inputs["top_k"] = torch.full((b,), int(top_k), dtype=torch.long, device=dev)
-    inputs["expert_mask"] = torch.tensor([list(expert_mask)] * b, dtype=torch.bool, device=dev)
-    return inputs
 
 
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,

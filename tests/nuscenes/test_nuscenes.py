@@ -224,7 +224,7 @@ def test_cache_has_the_synthetic_sample_structure(nusc_root, nusc_cache_env, con
 
 def test_sample_goes_through_the_model(nusc_root, nusc_cache_env):
     from prismad.model.prismad import PrismAD
-    from prismad.train.trainer import collate
+    from prismad.sequences import collate
 
     ds = _open(nusc_root)
     cfg = get_config("xs")
