@@ -15,7 +15,7 @@ from prismad.closedloop.controller import (KinematicBicycle, TrajectoryTracker, 
                                            plan_to_world, to_ego)
 from prismad.closedloop.scenarios import (BASE_SCENES, CATEGORIES, Scenario, draw_scenario,
                                           nominal)
-from prismad.eval.metrics import aggregate_neuroncap, neuroncap_score
+from prismad.metrics import aggregate_neuroncap, neuroncap_score
 
 
 # -- score ---------------------------------------------------------------------------------

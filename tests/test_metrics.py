@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from prismad.eval.metrics import (
+from prismad.metrics import (
     EGO_LENGTH,
     OpenLoopMetrics,
     aggregate_neuroncap,

@@ -265,7 +265,7 @@ def run(args) -> int:
         sc = item["scenario"]
         ref_rows.append({"category": sc["category"], "scene": sc["scene_name"], "run": sc["run"],
                          **item["reference"], "score": 0.0 if item["reference"]["collided"] else 5.0})
-    from prismad.eval.metrics import aggregate_neuroncap
+    from prismad.metrics import aggregate_neuroncap
 
     results["no_reaction"] = {"label": LABELS["no_reaction"], "aggregate": aggregate_neuroncap(ref_rows),
                               "runs": ref_rows}

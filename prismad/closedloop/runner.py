@@ -13,7 +13,7 @@ Protocol (NeuroNCAP's, in the synthetic world; docs/ARCHITECTURE.md §3):
   ends at the first collision or after the scenario length (8 s);
 - score 5 without collision, else ``4 * max(0, 1 - v_i / v_r)`` with v_i the relative speed at
   first impact and v_r that of the no-reaction run of the same jittered scenario;
-- averages over runs, then scenes, then categories (:func:`prismad.eval.metrics.aggregate_neuroncap`).
+- averages over runs, then scenes, then categories (:func:`prismad.metrics.aggregate_neuroncap`).
 
 The command follows docs/ARCHITECTURE.md §2 on the logged future: the point of the route as far ahead of
 the ego's current position as the logged ego drove in the next 3 s, taken in the current
@@ -37,7 +37,7 @@ from prismad.closedloop.scenarios import (PRIMING_STEPS, STEP_S, SUBSTEPS, Scena
 from prismad.config import CAMERA_NAMES
 from prismad.data.sim import NEURONCAP_EGO, ClosedLoopSim
 from prismad.data.world import EGO_CENTER_OFFSET
-from prismad.eval.metrics import aggregate_neuroncap, neuroncap_score
+from prismad.metrics import aggregate_neuroncap, neuroncap_score
 
 VEHICLE_CLASSES = frozenset({"car", "truck", "bus", "construction_vehicle", "trailer",
                              "motorcycle", "bicycle"})

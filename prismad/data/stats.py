@@ -5,7 +5,7 @@
 Reports the share of LEFT / RIGHT / STRAIGHT commands, GT boxes per frame, how often the ego
 must slow for an agent, the hazard manoeuvres (started per scene, share of scenes with one, and
 the share of frames in the ``hazard`` evaluation subset), the share of scenes that turn at a junction, and the open-loop L2 /
-collision rate of the constant-velocity planner (docs/ARCHITECTURE.md §3, via prismad.eval.metrics).
+collision rate of the constant-velocity planner (docs/ARCHITECTURE.md §3, via prismad.metrics).
 
 "Must slow for an agent" (per frame): the ego's IDM acceleration with every agent in view is
 at least 0.5 m/s^2 lower than with the traffic rules alone (curves, red lights), i.e. an
@@ -36,7 +36,7 @@ def constant_velocity_plan(ego_status: np.ndarray) -> np.ndarray:
 
 
 def split_stats(split: str, num_scenes: int, progress: bool = False) -> dict:
-    from prismad.eval.metrics import plan_collision, plan_l2
+    from prismad.metrics import plan_collision, plan_l2
 
     from prismad.data.world import HAZARD_KINDS
 

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from prismad.config import EXPERT_NAMES
-from prismad.eval.metrics import OpenLoopMetrics, trajectory_collisions, valid_sample_mask
+from prismad.metrics import OpenLoopMetrics, trajectory_collisions, valid_sample_mask
 from prismad.sequences import run_sequences
 
 PLAN_STEPS = 6

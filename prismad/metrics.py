@@ -1,5 +1,8 @@
 """Planning metrics: open-loop L2 / collision (SparseDrive / VAD protocol) and NeuroNCAP scores.
 
+Part of the torch-free core (docs/ARCHITECTURE.md, "Layers"): evaluation, closed loop and the
+dataset statistics all score with it, and it imports nothing above ``prismad.geometry``.
+
 Everything is vectorised numpy; torch tensors are accepted and converted (detached, on the
 CPU). All trajectories and boxes are in the ego frame of the frame they answer (docs/ARCHITECTURE.md §2:
 origin at the rear axle, x forward, y left), metres and radians; the plan has 6 waypoints at
