@@ -32,8 +32,8 @@ import prismad.data.sim as _sim_module
 from prismad.data.world import load_split_scene
 
 from prismad.closedloop.controller import KinematicBicycle, TrajectoryTracker, VehicleState
-from prismad.closedloop.scenarios import (PRIMING_STEPS, STEP_S, SUBSTEPS, Scenario, base_scenes,
-                                          draw_scenario)
+from prismad.closedloop.scenarios import (MEET_TIME_S, PRIMING_STEPS, SPLIT, STEP_S, SUBSTEPS,
+                                          BaseScene, Scenario, base_scenes, draw_scenario, nominal)
 from prismad.config import CAMERA_NAMES
 from prismad.data.sim import NEURONCAP_EGO, ClosedLoopSim
 from prismad.data.world import EGO_CENTER_OFFSET
@@ -391,5 +391,59 @@ def evaluate_policy(prepared: list[dict], make_policy, render_hw=None, progress=
     return {"aggregate": agg, "runs": rows, "recorded": recorded}
 
 
+# ------------------------------------------------------------------------------------------
+# screening (how scenarios.BASE_SCENES was made; it runs the no-reaction policy, hence here)
+
+
+def _meeting_distance(speed: float) -> float:
+    return float(np.clip(MEET_TIME_S * speed, 25.0, 55.0))
+
+
+def _junction_distance(sim) -> float | None:
+    """Arc length from the ego to the route's point nearest the junction centre, for a route
+    that crosses the junction straight (None otherwise)."""
+    j = sim.world.net.junction
+    if j is None or sim.spec.ego_turn != "straight":
+        return None
+    s_c, lat = sim.route.project(j.center)
+    if abs(lat) > 12.0:  # the route's lane may be a few lanes off the centre, not outside
+        return None
+    return s_c - sim.world.ego.s
+
+
+def screen_base_scenes(category: str, n: int, first: int = 0, max_scenes: int = 400,
+                       start_sample: int = 2, exclude=(), verbose: bool = False) -> list[BaseScene]:
+    """The first ``n`` scenes of the split (from index ``first``, skipping ``exclude``) that
+    pass the rule of :mod:`prismad.closedloop.scenarios` (its docstring) for ``category``."""
+    found = []
+    sim = ClosedLoopSim(16, 32)
+    for idx in range(first, first + max_scenes):
+        sim.reset(SPLIT, idx, start_sample)
+        v0 = float(sim.world.ego.v)
+        if v0 < 6.0:
+            continue
+        if idx in exclude:
+            continue
+        if category == "side":
+            d = _junction_distance(sim)
+            if d is None or not 15.0 <= d <= 60.0:
+                continue
+        else:
+            d = _meeting_distance(v0)
+        base = BaseScene(category, idx, start_sample, round(float(d), 1))
+        res = run_episode(Episode(nominal(base)), NoReaction())
+        ok = (res["collided"] and res["collided_with_target"] and res["ego_speed_at_impact"] >= 4.0
+              and 2.5 <= res["impact_time"] <= 6.0)
+        if verbose:
+            print(category, idx, f"v0={v0:.1f} d={d:.1f}", ok, {k: res[k] for k in (
+                "collided", "collided_with_target", "impact_speed", "ego_speed_at_impact",
+                "impact_time")})
+        if ok:
+            found.append(base)
+            if len(found) == n:
+                break
+    return found
+
+
 __all__ = ["Episode", "Policy", "NoReaction", "ServerPolicy", "run_episode", "prepare_runs",
-           "evaluate_policy", "score_run", "VEHICLE_CLASSES"]
+           "evaluate_policy", "score_run", "screen_base_scenes", "VEHICLE_CLASSES"]

@@ -8,7 +8,7 @@ laterally, longitudinally and in yaw, and the start time by up to one sample (0.
 seeded generator (:func:`draw_scenario`). A jitter whose no-reaction run does not hit the
 target first is re-drawn (the runner does that: :func:`prismad.closedloop.runner.prepare_runs`).
 
-The base scenes were picked once by :func:`screen_base_scenes` — a fixed rule on the
+The base scenes were picked once by :func:`prismad.closedloop.runner.screen_base_scenes` — a fixed rule on the
 scene alone, never on any planner's behaviour: the first ``test`` scenes whose nominal
 no-reaction run hits the target with the ego at >= 4 m/s (not waiting at a light), 2.5-6 s
 after the hand-over (so a planner has at least 1.5 s after the two priming steps), with the
@@ -89,7 +89,7 @@ class Scenario:
         return cls(**{k: v for k, v in d.items() if k in keys})
 
 
-# Produced by ``screen_base_scenes(category, 5, exclude=<the scenes of the categories before>)``
+# Produced by ``runner.screen_base_scenes(category, 5, exclude=<the scenes of the categories before>)``
 # in the order stationary, side, frontal (side scenes are the rarest; no scene serves two
 # categories); fixed so that every run of the benchmark uses the same scenes.
 BASE_SCENES: dict[str, list[BaseScene]] = {
@@ -137,68 +137,11 @@ def base_scenes(categories, per_category: int | None = None) -> list[BaseScene]:
     return out
 
 
-# ------------------------------------------------------------------------------------------
-# screening (how BASE_SCENES was made)
-
-
-def _meeting_distance(speed: float) -> float:
-    return float(np.clip(MEET_TIME_S * speed, 25.0, 55.0))
-
-
-def _junction_distance(sim) -> float | None:
-    """Arc length from the ego to the route's point nearest the junction centre, for a route
-    that crosses the junction straight (None otherwise)."""
-    j = sim.world.net.junction
-    if j is None or sim.spec.ego_turn != "straight":
-        return None
-    s_c, lat = sim.route.project(j.center)
-    if abs(lat) > 12.0:  # the route's lane may be a few lanes off the centre, not outside
-        return None
-    return s_c - sim.world.ego.s
-
-
-def screen_base_scenes(category: str, n: int, first: int = 0, max_scenes: int = 400,
-                       start_sample: int = 2, exclude=(), verbose: bool = False) -> list[BaseScene]:
-    """The first ``n`` scenes of the split (from index ``first``, skipping ``exclude``) that
-    pass the rule of the module docstring for ``category``."""
-    from prismad.closedloop.runner import Episode, NoReaction, run_episode
-    from prismad.data.sim import ClosedLoopSim
-
-    found = []
-    sim = ClosedLoopSim(16, 32)
-    for idx in range(first, first + max_scenes):
-        sim.reset(SPLIT, idx, start_sample)
-        v0 = float(sim.world.ego.v)
-        if v0 < 6.0:
-            continue
-        if idx in exclude:
-            continue
-        if category == "side":
-            d = _junction_distance(sim)
-            if d is None or not 15.0 <= d <= 60.0:
-                continue
-        else:
-            d = _meeting_distance(v0)
-        base = BaseScene(category, idx, start_sample, round(float(d), 1))
-        res = run_episode(Episode(nominal(base)), NoReaction())
-        ok = (res["collided"] and res["collided_with_target"] and res["ego_speed_at_impact"] >= 4.0
-              and 2.5 <= res["impact_time"] <= 6.0)
-        if verbose:
-            print(category, idx, f"v0={v0:.1f} d={d:.1f}", ok, {k: res[k] for k in (
-                "collided", "collided_with_target", "impact_speed", "ego_speed_at_impact",
-                "impact_time")})
-        if ok:
-            found.append(base)
-            if len(found) == n:
-                break
-    return found
-
-
 def describe(base: BaseScene) -> str:
     return (f"{base.category:10s} {base.name}  start sample {base.start_sample}  "
             f"meeting {base.distance:.1f} m ahead, target {TARGET_SPEED[base.category]:.0f} m/s")
 
 
 __all__ = ["CATEGORIES", "BaseScene", "Scenario", "BASE_SCENES", "draw_scenario", "nominal",
-           "base_scenes", "screen_base_scenes", "describe", "STEP_S", "PRIMING_STEPS", "SUBSTEPS",
+           "base_scenes", "describe", "STEP_S", "PRIMING_STEPS", "SUBSTEPS",
            "DURATION_S"]
