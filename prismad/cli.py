@@ -22,7 +22,7 @@ _SUBCOMMANDS = [
     ("prismad.commands.demo", "register", ("demo",)),
     ("export.cli", "register", ("export",)),
     ("serving.cli", "register", ("serve",)),
-    ("prismad.closedloop.cli", "register", ("closed-loop",)),
+    ("prismad.commands.closed_loop", "register", ("closed-loop",)),
     ("benchmarks.cli", "register", ("bench",)),
 ]
 _EXTRA_OF = {"torch": "torch", "onnx": "onnx", "onnxruntime": "onnx", "fastapi": "serve",

@@ -39,3 +39,18 @@ def loopback_server(app, start_timeout_s: float = 60.0, name: str = "prismad-loo
     finally:
         server.should_exit = True
         thread.join(30)
+
+
+@contextmanager
+def planner_server(planner, threads: int = 0):
+    """The serving app for ``planner`` on uvicorn, 127.0.0.1, a free port (in a thread): the
+    local server of ``prismad closed-loop --checkpoint``."""
+    from serving.app import create_app
+    from serving.config import ServingConfig
+
+    cfg = ServingConfig(model="<in-process>", threads=threads, max_batch_size=1,
+                        max_queue_delay_ms=0.0, warmup=True, log_level="warning",
+                        request_timeout_s=300.0, max_frame_body_mb=256.0).validate()
+    app = create_app(cfg, planners=[planner])
+    with loopback_server(app, name="prismad-closed-loop-server") as url:
+        yield url

@@ -175,7 +175,7 @@ def xs_checkpoint(tmp_path_factory):
 
 
 def test_fixed_top_k_planner_overrides_the_request():
-    from prismad.closedloop.cli import FixedTopKPlanner
+    from prismad.commands.closed_loop import FixedTopKPlanner
 
     class Inner:
         model_id, cfg = "m", None
@@ -191,12 +191,13 @@ def test_fixed_top_k_planner_overrides_the_request():
 
 
 def test_loop_talks_to_a_loopback_server(xs_checkpoint, stationary, tmp_path):
-    from prismad.closedloop.cli import load_planner, local_server
+    from prismad.commands.closed_loop import load_planner
+    from serving.loopback import planner_server
     from prismad.closedloop.client import NeuroNCAPClient
     from prismad.closedloop.plots import strip_figure
 
     short = Scenario.from_dict(dict(stationary.to_dict(), duration=1.5))  # 2 priming + 1 step
-    with local_server(load_planner(xs_checkpoint, threads=1)) as url:
+    with planner_server(load_planner(xs_checkpoint, threads=1)) as url:
         with NeuroNCAPClient(url) as client:
             client.wait_alive(30)
             policy = R.ServerPolicy(client, record=True)

@@ -3,8 +3,8 @@
     prismad closed-loop --checkpoint runs/tiny/stage3 --stage1 runs/tiny/stage1 --top-k 1,2,3 \\
         --scenarios stationary,frontal,side --runs 3 --seed 0 --json closed_loop.json --plot docs/
 
-With ``--checkpoint`` a local server (the ``serving`` app on uvicorn, 127.0.0.1, a free port)
-is started for each evaluated model and stopped at the end; with ``--url`` the same HTTP client
+With ``--checkpoint`` a local server (``serving.loopback.planner_server``: the ``serving`` app on
+uvicorn, 127.0.0.1, a free port) is started for each evaluated model and stopped at the end; with ``--url`` the same HTTP client
 drives any server that speaks NeuroNCAP's model API (``/alive``, ``/reset``, ``/infer``).
 The no-reaction run (the reference of the score) and NeuroNCAP's rule-based baseline run
 in-process on the same seeded scenarios.
@@ -16,7 +16,6 @@ import argparse
 import logging
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -134,21 +133,6 @@ def load_planner(path: str | Path, threads: int = 0, top_k: int | None = None):
     if top_k is not None:
         planner = FixedTopKPlanner(planner, top_k)
     return planner
-
-
-@contextmanager
-def local_server(planner, threads: int = 0):
-    """The serving app for ``planner`` on uvicorn, 127.0.0.1, a free port (in a thread)."""
-    from serving.app import create_app
-    from serving.config import ServingConfig
-    from serving.loopback import loopback_server
-
-    cfg = ServingConfig(model="<in-process>", threads=threads, max_batch_size=1,
-                        max_queue_delay_ms=0.0, warmup=True, log_level="warning",
-                        request_timeout_s=300.0, max_frame_body_mb=256.0).validate()
-    app = create_app(cfg, planners=[planner])
-    with loopback_server(app, name="prismad-closed-loop-server") as url:
-        yield url
 
 
 # ------------------------------------------------------------------------------------------
@@ -278,7 +262,9 @@ def run(args) -> int:
     for name, label, path, k in models:
         try:
             if path is not None:
-                with local_server(planners[name], args.threads) as url:
+                from serving.loopback import planner_server
+
+                with planner_server(planners[name], args.threads) as url:
                     res = _evaluate_server(R, prepared, url, name, hw, args, log)
             else:
                 res = _evaluate_server(R, prepared, args.url, name, hw, args, log)
@@ -338,4 +324,4 @@ def _evaluate_server(R, prepared, url, name, hw, args, log) -> dict:
     return res
 
 
-__all__ = ["register", "run", "load_planner", "local_server", "markdown_table", "FixedTopKPlanner"]
+__all__ = ["register", "run", "load_planner", "markdown_table", "FixedTopKPlanner"]
