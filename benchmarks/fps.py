@@ -351,7 +351,7 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
 
     from export.ort_planner import OrtPlanner
     from prismad.checkpoint import load_model
-    from prismad.commands.params import parameter_report
+    from prismad.parameters import parameter_report
     from prismad.interface import empty_state
     from prismad.planner import TorchPlanner
 

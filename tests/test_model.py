@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from prismad.commands.params import parameter_report
+from prismad.parameters import parameter_report
 from prismad.config import BOX_DIM, EGO_STATUS_DIM, get_config
 from prismad.geometry import se2_matrix
 from prismad.interface import empty_state, output_specs, state_specs

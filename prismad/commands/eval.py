@@ -29,7 +29,7 @@ HEADER = ["planner", "L2 1s", "L2 2s", "L2 3s", "L2 avg", "Col 1s %", "Col 2s %"
 def evaluate(args) -> dict:
     from prismad.checkpoint import load_model
     from prismad.commands.data_access import open_split
-    from prismad.commands.params import parameter_report
+    from prismad.parameters import parameter_report
     from prismad.eval.baselines import blind_plans, train_blind_planner
     from prismad.eval.evaluate import (collect, constant_velocity_plans, ground_truth, perception_quality,
                                        routing_summary, score_all_subsets)
