@@ -19,7 +19,9 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/prismad demo --out runs/demo
 
+# The import contract first (pyproject.toml [tool.importlinter]; docs/ARCHITECTURE.md, "Layers").
 test: setup test-deps
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray"
 	$(MAKE) test-nuscenes
 	$(MAKE) test-ray

@@ -32,13 +32,6 @@ class TensorSpec:
         return _NUMPY[self.dtype]
 
     @property
-    def torch_dtype(self):
-        import torch
-
-        return {"uint8": torch.uint8, "float32": torch.float32, "int64": torch.int64,
-                "bool": torch.bool}[self.dtype]
-
-    @property
     def kserve_datatype(self) -> str:
         return _KSERVE[self.dtype]
 
