@@ -292,7 +292,7 @@ def register(sub) -> None:
         "faults", help="poison inputs, memory bombs and bad connections against a loopback "
         "server: status, healthy after, peak RSS per fault class",
         description="Starts prismad serve on 127.0.0.1 with MODEL and runs every fault class "
-                    "of issue 21 against it (benchmarks/faults.py), then a SIGTERM with frames "
+                    "of benchmarks/faults.py against it, then a SIGTERM with frames "
                     "in flight. Each row: the status, whether /readyz and a normal frame (same "
                     "answer as before any fault) were fine afterwards, the server's peak RSS.")
     x.add_argument("--serve", metavar="MODEL", help="checkpoint directory or .onnx file to "

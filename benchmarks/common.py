@@ -324,7 +324,3 @@ def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print, d
     info = export_checkpoint(checkpoint, path, execution=execution, deformable=deformable, precision=precision)
     return path, {"path": str(path), "export_s": round(time.perf_counter() - t0, 1),
                   "exporter": info["exporter"], "reused": False}
-
-
-def config_from_name(name: str) -> ModelConfig:
-    return get_config(name)

@@ -170,18 +170,14 @@ def create_app(config: ServingConfig, planners: list | None = None,
     async def metrics():
         return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
+    from serving.api_kserve import router as kserve_router
     from serving.api_native import router as native_router
+    from serving.api_neuroncap import router as neuroncap_router
 
-    app.include_router(native_router)
-    for extra in ("serving.api_kserve", "serving.api_neuroncap"):  # protocol adapters (issue 8)
-        try:
-            module = __import__(extra, fromlist=["router"])
-        except ModuleNotFoundError as exc:
-            if exc.name != extra:
-                raise
-            continue
-        app.include_router(module.router)
-    if config.viewer:  # GET /viewer and POST /v1/demo/frames (issue 19)
+    # the three protocol adapters (docs/ARCHITECTURE.md, "Serving")
+    for router in (native_router, kserve_router, neuroncap_router):
+        app.include_router(router)
+    if config.viewer:  # GET /viewer and POST /v1/demo/frames
         from serving.viewer import add_viewer
 
         add_viewer(app)

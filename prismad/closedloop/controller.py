@@ -170,9 +170,6 @@ class TrajectoryTracker:
         self.ref = Reference(np.concatenate([np.array(pose[:2])[None], world]), t0, dt)
         return self.ref
 
-    def set_reference(self, ref: Reference) -> None:
-        self.ref = ref
-
     def control(self, state: VehicleState, t: float) -> tuple[float, float]:
         """(acceleration m/s^2, road-wheel angle rad) for ``state`` at time ``t``."""
         ref = self.ref

@@ -53,21 +53,6 @@ def _box_corners(xy, lwh, yaw, z0=None) -> np.ndarray:
     return np.concatenate([np.stack([x, y, zb], -1), np.stack([x, y, zt], -1)], 1)
 
 
-def clip_near(poly: np.ndarray, near: float = NEAR) -> np.ndarray:
-    """Sutherland-Hodgman clip of one (N, 3) camera-frame polygon to z >= near."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        ina, inb = a[2] >= near, b[2] >= near
-        if ina:
-            out.append(a)
-        if ina != inb:
-            t = (near - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.array(out).reshape(-1, 3)
-
-
 def _strip_quads(left: np.ndarray, right: np.ndarray, step_pts: int) -> np.ndarray:
     """Quads between two matched polylines, every ``step_pts`` samples: (P, 4, 2)."""
     idx = np.arange(0, len(left), step_pts)

@@ -20,10 +20,6 @@ LANE_WIDTH = 3.5
 PATH_STEP = 0.5  # metres between samples of a dense path
 
 
-def wrap_angle(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 class Path:
     """A dense 2D polyline with arc length, heading and curvature, queried by arc length."""
 
@@ -381,12 +377,6 @@ def build_corridor_network(rng: np.random.Generator, n_out: int, n_in: int, leng
         net.crossings.append(_crossing_polygon(road, 0, s0, s0 + 3.5))
     net.map_lines = _collect_lines(net)
     return net
-
-
-def turn_of(arm_in: int, arm_out: int) -> str:
-    """Movement entering from ``arm_in`` and leaving on ``arm_out`` (arms counter-clockwise)."""
-    d = (arm_out - arm_in) % 4
-    return {2: "straight", 1: "right", 3: "left"}.get(d, "uturn")
 
 
 def junction_connector(net: Network, arm_in: int, lane_in: int, arm_out: int, lane_out: int) -> Path:

@@ -188,10 +188,6 @@ class World:
         self.ego_prev_row = self._ego_row()  # the ego row at the start of the last step
 
     # -- rules ------------------------------------------------------------------------
-    def _green(self, arm: int) -> bool:
-        j = self.net.junction
-        return True if j is None or arm < 0 else j.arm_green(arm, self.t)
-
     def _movement_green(self, a: Agent) -> bool:
         j = self.net.junction
         return True if j is None or a.arm_in < 0 else j.movement_green(a.arm_in, a.turn, self.t)

@@ -80,17 +80,3 @@ def bev_figure(frame: dict, outputs: dict, path: str | Path, title: str = "") ->
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def bar_chart(rows: list[tuple[str, float]], path: str | Path, ylabel: str, title: str) -> Path:
-    plt = _matplotlib()
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.bar([r[0] for r in rows], [r[1] for r in rows], color="#4060c0")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
