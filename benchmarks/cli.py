@@ -133,7 +133,8 @@ def _precision(args) -> int:
 
 
 def _gemm(args) -> int:
-    from benchmarks.common import available_cpus, gemm_peak
+    from benchmarks.common import gemm_peak
+    from prismad.devices import available_cpus
     from prismad.errors import write_json
 
     sizes = tuple(int(s) for s in args.sizes.split(",") if s.strip())

@@ -18,16 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from prismad.config import ModelConfig, get_config
+from prismad.devices import available_cpus
 
 
 # -- the machine ------------------------------------------------------------------------------
-def available_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import (FrameSource, Stream, available_cpus, exported_model, gemm_peak,
+from benchmarks.common import (FrameSource, Stream, exported_model, gemm_peak,
                                latency_summary, machine_info, resolve_checkpoint)
+from prismad.devices import available_cpus
 
 EXECUTIONS = ("sparse", "dense")
 BACKENDS = ("torch", "onnx")

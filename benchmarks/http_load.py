@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import available_cpus, latency_summary, machine_info
+from benchmarks.common import latency_summary, machine_info
+from prismad.devices import available_cpus
 
 BOUNDARY = "prismad-bench-7d1f0c"
 

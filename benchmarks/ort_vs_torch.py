@@ -28,7 +28,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from export.onnx_export import export_checkpoint, numpy_example  # noqa: E402
-from export.ort_planner import OrtPlanner, available_cpus  # noqa: E402
+from export.ort_planner import OrtPlanner  # noqa: E402
+from prismad.devices import available_cpus  # noqa: E402
 from prismad.checkpoint import save_checkpoint, weights_hash  # noqa: E402
 from prismad.config import get_config  # noqa: E402
 from prismad.model.prismad import PrismAD  # noqa: E402

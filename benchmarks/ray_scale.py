@@ -13,7 +13,8 @@ import asyncio
 import tempfile
 import time
 
-from benchmarks.common import available_cpus, machine_info
+from benchmarks.common import machine_info
+from prismad.devices import available_cpus
 
 
 def _random_checkpoint(config: str, out: str) -> str:

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from prismad.config import EXPERT_NAMES, ModelConfig, get_config
+from prismad.devices import available_cpus
 from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_specs, empty_state,
                                output_specs, state_specs, validate_batch)
 
@@ -96,13 +97,6 @@ def _ort_version() -> str:
         return ort.__version__
     except ImportError:  # pragma: no cover
         return "?"
-
-
-def available_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def cpu_key() -> str:

@@ -10,8 +10,17 @@ fails there).
 from __future__ import annotations
 
 import contextlib
+import os
 
 PRECISIONS = ("fp32", "bf16")
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask; ``os.cpu_count()`` off Linux)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def default_device() -> str:

@@ -13,6 +13,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from prismad.devices import available_cpus
+
 ENV_PREFIX = "PRISMAD_"
 
 
@@ -168,7 +170,7 @@ class ServingConfig:
 
     def thread_budget(self) -> dict:
         """How the cores are split: decode pool + per-instance model threads."""
-        total = self.threads or os.cpu_count() or 1
+        total = self.threads or available_cpus()
         decode = self.decode_workers or min(8, max(1, total // 4))
         per_instance = max(1, (total - decode) // self.instances)
         return {"total": total, "decode_workers": decode, "instances": self.instances,
