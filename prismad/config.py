@@ -41,6 +41,9 @@ EXPERT_NAMES = ("interaction", "geometry", "intent")
 # Command vocabulary (nuScenes / SparseDrive / NeuroNCAP order).
 COMMANDS = ("right", "left", "straight")
 EGO_STATUS_DIM = 10
+# The ego vehicle's bicycle model (steering = atan(WHEELBASE * yaw rate / speed)): the synthetic
+# world, the nuScenes converter, the closed-loop controller and the NeuroNCAP adapter share it.
+WHEELBASE = 2.588  # metres
 BOX_DIM = 11  # x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy, vz
 
 

@@ -41,7 +41,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
 
-from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM
+from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM, WHEELBASE
 from serving import limits
 from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
 from serving.engine import FrameRequest
@@ -52,7 +52,6 @@ from serving.schemas import Entry, FrameMeta, Matrix4
 
 router = APIRouter(tags=["neuroncap"])
 
-WHEELBASE = 2.588  # metres, the bicycle model of the training data (prismad.data.world)
 MAX_BLOB_BYTES = 64 * 2**20  # one camera's torch.save file
 MAX_ZIP_ENTRIES = 64
 CANBUS_LEN = 16

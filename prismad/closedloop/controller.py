@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from prismad.data.world import WHEELBASE
+from prismad.config import WHEELBASE
 
 PLAN_DT = 0.5  # seconds between plan waypoints (docs/ARCHITECTURE.md §2)
 MAX_ACCEL = 3.0

@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prismad.config import CAMERA_NAMES, DET_CLASSES, MAP_CLASSES
+from prismad.config import CAMERA_NAMES, DET_CLASSES, MAP_CLASSES, WHEELBASE
 from prismad.data.dataset import CACHE_VERSION, MMAX, NMAX, frame_inputs, frame_targets
 from prismad.data.groundtruth import (DET_RANGE, MAP_POINTS, MAP_RANGE_X, MAP_RANGE_Y, clip_polyline,
                                       command_from_future, resample, wrap)
@@ -73,7 +73,6 @@ SPLITS = ("train", "val", "turning")
 TURN_SPAN_DEG = 60.0
 EGO_STEPS = 6
 AGENT_STEPS = 12
-WHEELBASE = 2.588
 SLOW_DECEL = 0.5
 LIDAR = "LIDAR_TOP"
 

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from prismad.config import DET_CLASSES
+from prismad.config import DET_CLASSES, WHEELBASE
 from prismad.data import roads as R
 from prismad.data.roads import LANE_WIDTH, Network, Path
 
@@ -65,7 +65,6 @@ RECORD_STEPS = (RECORD_SAMPLES - 1) * SAMPLE_EVERY  # 255 steps of 0.1 s
 # Ego geometry: open-loop collision box (docs/ARCHITECTURE.md §3), rear axle origin.
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.6
 EGO_CENTER_OFFSET = 0.5  # box centre ahead of the rear axle
-WHEELBASE = 2.588
 HAZARD_KINDS = ("stop", "step_out", "cut_in", "lane_change", "drift")
 HAZARD_TAIL = 2.0  # s: an agent counts as hazardous this long after its manoeuvre ended
 STEER_MIN_DS = 0.02  # m per 0.1 s step: below, the ego stands still and its steering is held
