@@ -115,6 +115,8 @@ def cpu_key() -> str:
 
 
 class OrtPlanner:
+    """The ONNX Runtime backend of the ``prismad.interface.Planner`` protocol (numpy only)."""
+
     backend = "onnx"
 
     def __init__(self, path: str | Path, config: ModelConfig | str | None = None,

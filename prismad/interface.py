@@ -8,6 +8,7 @@ sizes a config fixes. State tensors enter as ``state_<name>`` and leave as ``nex
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -135,6 +136,24 @@ def all_output_specs(cfg: ModelConfig) -> list[TensorSpec]:
     return output_specs(cfg) + [
         TensorSpec("next_state_" + s.name, s.dtype, s.shape, s.doc) for s in state_specs(cfg)
     ]
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What every backend provides: ``prismad.planner.TorchPlanner`` (PyTorch) and
+    ``export.ort_planner.OrtPlanner`` (ONNX Runtime). The serving engine, the closed loop and
+    the benchmarks talk to a planner through this only; ``plan`` takes a batch of §4 inputs
+    and the state (numpy) and returns ``(outputs, new_state)``."""
+
+    backend: str  # "torch" | "onnx"
+    cfg: ModelConfig
+    model_id: str
+    expert_names: tuple[str, ...]
+
+    def initial_state(self, batch: int) -> dict[str, np.ndarray]: ...
+
+    def plan(self, inputs: dict[str, np.ndarray],
+             state: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]: ...
 
 
 def empty_state(cfg: ModelConfig, batch: int, backend: str = "numpy"):

@@ -1,4 +1,5 @@
-"""The planner interface shared by every backend (PyTorch here, ONNX Runtime in ``export/``).
+"""The PyTorch planner; the interface every backend shares is ``prismad.interface.Planner``
+(the ONNX Runtime one is ``export/ort_planner.py``).
 
 A planner maps a batch of docs/ARCHITECTURE.md §4 inputs and temporal state (numpy arrays) to outputs and
 the new state. The server and the benchmarks only talk to this interface, so swapping the
@@ -17,6 +18,8 @@ from prismad.interface import empty_state, validate_batch
 
 
 class TorchPlanner:
+    """The PyTorch backend of the ``prismad.interface.Planner`` protocol."""
+
     backend = "torch"
 
     def __init__(self, model, execution: str = "sparse", device: str = "cpu", threads: int | None = None,

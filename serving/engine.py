@@ -58,7 +58,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from prismad.interface import input_specs, validate_batch
+from prismad.interface import Planner, input_specs, validate_batch
 from serving import limits
 from serving.errors import (ClientGone, DeadlineExceeded, InvalidFrame, Overloaded, ServingError,
                             StaleFrame, TooManySequences, UnprocessableResult)
@@ -182,15 +182,15 @@ class EngineOptions:
 
 
 class Engine:
-    def __init__(self, planners, options: EngineOptions | None = None, metrics=None,
-                 clock=time.monotonic, store: SequenceStore | None = None):
+    def __init__(self, planners: "Planner | list[Planner]", options: EngineOptions | None = None,
+                 metrics=None, clock=time.monotonic, store: SequenceStore | None = None):
         planners = list(planners) if isinstance(planners, (list, tuple)) else [planners]
         if not planners:
             raise ValueError("the engine needs at least one planner")
         self.planners = planners
         self.cfg = planners[0].cfg
         self.model_id = planners[0].model_id
-        self.backend = getattr(planners[0], "backend", "?")
+        self.backend = planners[0].backend
         self.expert_names = tuple(planners[0].expert_names)
         self.options = options or EngineOptions()
         self.metrics = metrics or _NullMetrics()

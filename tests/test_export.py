@@ -19,7 +19,7 @@ from export.onnx_export import export_checkpoint, graph_digest, read_metadata  #
 from export.ort_planner import OrtPlanner  # noqa: E402
 from prismad.checkpoint import save_checkpoint, weights_hash  # noqa: E402
 from prismad.config import EXPERT_NAMES, ModelConfig, get_config  # noqa: E402
-from prismad.interface import INTERFACE_VERSION, input_names, output_names  # noqa: E402
+from prismad.interface import INTERFACE_VERSION, Planner, input_names, output_names  # noqa: E402
 from prismad.planner import TorchPlanner  # noqa: E402
 from tests.conftest import make_inputs  # noqa: E402
 
@@ -48,6 +48,11 @@ def ort_sparse(exported):
 @pytest.fixture(scope="session")
 def torch_sparse(xs_checkpoint):
     return TorchPlanner.from_checkpoint(xs_checkpoint, execution="sparse")
+
+
+def test_both_backends_satisfy_the_planner_protocol(ort_sparse, torch_sparse):
+    assert isinstance(ort_sparse, Planner) and isinstance(torch_sparse, Planner)
+    assert (ort_sparse.backend, torch_sparse.backend) == ("onnx", "torch")
 
 
 def np_batch(cfg, batch, seed=0, top_k=None, expert_mask=None):
