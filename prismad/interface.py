@@ -138,6 +138,20 @@ def all_output_specs(cfg: ModelConfig) -> list[TensorSpec]:
     ]
 
 
+OPTIONAL_INPUTS = ("ego_status", "ego2world", "top_k", "expert_mask")  # a request may omit these
+
+
+def input_defaults(cfg: ModelConfig) -> dict[str, np.ndarray]:
+    """One frame's value (no batch dimension) of each optional input a request may leave out:
+    no ego status (zeros), the identity pose, the config's default top-K, every expert allowed."""
+    return {
+        "ego_status": np.zeros(EGO_STATUS_DIM, np.float32),
+        "ego2world": np.eye(4, dtype=np.float32),
+        "top_k": np.int64(cfg.default_top_k),
+        "expert_mask": np.ones(3, np.bool_),
+    }
+
+
 @runtime_checkable
 class Planner(Protocol):
     """What every backend provides: ``prismad.planner.TorchPlanner`` (PyTorch) and

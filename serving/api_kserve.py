@@ -46,13 +46,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.routing import APIRoute
 
-from prismad.interface import INTERFACE_VERSION, input_specs, output_specs
+from prismad.interface import INTERFACE_VERSION, OPTIONAL_INPUTS, input_specs, output_specs
 from serving import limits
 from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
-from serving.engine import FrameRequest, FrameResult
+from serving.engine import FrameResult
 from serving.errors import (BadRequest, NotFound, PayloadTooLarge, ServingError,
                             UnprocessableResult)
-from serving.frames import check_json
+from serving.frames import assemble_frame, check_json
 from serving.service import watch_disconnect
 
 MODEL_NAME = "prismad"
@@ -488,7 +488,8 @@ def parse_infer(body: bytes, header_length: str | None, cfg) -> ParsedRequest:
 
 
 def frame_rows(req: ParsedRequest, cfg) -> list[dict[str, np.ndarray]]:
-    """Batch tensors -> one dict of model inputs per row, the optional inputs defaulted."""
+    """Batch tensors -> one dict of model inputs per row; the optional inputs the request left
+    out are absent (``serving.frames.assemble_frame`` gives each row the defaults)."""
     specs = {s.name: s for s in input_specs(cfg)}
     batch = int(req.inputs["images"].shape[0])
     full = {}
@@ -510,14 +511,8 @@ def frame_rows(req: ParsedRequest, cfg) -> list[dict[str, np.ndarray]]:
                 spec.check(arr, batch)
             except ValueError as exc:
                 raise BadRequest(str(exc)) from None
-        elif name == "ego_status":
-            arr = np.zeros(spec.concrete_shape(batch), np.float32)
-        elif name == "ego2world":
-            arr = np.broadcast_to(np.eye(4, dtype=np.float32), (batch, 4, 4))
-        elif name == "top_k":
-            arr = np.full(batch, cfg.default_top_k, np.int64)
-        elif name == "expert_mask":
-            arr = np.ones((batch, 3), np.bool_)
+        elif name in OPTIONAL_INPUTS:
+            continue  # optional: defaulted per frame by assemble_frame
         else:  # a required input (checked while parsing)
             raise BadRequest(f"missing input: {name}")
         full[name] = arr
@@ -601,11 +596,11 @@ async def _admitted_infer(request: Request, service, owner: str) -> Response:
     log_field(request, "frames", len(rows))
     if parsed.sequence_id is not None:
         log_field(request, "seq", parsed.sequence_id)
-    reqs = [FrameRequest(inputs=row, sequence_id=parsed.sequence_id, owner=owner,
-                         sequence_start=parsed.sequence_start, sequence_end=parsed.sequence_end,
-                         timestamp_us=parsed.timestamps[i], timeout_s=parsed.timeout_s,
-                         request_id=rid if len(rows) == 1 else f"{rid}/{i}",
-                         arrival=t_arrival, hold=hold if i == 0 else None)
+    reqs = [assemble_frame(engine.cfg, row, sequence_id=parsed.sequence_id, owner=owner,
+                           sequence_start=parsed.sequence_start, sequence_end=parsed.sequence_end,
+                           timestamp_us=parsed.timestamps[i], timeout_s=parsed.timeout_s,
+                           request_id=rid if len(rows) == 1 else f"{rid}/{i}",
+                           arrival=t_arrival, hold=hold if i == 0 else None)
             for i, row in enumerate(rows)]
     if len(reqs) == 1:
         results = [await service.infer(reqs[0], request)]

@@ -44,10 +44,10 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError,
 from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM, WHEELBASE
 from serving import limits
 from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
-from serving.engine import FrameRequest
 from serving.errors import BadRequest, InvalidFrame, ServingError
-from serving.frames import (DEFAULT_LIMITS, DecodeLimits, build_inputs, check_camera_names,
-                            check_image_shape, check_json, decode_base64, describe_validation)
+from serving.frames import (DEFAULT_LIMITS, DecodeLimits, assemble_frame, build_inputs,
+                            check_camera_names, check_image_shape, check_json, decode_base64,
+                            describe_validation)
 from serving.schemas import Entry, FrameMeta, Matrix4
 
 router = APIRouter(tags=["neuroncap"])
@@ -378,9 +378,9 @@ async def infer(request: Request, owner: str = Depends(authenticate)) -> Neuronc
     with service.admit():
         data, inputs, sequence_id, fresh, hold = await _decode(request, service, engine, owner)
         log_field(request, "seq", sequence_id)
-        req = FrameRequest(inputs=inputs, sequence_id=sequence_id, owner=owner,
-                           sequence_start=fresh, timestamp_us=data.timestamp,
-                           request_id=request_id(request), arrival=arrival(request), hold=hold)
+        req = assemble_frame(engine.cfg, inputs, sequence_id=sequence_id, owner=owner,
+                             sequence_start=fresh, timestamp_us=data.timestamp,
+                             request_id=request_id(request), arrival=arrival(request), hold=hold)
         result = await service.infer(req, request)
     runs = _runs(request)
     runs.advanced(owner, sequence_id)

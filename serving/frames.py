@@ -4,7 +4,9 @@ Decoding (JPEG/PNG, reduced-size JPEG decoding), multipart parsing and the trans
 frame's metadata to model inputs through THE preprocessing function
 (:func:`prismad.data.preprocess.preprocess_frame`). Everything here is blocking CPU work: the
 HTTP layer runs it in the decode pool, never on the event loop. Adapters that already hold
-decoded pixels (NeuroNCAP) call :func:`build_inputs` directly.
+decoded pixels (NeuroNCAP) call :func:`build_inputs` directly. All three protocols (/v1, /v2,
+NeuroNCAP) turn one frame's inputs and sequence fields into the engine's request through
+:func:`assemble_frame`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ from pydantic import ValidationError
 from prismad.config import CAMERA_NAMES, EXPERT_NAMES, ModelConfig
 from prismad.data.cameras import default_rig, native_hw
 from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+from prismad.interface import OPTIONAL_INPUTS, input_defaults
 from serving import limits
+from serving.engine import FrameRequest, SequenceHold
 from serving.errors import BadRequest, InvalidFrame, Overloaded, PayloadTooLarge
 from serving.schemas import FrameMeta, JsonFrame
 
@@ -308,21 +312,43 @@ def build_inputs(cfg: ModelConfig, images: list[np.ndarray], meta: FrameMeta,
         pix, ego2img = preprocess_frame(images, ks, ts, cfg.image_height, cfg.image_width)
     except ValueError as exc:
         raise InvalidFrame(f"images: {exc}") from None
-    ego2world = (np.eye(4) if meta.ego2world is None
-                 else _rigid(np.asarray(meta.ego2world, np.float64), "ego2world"))
-    mask = np.ones(3, np.bool_)
+    inputs = {"images": pix, "ego2img": ego2img, "command": np.int64(meta.command)}
+    if meta.ego_status is not None:
+        inputs["ego_status"] = np.asarray(meta.ego_status, np.float32)
+    if meta.ego2world is not None:
+        pose = _rigid(np.asarray(meta.ego2world, np.float64), "ego2world")
+        inputs["ego2world"] = pose.astype(np.float32)
+    if meta.top_k is not None:
+        inputs["top_k"] = np.int64(meta.top_k)
     if meta.experts is not None:
-        mask = np.array([name in meta.experts for name in EXPERT_NAMES])
-    return {
-        "images": pix,
-        "ego2img": ego2img,
-        "command": np.int64(meta.command),
-        "ego_status": np.asarray(meta.ego_status if meta.ego_status is not None else [0.0] * 10,
-                                 np.float32),
-        "ego2world": ego2world.astype(np.float32),
-        "top_k": np.int64(meta.top_k if meta.top_k is not None else cfg.default_top_k),
-        "expert_mask": mask,
-    }
+        inputs["expert_mask"] = np.array([name in meta.experts for name in EXPERT_NAMES])
+    return with_defaults(cfg, inputs)
+
+
+def with_defaults(cfg: ModelConfig, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``inputs`` with every optional input it lacks set to the interface's default
+    (:func:`prismad.interface.input_defaults`); the dict is not copied when nothing lacks."""
+    missing = [k for k in OPTIONAL_INPUTS if k not in inputs]
+    if not missing:
+        return inputs
+    defaults = input_defaults(cfg)
+    return {**inputs, **{k: defaults[k] for k in missing}}
+
+
+def assemble_frame(cfg: ModelConfig, inputs: dict[str, np.ndarray], *, sequence_id: str | None = None,
+                   owner: str = "", sequence_start: bool = False, sequence_end: bool = False,
+                   timestamp_us: int | None = None, timeout_s: float | None = None,
+                   request_id: str = "", arrival: float | None = None,
+                   hold: SequenceHold | None = None) -> FrameRequest:
+    """One frame's model inputs (no batch dimension; optional ones may be missing: defaulted
+    here) and its sequence fields -> the engine's :class:`~serving.engine.FrameRequest`.
+
+    The one place a frame request is built: the /v1 service (``PlanService.prepare``), the
+    KServe /v2 adapter (one call per batch row) and the NeuroNCAP adapter all call it."""
+    return FrameRequest(inputs=with_defaults(cfg, inputs), sequence_id=sequence_id, owner=owner,
+                        sequence_start=sequence_start, sequence_end=sequence_end,
+                        timestamp_us=timestamp_us, timeout_s=timeout_s, request_id=request_id,
+                        arrival=arrival, hold=hold)
 
 
 def decode_frame(cfg: ModelConfig, parts: dict[str, bytes], meta: FrameMeta, prefix: str = "",

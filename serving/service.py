@@ -18,7 +18,7 @@ from pathlib import Path
 from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
 from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
-from serving.frames import ByteBudget, DecodeLimits, decode_frame
+from serving.frames import ByteBudget, DecodeLimits, assemble_frame, decode_frame
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
 from serving.state_store import open_store
@@ -225,10 +225,10 @@ class PlanService:
             if hold is not None:
                 hold.release()
             raise
-        req = FrameRequest(inputs=inputs, sequence_id=meta.sequence_id, owner=owner,
-                           sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
-                           timestamp_us=meta.timestamp_us, request_id=request_id,
-                           timeout_s=timeout_s, arrival=arrival, hold=hold)
+        req = assemble_frame(engine.cfg, inputs, sequence_id=meta.sequence_id, owner=owner,
+                             sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
+                             timestamp_us=meta.timestamp_us, request_id=request_id,
+                             timeout_s=timeout_s, arrival=arrival, hold=hold)
         return req, seconds * 1e3
 
     async def infer(self, req: FrameRequest, request=None) -> FrameResult:
