@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from prismad.errors import UserError, write_json  # noqa: F401  (re-exported for older callers)
+from prismad.errors import UserError
 
 # (module, attribute) providing ``register(subparsers)`` for each subcommand group, and the
 # subcommands it adds (so a missing optional extra gets a clear message, not "invalid choice").
