@@ -276,17 +276,14 @@ class Stream:
 
 # -- planners -----------------------------------------------------------------------------------
 def ort_session_options(threads: int):
-    """The session options :class:`export.ort_planner.OrtPlanner` uses (for side graphs)."""
+    """The session options :class:`export.ort_planner.OrtPlanner` uses (for side graphs),
+    fully optimised as an uncached planner's."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    from export.ort_planner import session_options
+
+    so = session_options(threads)
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    spin = threads <= available_cpus()
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     so.log_severity_level = 3
     return so
 

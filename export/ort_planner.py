@@ -114,6 +114,23 @@ def cpu_key() -> str:
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:10]
 
 
+def session_options(threads: int, spin_wait: bool | None = None):
+    """A planner's ONNX Runtime session options: ``threads`` intra-op threads, one inter-op
+    thread, sequential execution; the intra-op threads spin while waiting only when they fit
+    the CPUs this process may use (``spin_wait`` None) or as ``spin_wait`` says."""
+    import onnxruntime as ort
+
+    if spin_wait is None:
+        spin_wait = threads <= available_cpus()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin_wait else "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return so
+
+
 class OrtPlanner:
     """The ONNX Runtime backend of the ``prismad.interface.Planner`` protocol (numpy only)."""
 
@@ -143,12 +160,7 @@ class OrtPlanner:
         if self.threads < 1:
             raise ValueError("threads must be >= 1")
         self.spin_wait = (self.threads <= available_cpus()) if spin_wait is None else bool(spin_wait)
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = self.threads
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin_wait else "0")
-        so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+        so = session_options(self.threads, self.spin_wait)
         # what was asked for (None: CUDA when available, else the CPU), what the session got
         self.providers_requested = providers
         self.providers = choose_providers(providers)
