@@ -85,7 +85,9 @@ def _preprocess(args) -> int:
         get_config(c)  # an unknown name is a one-line error
     decoders = parse_choice_list(args.decoders, "--decoders", DECODERS) if args.decoders else None
     report = run_preprocess(configs, iters=args.iters, warmup=args.warmup, quality=args.quality,
-                            height=args.height, width=args.width, decoders=decoders, log=_log)
+                            height=args.height, width=args.width, decoders=decoders,
+                            shift_checkpoint=args.shift_checkpoint if args.shift_frames else None,
+                            shift_frames=args.shift_frames, log=_log)
     text = preprocess_markdown(report)
     print(text)
     write_json(args.json, report)
@@ -275,16 +277,24 @@ def register(sub) -> None:
     q = bench.add_parser(
         "preprocess", help="JPEG decode + resize of a six-camera frame, per decoder",
         description="Decode six 1600x900 JPEGs and resize/crop them to the model input "
-                    "(prismad.data.preprocess), ms per frame on one thread, for each decoder "
-                    "available: cv2, PIL, the server's path with reduced-size JPEG decoding, and "
-                    "the same without it.")
+                    "(prismad.data.preprocess), ms of wall time per frame, for each decoder "
+                    "available: cv2, PIL, simplejpeg (one thread), the server's path with "
+                    "reduced-size JPEG decoding and without it (six images in parallel, and on "
+                    "one thread); then the plan shift of the reduced-size decode against a full "
+                    "decode on the http benchmark's frames.")
     q.add_argument("--config", default="tiny,paper", help="comma list of configs (input sizes)")
-    q.add_argument("--decoders", default=None, help="comma list of cv2, pil, server, server-full")
+    q.add_argument("--decoders", default=None, help="comma list of cv2, pil, simplejpeg, "
+                   "server, server-full, server-1t, server-full-1t")
     q.add_argument("--iters", type=int, default=30)
     q.add_argument("--warmup", type=int, default=3)
     q.add_argument("--quality", type=int, default=90)
     q.add_argument("--height", type=int, default=900)
     q.add_argument("--width", type=int, default=1600)
+    q.add_argument("--shift-checkpoint", default="auto", metavar="PATH",
+                   help="trained checkpoint for the plan shift of the reduced-scale decode "
+                   "against a full decode (auto: checkpoints/tiny/stage3 when present)")
+    q.add_argument("--shift-frames", type=int, default=12, help="frames of the http benchmark "
+                   "the plan shift is measured on (0: no plan shift)")
     q.add_argument("--json", metavar="PATH")
     q.add_argument("--markdown", metavar="PATH")
     q.set_defaults(func=_preprocess)

@@ -10,10 +10,21 @@ scale to the input width, crop from the top, intrinsics adjusted):
 - ``server``: the server's path, :func:`serving.frames.decode_frame` with reduced-size JPEG
   decoding (libjpeg DCT scaling by 1/2, 1/4 or 1/8 when the image is that much wider than the
   input), exactly what a ``POST /v1/plan`` with JPEG parts costs before batching;
-- ``server-full``: the same function with reduced decoding off (``--no-fast-decode``).
+- ``server-full``: the same function with reduced decoding off (``--no-fast-decode``);
+- ``server-1t`` / ``server-full-1t``: the server's path with the six images decoded one
+  after the other on one thread (``parallel=False``), to show what the parallel decode buys;
+- ``simplejpeg`` (when installed): ``simplejpeg.decode_jpeg`` at the same DCT scale as the
+  server, then the same fused resize/crop (libjpeg-turbo both; a side-by-side of the binding).
 
-Single-threaded (``cv2.setNumThreads(1)``, as one decode-pool worker), milliseconds per frame
-(six images), median and p90 over ``iters`` frames after warm-up, plus the decode share.
+OpenCV's own threading is off (``cv2.setNumThreads(1)``); ``cv2``, ``pil``, ``simplejpeg`` and
+the ``-1t`` rows run on one thread, ``server`` and ``server-full`` decode a frame's six images
+in parallel on the server's image pool (every CPU available). Milliseconds of wall time per
+frame (six images), median and p90 over ``iters`` frames after warm-up, plus the decode share.
+
+The plan shift (``shift``): the frames of ``prismad bench http`` (the same rendered
+sequences), each planned from a reduced-scale decode (``fast``) and from a full decode with
+a trained checkpoint (default ``checkpoints/tiny/stage3``), fresh state per frame: the
+largest waypoint coordinate difference in metres, over all frames.
 """
 
 from __future__ import annotations
@@ -25,7 +36,7 @@ import numpy as np
 
 from benchmarks.common import latency_summary, machine_info
 
-DECODERS = ("cv2", "pil", "server", "server-full")
+DECODERS = ("cv2", "pil", "simplejpeg", "server", "server-full", "server-1t", "server-full-1t")
 
 
 def make_jpegs(height: int = 900, width: int = 1600, quality: int = 90) -> tuple[list[bytes], dict]:
@@ -46,12 +57,12 @@ def make_jpegs(height: int = 900, width: int = 1600, quality: int = 90) -> tuple
                    "bytes_per_frame": sum(len(j) for j in jpegs)}
 
 
-def _decoders(cfg, available_pil: bool):
+def _decoders(cfg, available_pil: bool, available_sj: bool = False):
     import cv2
 
     from prismad.config import CAMERA_NAMES
     from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+    from prismad.data.preprocess import adjust_intrinsics, preprocess_frame, preprocess_into
     from serving.frames import decode_frame
     from serving.schemas import FrameMeta
 
@@ -72,26 +83,51 @@ def _decoders(cfg, available_pil: bool):
 
         return [np.asarray(Image.open(io.BytesIO(j)).convert("RGB")) for j in jpegs]
 
-    def server(fast):
+    def server(fast, parallel=True):
         def run(jpegs):
             parts = dict(zip(CAMERA_NAMES, jpegs))
-            return decode_frame(cfg, parts, meta, fast=fast)
+            return decode_frame(cfg, parts, meta, fast=fast, parallel=parallel)
         return run
+
+    def sj_decode(jpegs):
+        import simplejpeg
+
+        from serving.frames import jpeg_reduction
+
+        out = []
+        for j in jpegs:
+            _, w = simplejpeg.decode_jpeg_header(j)[:2]
+            r = jpeg_reduction(w, cfg.image_width)
+            out.append(simplejpeg.decode_jpeg(j, colorspace="RGB", min_width=-(-w // r),
+                                              min_height=1))
+        return out
+
+    def sj_prep(images):
+        pix = np.empty((len(images), h, w, 3), np.uint8)
+        for i, im in enumerate(images):
+            preprocess_into(im, pix[i])
+        return pix
 
     out = {"cv2": (cv2_decode, prep)}
     if available_pil:
         out["pil"] = (pil_decode, prep)
+    if available_sj:
+        out["simplejpeg"] = (sj_decode, sj_prep)
     out["server"] = (None, server(True))
     out["server-full"] = (None, server(False))
+    out["server-1t"] = (None, server(True, False))
+    out["server-full-1t"] = (None, server(False, False))
     return out
 
 
 def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
                    quality: int = 90, height: int = 900, width: int = 1600,
-                   decoders=None, log=print) -> dict:
+                   decoders=None, shift_checkpoint: str | None = "auto", shift_frames: int = 12,
+                   log=print) -> dict:
     import cv2
 
     from prismad.config import get_config
+    from serving.frames import image_pool
 
     if iters < 1 or warmup < 0:
         raise ValueError("--iters must be >= 1 and --warmup >= 0")
@@ -101,12 +137,19 @@ def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
         have_pil = True
     except ImportError:
         have_pil = False
+    try:
+        import simplejpeg  # noqa: F401
+
+        have_sj = True
+    except ImportError:
+        have_sj = False
     cv2.setNumThreads(1)
+    pool_threads = image_pool()._max_workers
     jpegs, frame = make_jpegs(height, width, quality)
     rows = []
     for name in configs:
         cfg = get_config(name)
-        table = _decoders(cfg, have_pil)
+        table = _decoders(cfg, have_pil, have_sj)
         wanted = decoders or list(table)
         unknown = [d for d in wanted if d not in DECODERS]
         if unknown:
@@ -131,16 +174,77 @@ def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
                     total.append(t2 - t0)
                     if t1 is not None:
                         decode_only.append(t1 - t0)
+            threads = pool_threads if dec in ("server", "server-full") else 1
             row = {"config": cfg.name, "input": f"{cfg.image_width}x{cfg.image_height}",
-                   "decoder": dec, "iterations": iters,
+                   "decoder": dec, "threads": threads, "iterations": iters,
                    **latency_summary(total, "ms_per_frame")}
             if decode_only:
                 row["decode_ms_p50"] = round(float(np.median(decode_only)) * 1e3, 3)
                 row["decode_share"] = round(float(np.median(decode_only)) / float(np.median(total)), 3)
             rows.append(row)
             log(f"  {cfg.name} {dec}: {row['ms_per_frame_p50']:.2f} ms per frame (six images)")
-    return {"benchmark": "preprocess", "machine": machine_info(1), "frame": frame,
-            "threads": 1, "rows": rows}
+    shift = None
+    if shift_checkpoint:
+        shift = plan_shift_report(shift_checkpoint, shift_frames, height, width, quality, log)
+    return {"benchmark": "preprocess", "machine": machine_info(pool_threads), "frame": frame,
+            "threads": pool_threads, "rows": rows, "plan_shift": shift}
+
+
+DEFAULT_SHIFT_CHECKPOINT = "checkpoints/tiny/stage3"
+
+
+def plan_shifts(planner, frames: list[dict], fast: bool = True, parallel: bool = True) -> list[float]:
+    """Per frame (``{"parts": camera -> JPEG bytes, "meta": FrameMeta fields}``): the largest
+    |waypoint difference| (m) between the plan from the server's decode with ``fast`` and the
+    plan from a full decode, each frame planned alone with fresh state."""
+    from serving.frames import decode_frame
+    from serving.schemas import FrameMeta
+
+    def plan(row):
+        inputs = {k: np.asarray(v)[None] for k, v in row.items()}
+        inputs["dt"] = np.zeros(1, np.float32)
+        out, _ = planner.plan(inputs, planner.initial_state(1))
+        return np.asarray(out["plan"][0], np.float64)
+
+    shifts = []
+    for fr in frames:
+        meta = FrameMeta(**fr["meta"])
+        full = plan(decode_frame(planner.cfg, fr["parts"], meta, fast=False, parallel=parallel))
+        got = plan(decode_frame(planner.cfg, fr["parts"], meta, fast=fast, parallel=parallel))
+        shifts.append(float(np.abs(got - full).max()))
+    return shifts
+
+
+def plan_shift_report(checkpoint: str, n_frames: int, height: int, width: int, quality: int,
+                      log=print) -> dict | None:
+    """The plan shift of the server's reduced-scale decode on the http benchmark's frames
+    (its :class:`~benchmarks.http_load.Corpus`: 4 sequences, cycled), or None without the
+    checkpoint."""
+    from pathlib import Path
+
+    from benchmarks.http_load import Corpus
+    from serving.frames import describe_decode
+
+    if checkpoint == "auto":
+        checkpoint = DEFAULT_SHIFT_CHECKPOINT
+        if not Path(checkpoint).is_dir():
+            log(f"  plan shift: no {checkpoint}, skipped")
+            return None
+    from prismad.planner import TorchPlanner
+
+    planner = TorchPlanner.from_checkpoint(checkpoint, threads=1)
+    sequences = max(1, min(4, n_frames))
+    corpus = Corpus(sequences, -(-n_frames // sequences), height, width, quality)
+    frames = [f for i in range(corpus.frames // sequences) for f in
+              (seq[i] for seq in corpus.sequences)][:n_frames]
+    shifts = plan_shifts(planner, frames, fast=True)
+    out = {"checkpoint": str(checkpoint), "config": planner.cfg.name, "frames": len(frames),
+           "decode": describe_decode(planner.cfg, True)["jpeg_reduction"],
+           "max_m": round(max(shifts), 5), "mean_m": round(float(np.mean(shifts)), 5),
+           "per_frame_m": [round(v, 5) for v in shifts]}
+    log(f"  plan shift ({planner.cfg.name}, {out['decode']} vs full decode, {len(frames)} "
+        f"frames): max {out['max_m']:.4f} m, mean {out['mean_m']:.4f} m")
+    return out
 
 
 def preprocess_markdown(report: dict) -> str:
@@ -149,18 +253,25 @@ def preprocess_markdown(report: dict) -> str:
         "# PrismAD preprocessing: six JPEGs to the model input",
         "",
         f"- Date (UTC): {m['date_utc']}",
-        f"- Machine: {m['cpu']}, one thread; OpenCV {m.get('cv2')}, Pillow {m.get('PIL')}",
+        f"- Machine: {m['cpu']}; OpenCV {m.get('cv2')}, Pillow {m.get('PIL')}; the server rows "
+        f"decode six images in parallel on {report.get('threads', 1)} threads, the others on one",
         f"- Frame: six {f['width']}x{f['height']} JPEGs (quality {f['quality']}, "
         f"{f['bytes_per_frame'] / 1e6:.2f} MB per frame), a rendered frame of the synthetic world",
         f"- Load: {m['load']}",
         "",
-        "| Config (input) | Decoder | ms / frame p50 | p90 | decode share |",
-        "|---|---|---|---|---|",
+        "| Config (input) | Decoder | threads | ms / frame p50 | p90 | decode share |",
+        "|---|---|---|---|---|---|",
     ]
     for r in report["rows"]:
         share = f"{r['decode_share'] * 100:.0f}%" if "decode_share" in r else "(one call)"
-        lines.append(f"| {r['config']} ({r['input']}) | {r['decoder']} | {r['ms_per_frame_p50']:.2f} "
-                     f"| {r['ms_per_frame_p90']:.2f} | {share} |")
-    lines += ["", "`server` is `serving.frames.decode_frame` (reduced-size JPEG decoding on), "
-              "`server-full` the same with it off."]
+        lines.append(f"| {r['config']} ({r['input']}) | {r['decoder']} | {r.get('threads', 1)} "
+                     f"| {r['ms_per_frame_p50']:.2f} | {r['ms_per_frame_p90']:.2f} | {share} |")
+    lines += ["", "`server` is `serving.frames.decode_frame` (reduced-size JPEG decoding on, the "
+              "six images in parallel), `server-full` the same with it off, `-1t` the same on "
+              "one thread."]
+    sh = report.get("plan_shift")
+    if sh:
+        lines += ["", f"Plan shift of the server's decode ({sh['decode']}, config {sh['config']}) "
+                  f"against a full decode, {sh['frames']} frames of the http benchmark, "
+                  f"`{sh['checkpoint']}`: max {sh['max_m']:.4f} m, mean {sh['mean_m']:.4f} m."]
     return "\n".join(lines) + "\n"

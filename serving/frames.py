@@ -14,9 +14,11 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import itertools
 import re
 import struct
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -25,7 +27,8 @@ from pydantic import ValidationError
 
 from prismad.config import CAMERA_NAMES, EXPERT_NAMES, ModelConfig
 from prismad.data.cameras import default_rig, native_hw
-from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+from prismad.data.preprocess import adjust_intrinsics, ego2img_matrix, preprocess_frame, preprocess_into
+from prismad.devices import available_cpus
 from prismad.interface import OPTIONAL_INPUTS, input_defaults
 from serving import limits
 from serving.engine import FrameRequest, SequenceHold
@@ -198,6 +201,17 @@ def image_size(data: bytes) -> tuple[str, int, int]:
     return head.format, head.height, head.width
 
 
+def jpeg_reduction(width: int, target_width: int | None) -> int:
+    """The JPEG DCT-scaling factor for an image ``width`` wide going to ``target_width``: the
+    largest of 8, 4, 2 that still decodes at least ``target_width`` wide (1: none), so the
+    resize after it only shrinks (area averaging) and never enlarges."""
+    if target_width:
+        for r in (8, 4, 2):
+            if width // r >= target_width:
+                return r
+    return 1
+
+
 def plan_decode(data: bytes, field: str, target_width: int | None = None, fast: bool = True,
                 limits_: DecodeLimits = DEFAULT_LIMITS) -> tuple[ImageHeader, int, int]:
     """Check one encoded image's header; return (header, reduction, decoded bytes).
@@ -213,15 +227,29 @@ def plan_decode(data: bytes, field: str, target_width: int | None = None, fast: 
         raise BadRequest(f"{field}: not a JPEG or PNG image")
     if not (head.height and head.width):
         raise BadRequest(f"{field}: {head.format.upper()} without a readable size in its header")
-    reduction = 1
-    if fast and head.format == "jpeg" and target_width:
-        for r in (8, 4, 2):
-            if head.width // r >= target_width:
-                reduction = r
-                break
+    reduction = jpeg_reduction(head.width, target_width) if fast and head.format == "jpeg" else 1
     nbytes = head.decoded_bytes(reduction)
     check_image_shape(head.height, head.width, nbytes, field, limits_)
     return head, reduction, nbytes
+
+
+def _imdecode(data: bytes, field: str, planned: tuple[ImageHeader, int, int]):
+    """``cv2.imdecode`` (BGR, the GIL released) at the planned reduction, checked against the
+    header; returns (BGR image, the sent image's (H, W))."""
+    head, reduction, _ = planned
+    flag = _REDUCED[reduction] if reduction > 1 else cv2.IMREAD_COLOR
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    if img is None or img.ndim != 3 or img.shape[2] != 3:
+        raise BadRequest(f"{field}: could not decode the image")
+    h, w = head.height, head.width
+    want = (-(-h // reduction), -(-w // reduction))
+    got = tuple(img.shape[:2])
+    if got == want[::-1]:  # turned by its EXIF orientation: the sent image is the turned one
+        h, w = w, h
+    elif got != want:
+        raise BadRequest(f"{field}: decoded to {got[1]}x{got[0]} pixels, but its header says "
+                         f"{w}x{h}")
+    return img, (h, w)
 
 
 def decode_image(data: bytes, field: str, target_width: int | None = None,
@@ -235,20 +263,90 @@ def decode_image(data: bytes, field: str, target_width: int | None = None,
     result is close to a full decode at a fraction of the cost. The header is checked first
     (:func:`plan_decode`); the decoded image must have the header's size.
     """
-    head, reduction, _ = planned or plan_decode(data, field, target_width, fast, limits_)
-    flag = _REDUCED[reduction] if reduction > 1 else cv2.IMREAD_COLOR
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-    if img is None or img.ndim != 3 or img.shape[2] != 3:
-        raise BadRequest(f"{field}: could not decode the image")
-    h, w = head.height, head.width
-    want = (-(-h // reduction), -(-w // reduction))
-    got = tuple(img.shape[:2])
-    if got == want[::-1]:  # turned by its EXIF orientation: the sent image is the turned one
-        h, w = w, h
-    elif got != want:
-        raise BadRequest(f"{field}: decoded to {got[1]}x{got[0]} pixels, but its header says "
-                         f"{w}x{h}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img), (h, w), reduction
+    planned = planned or plan_decode(data, field, target_width, fast, limits_)
+    img, hw = _imdecode(data, field, planned)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img), hw, planned[1]
+
+
+# -- a frame's images, decoded in parallel ------------------------------------------------
+_POOL: ThreadPoolExecutor | None = None
+_POOL_WORKERS = 0
+_POOL_LOCK = threading.Lock()
+
+
+def image_pool(workers: int | None = None) -> ThreadPoolExecutor:
+    """The process-wide pool that decodes the images of frames in parallel.
+
+    ``workers`` (default: the CPUs this process may use) is a ceiling: threads start only
+    when images wait, so decoding takes every core when decoding is the queue and leaves
+    them to the model when it is not (the OS shares the cores between the pool and the
+    model's threads; an image is never split across threads). The first call sizes it;
+    asking for more later grows it.
+    """
+    global _POOL, _POOL_WORKERS
+    want = max(1, int(workers or available_cpus()))
+    with _POOL_LOCK:
+        if _POOL is None or want > _POOL_WORKERS:
+            old, _POOL = _POOL, ThreadPoolExecutor(want, thread_name_prefix="prismad-image")
+            _POOL_WORKERS = want
+            if old is not None:
+                old.shutdown(wait=False)
+        return _POOL
+
+
+def decode_into(cfg: ModelConfig, parts: dict[str, bytes], plans: dict, prefix: str = "",
+                parallel: bool = True):
+    """Decode every camera straight into the frame's model-size array.
+
+    Each image: ``cv2.imdecode`` at its planned reduction, then resize + crop + BGR->RGB in
+    one pass into its slot (:func:`~prismad.data.preprocess.preprocess_into`). With
+    ``parallel`` the images are shared between this thread and the :func:`image_pool`
+    (each thread takes the next image not yet taken, so this thread never waits for an
+    image that has not started). Returns (pixels [N, H, W, 3], sent (H, W) per camera,
+    decoded (H, W) per camera); an error names the first failing camera in camera order.
+    """
+    n = len(CAMERA_NAMES)
+    pix = np.empty((n, cfg.image_height, cfg.image_width, 3), np.uint8)
+    sent: list = [None] * n
+    decoded: list = [None] * n
+    errors: list = [None] * n
+    taken = itertools.count()
+
+    def work() -> None:
+        while (i := next(taken)) < n:
+            name = CAMERA_NAMES[i]
+            try:
+                img, sent[i] = _imdecode(parts[name], f"{prefix}{name}", plans[name])
+                decoded[i] = img.shape[:2]
+                preprocess_into(img, pix[i], bgr=True)
+            except Exception as exc:  # noqa: BLE001 - raised below, in camera order
+                errors[i] = exc
+
+    helpers = []
+    if parallel and n > 1:
+        pool = image_pool()
+        helpers = [pool.submit(work) for _ in range(min(n - 1, _POOL_WORKERS))]
+    work()
+    for h in helpers:
+        h.result()
+    for exc in errors:
+        if exc is not None:
+            if isinstance(exc, ValueError) and not isinstance(exc, BadRequest):
+                raise InvalidFrame(f"images: {exc}") from None
+            raise exc
+    return pix, sent, decoded
+
+
+def describe_decode(cfg: ModelConfig, fast: bool, native_hw_: tuple[int, int] | None = None) -> dict:
+    """What ``/v1/model`` says about decoding: the JPEG reduction a native camera image gets,
+    the resize filter, the decoder and the parallelism."""
+    h, w = native_hw_ or native_hw()
+    r = jpeg_reduction(w, cfg.image_width) if fast else 1
+    return {"fast_decode": bool(fast), "decoder": f"libjpeg-turbo via OpenCV {cv2.__version__}",
+            "jpeg_reduction": (f"1/{r} (DCT scaling)" if r > 1 else "none (full decode)"),
+            "native_image": f"{w}x{h}", "decoded_at": f"{-(-w // r)}x{-(-h // r)}",
+            "resize": "INTER_AREA (shrinking), INTER_LINEAR (enlarging), then a top crop",
+            "parallel_image_threads": _POOL_WORKERS or available_cpus()}
 
 
 def decode_base64(text: str, field: str) -> bytes:
@@ -312,6 +410,12 @@ def build_inputs(cfg: ModelConfig, images: list[np.ndarray], meta: FrameMeta,
         pix, ego2img = preprocess_frame(images, ks, ts, cfg.image_height, cfg.image_width)
     except ValueError as exc:
         raise InvalidFrame(f"images: {exc}") from None
+    return _model_inputs(cfg, pix, ego2img, meta)
+
+
+def _model_inputs(cfg: ModelConfig, pix: np.ndarray, ego2img: np.ndarray,
+                  meta: FrameMeta) -> dict[str, np.ndarray]:
+    """The frame's pixels and projections plus what its metadata gives; the rest defaulted."""
     inputs = {"images": pix, "ego2img": ego2img, "command": np.int64(meta.command)}
     if meta.ego_status is not None:
         inputs["ego_status"] = np.asarray(meta.ego_status, np.float32)
@@ -353,26 +457,30 @@ def assemble_frame(cfg: ModelConfig, inputs: dict[str, np.ndarray], *, sequence_
 
 def decode_frame(cfg: ModelConfig, parts: dict[str, bytes], meta: FrameMeta, prefix: str = "",
                  fast: bool = True, limits_: DecodeLimits = DEFAULT_LIMITS,
-                 ) -> dict[str, np.ndarray]:
+                 parallel: bool = True) -> dict[str, np.ndarray]:
     """Encoded camera images (name -> bytes) + metadata -> model inputs.
 
     Every camera's header is checked first, then the frame's decoded bytes are reserved in
     the server-wide budget (413 over the per-frame limit, 503 when the budget is full), and
-    only then is anything decoded.
+    only then is anything decoded: the six images in parallel (:func:`decode_into`), each
+    written straight into the model-size array; the intrinsics follow the same resize/crop
+    (:func:`~prismad.data.preprocess.preprocess_frame`'s geometry, bit for bit).
     """
     check_camera_names(parts, prefix)
     plans = {name: plan_decode(parts[name], f"{prefix}{name}", cfg.image_width, fast, limits_)
              for name in CAMERA_NAMES}
     total = sum(p[2] for p in plans.values())
     with limits_.reserve(total, f"{prefix}images" if prefix else "images"):
-        decoded, sent, reductions = [], [], []
-        for name in CAMERA_NAMES:
-            img, hw, r = decode_image(parts[name], f"{prefix}{name}", cfg.image_width, fast,
-                                      limits_, plans[name])
-            decoded.append(img)
-            sent.append(hw)
-            reductions.append(r)
-        return build_inputs(cfg, decoded, meta, sent, reductions)
+        pix, sent, decoded = decode_into(cfg, parts, plans, prefix, parallel)
+    ks, ts = camera_matrices(meta, sent)
+    out_hw = (cfg.image_height, cfg.image_width)
+    for i, name in enumerate(CAMERA_NAMES):
+        r = plans[name][1]
+        if r != 1:  # libjpeg's DCT scaling is exactly 1/r (the last block row may be partial)
+            ks[i, :2] /= r
+        ks[i] = adjust_intrinsics(ks[i], decoded[i], out_hw)
+    ego2img = ego2img_matrix(ks, ts).astype(np.float32)
+    return _model_inputs(cfg, pix, ego2img, meta)
 
 
 def check_camera_names(names, prefix: str = "") -> None:

@@ -76,13 +76,53 @@ def preprocess_image(image: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
         raise ValueError(f"expected uint8 pixels, got {image.dtype}")
     scale, new_h, crop_top = resize_crop_params(image.shape[:2], (out_h, out_w))
     if (new_h, out_w) != image.shape[:2]:
-        interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
-        image = cv2.resize(image, (out_w, new_h), interpolation=interp)
+        image = cv2.resize(image, (out_w, new_h), interpolation=resize_filter(scale))
     if crop_top >= 0:
         return np.ascontiguousarray(image[crop_top:crop_top + out_h])
     out = np.zeros((out_h, out_w, 3), np.uint8)
     out[-crop_top:] = image
     return out
+
+
+def resize_filter(scale: float) -> int:
+    """THE resize filter: area averaging when shrinking, bilinear when enlarging."""
+    return cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+
+
+def preprocess_into(image: np.ndarray, out: np.ndarray, bgr: bool = False) -> None:
+    """:func:`preprocess_image` written straight into ``out`` (``out_h x out_w x 3`` uint8,
+    e.g. one camera's slot of a frame's batch array), with the BGR -> RGB swap of a
+    ``cv2.imdecode`` result fused into the same pass when ``bgr``.
+
+    Resize, crop and channel swap touch the pixels once at the model's size (the swap is
+    per pixel and the resize per channel, so the order does not change a value); no copy
+    of the decoded image is made. Bit-identical to ``preprocess_image(cvtColor(image))``.
+    OpenCV releases the GIL in every call here.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an HxWx3 image, got shape {list(image.shape)}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"expected uint8 pixels, got {image.dtype}")
+    out_h, out_w = out.shape[:2]
+    scale, new_h, crop_top = resize_crop_params(image.shape[:2], (out_h, out_w))
+    if (new_h, out_w) != image.shape[:2]:
+        if crop_top == 0 and not bgr and out.flags.c_contiguous:
+            cv2.resize(image, (out_w, new_h), dst=out, interpolation=resize_filter(scale))
+            return
+        image = cv2.resize(image, (out_w, new_h), interpolation=resize_filter(scale))
+    if crop_top >= 0:
+        src, dst = image[crop_top:crop_top + out_h], out
+    else:
+        out[:-crop_top] = 0
+        src, dst = image, out[-crop_top:]
+    if bgr and dst.flags.c_contiguous and src.flags.c_contiguous:
+        got = cv2.cvtColor(src, cv2.COLOR_BGR2RGB, dst=dst)
+        if got is not dst and not np.shares_memory(got, dst):  # OpenCV made its own array
+            dst[...] = got
+    elif bgr:
+        dst[...] = src[..., ::-1]
+    else:
+        dst[...] = src
 
 
 def preprocess_frame(images, intrinsics, cam2ego, out_h: int, out_w: int):
