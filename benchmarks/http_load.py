@@ -228,20 +228,9 @@ def _summarise(records: list, wall: float, concurrency: int, cpu_s: float) -> di
 
 # -- the planner called directly ------------------------------------------------------------------
 def load_planner(model: str, backend: str, threads: int):
-    from prismad.planner import TorchPlanner
+    from export.planners import load_planner as load
 
-    path = Path(model)
-    if backend == "auto":
-        backend = "onnx" if path.suffix == ".onnx" or (path / "model.onnx").is_file() else "torch"
-    if backend == "onnx":
-        from export.ort_planner import OrtPlanner
-
-        onnx_path = path / "model.onnx" if path.is_dir() else path
-        return OrtPlanner(onnx_path, threads=threads)
-    import torch
-
-    torch.set_num_threads(threads)
-    return TorchPlanner.from_checkpoint(path)
+    return load(model, backend, threads)
 
 
 def direct_times(planner, corpus: Corpus, batch_sizes, iters: int, warmup: int,

@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from prismad.devices import available_cpus
 
@@ -157,12 +156,9 @@ class ServingConfig:
 
     # -- derived -----------------------------------------------------------------------
     def resolved_backend(self) -> str:
-        if self.backend != "auto":
-            return self.backend
-        p = Path(self.model)
-        if p.suffix == ".onnx" or (p.is_dir() and (p / "model.onnx").is_file()):
-            return "onnx"
-        return "torch"
+        from export.planners import backend_of
+
+        return backend_of(self.model, self.backend)
 
     def requests_in_flight_limit(self) -> int:
         return self.max_requests_in_flight or (self.max_queue_size

@@ -15,6 +15,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from export.planners import load_planner
 from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
 from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
@@ -37,24 +38,22 @@ def load_planners(config: ServingConfig) -> list:
     backend = config.resolved_backend()
     if backend == "onnx":
         try:
-            from export.ort_planner import OrtPlanner
+            import export.ort_planner  # noqa: F401
         except ImportError as exc:
             raise ValueError(f"the onnx backend is not available ({exc}); "
                              "use --backend torch with a checkpoint directory") from None
-        onnx = path / "model.onnx" if path.is_dir() else path
-        return [OrtPlanner(str(onnx), threads=threads, providers=config.providers)
+        return [load_planner(path, "onnx", threads, providers=config.providers)
                 for _ in range(config.instances)]
     if path.suffix == ".onnx":
         raise ValueError(f"{path}: an .onnx file needs --backend onnx")
     from prismad.checkpoint import DIGEST, verify_weights
-    from prismad.planner import TorchPlanner
 
     digest, verified = None, True
     if not path.is_dir() or (path / "model.safetensors").is_file():
         digest, verified = verify_weights(path)  # a mismatch: ValueError, one line
     # loaded before the warning, so an unreadable file fails in one line with nothing before it
-    planners = [TorchPlanner.from_checkpoint(path, threads=threads, device=config.device,
-                                             compile=config.compile) for _ in range(config.instances)]
+    planners = [load_planner(path, "torch", threads, device=config.device, compile=config.compile)
+                for _ in range(config.instances)]
     if not verified:
         log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "
                     "save the checkpoint again to add one", path, DIGEST, digest[:12])

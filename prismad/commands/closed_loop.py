@@ -109,26 +109,13 @@ class FixedTopKPlanner:
 
 def load_planner(path: str | Path, threads: int = 0, top_k: int | None = None):
     """A TorchPlanner for a stage-3 checkpoint, or for a stage-1 one (its single planner)."""
-    from prismad.checkpoint import load_state_dict, read_config, weights_hash
-    from prismad.planner import TorchPlanner
+    from export.planners import load_planner as load
 
     path = Path(path)
-    cfg = read_config(path)  # FileNotFoundError / ValueError: one line, exit 2
-    sd = load_state_dict(path)
-    stage1 = any(k.startswith("base_planner.") for k in sd)
-    if stage1:
-        from prismad.model.prismad import PrismAD
-
-        model = PrismAD(cfg, with_base_planner=True)
-        model.load_state_dict(sd)
-        model.set_stage(1)
-        model.eval()
-        if top_k not in (None,):
-            raise ValueError(f"{path} is a stage-1 checkpoint (one planner): --top-k does not apply")
-        planner = TorchPlanner(model, threads=threads or None,
-                               model_id=f"prismad-{cfg.name}-stage1-{weights_hash(path)[:12]}")
-    else:
-        planner = TorchPlanner.from_checkpoint(path, threads=threads or None)
+    planner = load(path, "torch", threads or None, allow_stage1=True)
+    stage1 = getattr(planner, "stage", None) == 1
+    if stage1 and top_k is not None:
+        raise ValueError(f"{path} is a stage-1 checkpoint (one planner): --top-k does not apply")
     planner.stage = 1 if stage1 else 3
     if top_k is not None:
         planner = FixedTopKPlanner(planner, top_k)
