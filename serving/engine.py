@@ -8,7 +8,12 @@ Rules (Triton's dynamic batcher and sequence batcher, made explicit):
 
 - One worker thread per model instance. A worker takes the first eligible frame, then waits
   until ``max_batch_size`` frames are eligible or ``max_queue_delay_ms`` have passed since that
-  frame was queued, and runs them as one ``planner.plan`` call.
+  frame was queued, and runs them as one ``planner.plan`` call. The batcher sees frames while
+  they are decoded (:meth:`Engine.hold_sequence` announces each one before its decode): a
+  batch of announced frames runs at once when nothing else is queued or decoding (no batching
+  wait), and any batch stays open while frames that could join it are being decoded, up to
+  their expected decode time (a moving average) and at most ``max_decode_wait_ms`` from its
+  first frame's queueing. Decoding goes on while a batch runs (a pipeline).
 - A sequence is pinned to one instance (hash of its id); frames without a sequence go to any.
 - A sequence has at most one frame in flight: the next frame becomes eligible once the
   previous frame's new state is stored, and queued frames of one sequence go in timestamp
@@ -125,6 +130,7 @@ class _Item:
     ticket: str | None = None
     grant: object = None
     needs_state: bool = False
+    announced: bool = False  # came with a hold: the batcher saw it while it was decoded
 
     @property
     def order(self):
@@ -138,15 +144,16 @@ def _retrieve(fut) -> None:
 
 
 class SequenceHold:
-    """A sequence's slot under the per-key cap, held while its frame is decoded."""
+    """A frame announced while it is decoded: its sequence's slot under the per-key cap (when
+    it has a sequence) and its place among the frames the batcher can see coming."""
 
-    def __init__(self, engine: "Engine | None", key):
-        self.engine, self.key = engine, key
+    def __init__(self, engine: "Engine | None", key, token: int | None = None):
+        self.engine, self.key, self.token = engine, key, token
 
     def release(self) -> None:
         engine, self.engine = self.engine, None
         if engine is not None:
-            engine._release_hold(self.key)
+            engine._release_hold(self.key, self.token)
 
 
 _RESULT_FIELDS = ("model_id", "state_valid", "state_reset", "reset_reason", "dt_s", "queue_ms",
@@ -175,10 +182,12 @@ class EngineOptions:
     sequence_idle_timeout_s: float = 60.0
     sequence_max_gap_s: float = 5.0
     max_sequences_per_key: int = 1024
+    # longest a batch waits, from its first frame's queueing, for frames it sees decoding
+    max_decode_wait_ms: float = 50.0
 
     @classmethod
     def from_config(cls, cfg) -> "EngineOptions":
-        return cls(**{f: getattr(cfg, f) for f in cls.__dataclass_fields__})
+        return cls(**{f: getattr(cfg, f, d.default) for f, d in cls.__dataclass_fields__.items()})
 
 
 class Engine:
@@ -206,6 +215,10 @@ class Engine:
         self._pending: dict[tuple, list[_Item]] = {}  # per sequence, timestamp order
         self._busy: set[tuple] = set()  # sequences with a frame in a batch
         self._holds: dict[tuple, int] = {}  # sequences whose frames are being decoded
+        # every frame being decoded (announced by hold_sequence): token -> (key, started)
+        self._decoding: dict[int, tuple[tuple | None, float]] = {}
+        self._decode_tokens = itertools.count()
+        self.decode_estimate_s: float | None = None  # moving average, hold -> queued
         self._ids = itertools.count()
         self._workers: list[threading.Thread | None] = [None] * len(planners)
         self._janitor_thread: threading.Thread | None = None
@@ -379,7 +392,8 @@ class Engine:
                     self._check_cap(req.owner)
                 item = _Item(req=req, future=Future(), id=next(self._ids), enqueued=now,
                              deadline=start + timeout, key=key,
-                             instance=None if key is None else self._instance_of(key))
+                             instance=None if key is None else self._instance_of(key),
+                             announced=req.hold is not None)
                 item.future.prismad_item = item.id  # engine.cancel finds the frame by it
                 if key is not None:  # its place in the sequence's order, for every replica
                     item.ticket = self.store.register(key, int(req.timestamp_us),
@@ -421,28 +435,57 @@ class Engine:
                 f"flight; max_sequences_per_key {self.options.max_sequences_per_key}); end or "
                 "delete one first")
 
-    def hold_sequence(self, owner: str, sequence_id: str | None) -> SequenceHold | None:
-        """Take a sequence's slot under the per-key cap before its frame is decoded.
+    def hold_sequence(self, owner: str, sequence_id: str | None) -> SequenceHold:
+        """Announce a frame before it is decoded: its sequence takes its slot under the
+        per-key cap, and the batcher sees it coming (it holds a batch open for it).
 
         Raises :class:`TooManySequences` at once (before any decoding) when the key has no
         room; :meth:`submit` releases the hold, and so does ``hold.release()`` (idempotent).
+        A frame without a sequence gets a hold too (no cap: only the announcement).
         """
-        if sequence_id is None:
-            return None
-        key = (owner, sequence_id)
+        key = None if sequence_id is None else (owner, sequence_id)
         with self._cond:
-            if not self._known(key):
-                self._check_cap(owner)
-            self._holds[key] = self._holds.get(key, 0) + 1
-        return SequenceHold(self, key)
+            if key is not None:
+                if not self._known(key):
+                    self._check_cap(owner)
+                self._holds[key] = self._holds.get(key, 0) + 1
+            token = next(self._decode_tokens)
+            self._decoding[token] = (key, self.clock())
+        return SequenceHold(self, key, token)
 
-    def _release_hold(self, key) -> None:
+    def _release_hold(self, key, token: int | None = None) -> None:
         with self._cond:
-            n = self._holds.get(key, 0) - 1
-            if n > 0:
-                self._holds[key] = n
-            else:
-                self._holds.pop(key, None)
+            if key is not None:
+                n = self._holds.get(key, 0) - 1
+                if n > 0:
+                    self._holds[key] = n
+                else:
+                    self._holds.pop(key, None)
+            entry = self._decoding.pop(token, None)
+            if entry is not None:
+                took = max(0.0, self.clock() - entry[1])
+                est = self.decode_estimate_s
+                self.decode_estimate_s = took if est is None else 0.8 * est + 0.2 * took
+            self._cond.notify_all()  # a batch held open for this frame looks again
+
+    def _coming(self, instance: int, now: float) -> float | None:
+        """When the last frame this instance could batch now, of those being decoded, is
+        expected to be queued (lock held); None when none is being decoded. Frames decoding
+        for longer than twice the usual decode time (or any, with no estimate yet, after
+        ``max_decode_wait_ms``) are not waited for."""
+        if not self._decoding:
+            return None
+        cap = self.options.max_decode_wait_ms / 1e3
+        est = self.decode_estimate_s
+        horizon = cap if est is None else min(cap, 2.0 * est + 0.002)
+        latest = None
+        for key, started in self._decoding.values():
+            if key is not None and (key in self._busy or self._instance_of(key) != instance):
+                continue  # it could not join this batch
+            due = started + horizon
+            if due > now and (latest is None or due > latest):
+                latest = due
+        return latest
 
     def cancel(self, fut: Future, exc: Exception | None = None) -> bool:
         """Drop a frame that has not started (its client went away); False if it has."""
@@ -492,6 +535,9 @@ class Engine:
         """Drop sequences idle for ``sequence_idle_timeout_s`` (a shared store: its TTL)."""
         now = self.clock() if now is None else now
         with self._cond:
+            for token, (_, started) in list(self._decoding.items()):
+                if now - started > self.options.request_timeout_s:  # a hold never released
+                    del self._decoding[token]
             keep = set(self._busy) | set(self._pending) | set(self._holds)
             n = self.store.evict_idle(now, self.options.sequence_idle_timeout_s, keep)
         if n:
@@ -717,9 +763,21 @@ class Engine:
                 if self._stopping and not self._queue:
                     return None
                 self._cond.wait(self._next_wait(now))
-            close_at = batch[0].enqueued + opts.max_queue_delay_ms / 1e3
+            # The window: frames that came with a hold (the HTTP path announces every frame
+            # before decoding it) close it at once when nothing else is queued or decoding;
+            # otherwise it stays open up to max_queue_delay_ms, and in both cases longer
+            # (up to max_decode_wait_ms) while frames that could join are being decoded.
+            first = batch[0].enqueued
+            close_at = first + opts.max_queue_delay_ms / 1e3
+            wait_cap = first + max(opts.max_queue_delay_ms, opts.max_decode_wait_ms) / 1e3
             while len(batch) < opts.max_batch_size and not self._stopping:
-                remaining = close_at - self.clock()
+                now = self.clock()
+                coming = self._coming(instance, now)
+                announced = all(it.announced for it in batch)
+                until = now if announced else close_at
+                if coming is not None:
+                    until = max(until, min(coming, wait_cap))
+                remaining = until - now
                 if remaining <= 0:
                     break
                 self._cond.wait(remaining)

@@ -366,3 +366,74 @@ def test_stop_drains_accepted_frames(planner, xs_cfg):
     assert all(f.done() and f.exception() is None for f in futs)
     with pytest.raises(Overloaded):
         engine.submit(FrameRequest(inputs=frames(xs_cfg, 1)[0]))
+
+
+# -- batches that fill: the batcher sees frames while they are decoded ----------------------
+def _announced(engine, row, sequence_id=None, **kw):
+    hold = engine.hold_sequence("", sequence_id)
+    return hold, (lambda: engine.submit(FrameRequest(inputs=row, sequence_id=sequence_id,
+                                                     hold=hold, **kw)))
+
+
+def test_an_announced_frame_alone_runs_at_once(planner, xs_cfg):
+    rec = RecordingPlanner(planner)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=1000, max_decode_wait_ms=1000)
+    try:
+        _, submit = _announced(engine, frames(xs_cfg, 1, seed=40)[0])
+        t0 = time.perf_counter()
+        res = submit().result(10)
+        took = time.perf_counter() - t0
+    finally:
+        engine.stop()
+    assert res.batch_size == 1 and res.queue_ms < 500 and took < 0.9  # no 1 s batching wait
+    assert not engine._decoding
+
+
+def test_a_batch_waits_for_frames_it_sees_decoding(planner, xs_cfg):
+    rec = RecordingPlanner(planner)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=0, max_decode_wait_ms=5000)
+    rows = frames(xs_cfg, 3, seed=41)
+    try:
+        announced = [_announced(engine, r) for r in rows]
+        time.sleep(0.3)  # the first frame "decodes" for 0.3 s: the estimate for the others
+        futs = [announced[0][1]()]
+        time.sleep(0.1)  # the other two arrive while the batch is held open for them
+        futs += [a[1]() for a in announced[1:]]
+        results = [f.result(10) for f in futs]
+    finally:
+        engine.stop()
+    assert rec.batch_sizes == [3] and [r.batch_size for r in results] == [3, 3, 3]
+    for row, res in zip(rows, results):
+        assert_same(res.outputs, direct(planner, row)[0])
+
+
+def test_a_frame_that_fails_to_decode_closes_the_window(planner, xs_cfg):
+    rec = RecordingPlanner(planner)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=0, max_decode_wait_ms=5000)
+    rows = frames(xs_cfg, 2, seed=42)
+    try:
+        (_, submit_a), (hold_b, _) = [_announced(engine, r) for r in rows]
+        time.sleep(0.4)  # expected decode 0.4 s: the batch would wait up to ~0.8 s for b
+        fut = submit_a()
+        time.sleep(0.05)
+        hold_b.release()  # b's decode failed: nothing left to wait for
+        res = fut.result(10)
+    finally:
+        engine.stop()
+    assert rec.batch_sizes == [1] and res.queue_ms < 300
+
+
+def test_frames_of_a_sequence_in_the_batch_are_not_waited_for(planner, xs_cfg):
+    rec = RecordingPlanner(planner)
+    engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=0, max_decode_wait_ms=5000)
+    rows = frames(xs_cfg, 2, seed=43)
+    try:
+        hold_a, submit_a = _announced(engine, rows[0], "s", timestamp_us=0, sequence_start=True)
+        hold_b, submit_b = _announced(engine, rows[1], "s", timestamp_us=500_000)
+        time.sleep(0.4)
+        first = submit_a()
+        res = first.result(10)  # b (same sequence) could not join a's batch: a runs at once
+        second = submit_b().result(10)
+    finally:
+        engine.stop()
+    assert res.queue_ms < 300 and rec.batch_sizes == [1, 1] and second.state_valid
