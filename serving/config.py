@@ -38,7 +38,8 @@ class ServingConfig:
                           "are pinned to an instance by id")
     threads: int = _opt(0, "thread budget shared by the model instances and the decode pool "
                         "(0: the machine's cores)")
-    decode_workers: int = _opt(0, "image decode threads (0: a quarter of the budget, 1..8)")
+    decode_workers: int = _opt(0, "frames decoded at once (0: a quarter of the budget, 1..8); "
+                               "each frame's images decode in parallel on every core")
     fast_decode: bool = _opt(True, "JPEG decoding at 1/2, 1/4 or 1/8 size when the image is "
                              "at least that much wider than the model input")
     # -- network -----------------------------------------------------------------------
@@ -50,6 +51,10 @@ class ServingConfig:
     max_batch_size: int = _opt(8, "most frames in one model call")
     max_queue_delay_ms: float = _opt(5.0, "longest wait for more frames after the first "
                                      "frame of a batch was queued")
+    max_decode_wait_ms: float = _opt(50.0, "longest a batch stays open, from its first "
+                                     "frame's queueing, for frames it sees being decoded "
+                                     "(with none decoding and none queued a frame runs at "
+                                     "once)")
     max_queue_size: int = _opt(64, "frames waiting for a batch; beyond it requests get 503 "
                                "with Retry-After")
     request_timeout_s: float = _opt(30.0, "deadline of a frame from arrival (504 after it; "
@@ -123,7 +128,8 @@ class ServingConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["max_queue_delay_ms", "threads", "decode_workers", "max_requests_in_flight"]:
+        for name in ["max_queue_delay_ms", "max_decode_wait_ms", "threads", "decode_workers",
+                     "max_requests_in_flight"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must not be negative")
         for name in ["request_timeout_s", "sequence_idle_timeout_s", "sequence_max_gap_s",
@@ -165,10 +171,14 @@ class ServingConfig:
                                                + self.max_batch_size * self.instances)
 
     def thread_budget(self) -> dict:
-        """How the cores are split: decode pool + per-instance model threads."""
+        """How the cores are split: decode pool + per-instance model threads. A frame's images
+        decode in parallel on every core (serving.frames.image_pool) and the model gets the
+        whole budget too: the OS gives the cores to whichever has work (decode when decoding
+        is the queue, the model when nothing decodes), instead of a fixed split that leaves
+        one idle."""
         total = self.threads or available_cpus()
         decode = self.decode_workers or min(8, max(1, total // 4))
-        per_instance = max(1, (total - decode) // self.instances)
+        per_instance = max(1, total // self.instances)
         return {"total": total, "decode_workers": decode, "instances": self.instances,
                 "threads_per_instance": per_instance}
 

@@ -117,7 +117,7 @@ def test_options_from_environment_and_flags():
 
 def test_thread_budget_and_backend_choice(tmp_path):
     b = serving_config.ServingConfig(threads=16, instances=2).thread_budget()
-    assert b == {"total": 16, "decode_workers": 4, "instances": 2, "threads_per_instance": 6}
+    assert b == {"total": 16, "decode_workers": 4, "instances": 2, "threads_per_instance": 8}
     onnx = tmp_path / "m.onnx"
     onnx.write_bytes(b"")
     assert serving_config.ServingConfig(model=str(onnx)).resolved_backend() == "onnx"
