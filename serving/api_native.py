@@ -1,29 +1,26 @@
 """The native API under ``/v1``: one frame, a batch of frames, sequences, model metadata.
 
 The router only translates: body -> (camera bytes, :class:`FrameMeta`) -> the engine's
-:class:`FrameRequest` (through the service) -> :class:`PlanResponse`.
+:class:`FrameRequest` (through the service) -> :class:`PlanResponse` (JSON bytes built by
+:mod:`serving.responses` through orjson; the pydantic models document the schema).
 """
 
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 
-import numpy as np
 from fastapi import APIRouter, Depends, Request, Response
 
-from prismad.config import CAMERA_NAMES, COMMANDS, DET_CLASSES, MAP_CLASSES
+from prismad.config import CAMERA_NAMES, COMMANDS
 from prismad.interface import INTERFACE_VERSION
 from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
-from serving.engine import Engine, FrameResult
 from serving.errors import BadRequest, ClientGone, NotFound, ServingError, UnsupportedMediaType
-from serving.frames import (group_batch_parts, loads_json, parse_json_frame, parse_multipart,
-                            split_multipart_frame)
+from serving.frames import (describe_decode, group_batch_parts, loads_json, parse_json_frame,
+                            parse_multipart, split_multipart_frame)
+from serving.responses import batch_entry, dumps, plan_document
 from serving.service import watch_disconnect
-from serving.schemas import (Agent, BatchEntry, BatchResponse, Box, ErrorResponse, FrameMeta,
-                             MapElement, ModelInfo, ModelMetadata, MotionMode, PlanResponse,
-                             Routing, SequenceInfo, Timing)
+from serving.schemas import BatchResponse, ErrorResponse, ModelMetadata, PlanResponse
 
 router = APIRouter(prefix="/v1", tags=["native"])
 
@@ -62,56 +59,15 @@ def _content_type(request: Request) -> str:
 
 
 # -- response ------------------------------------------------------------------------------
-def _points(a: np.ndarray) -> list:
-    return np.asarray(a, np.float64).round(4).tolist()
-
-
-def plan_response(result: FrameResult, engine: Engine, meta: FrameMeta, rid: str,
-                  decode_ms: float, t_start: float) -> PlanResponse:
-    o, names = result.outputs, engine.expert_names
-    agents = maps = None
-    if "agents" in meta.include:
-        agents = []
-        for box, label, score, motion, mscores in zip(
-                o["agent_boxes"], o["agent_labels"], o["agent_scores"], o["agent_motion"],
-                o["agent_motion_scores"]):
-            x, y, z, length, width, height, s, c, vx, vy = (float(v) for v in box)
-            agents.append(Agent(
-                box=Box(x=x, y=y, z=z, length=length, width=width, height=height,
-                        yaw=math.atan2(s, c), vx=vx, vy=vy),
-                label=int(label), class_name=DET_CLASSES[int(label)], score=float(score),
-                motion=[MotionMode(trajectory=_points(m), score=float(p))
-                        for m, p in zip(motion, mscores)]))
-    if "map" in meta.include:
-        maps = [MapElement(points=_points(p), label=int(lab), class_name=MAP_CLASSES[int(lab)],
-                           score=float(sc))
-                for p, lab, sc in zip(o["map_polylines"], o["map_labels"], o["map_scores"])]
-    seq = None
-    if meta.sequence_id is not None:
-        seq = SequenceInfo(id=meta.sequence_id, state_valid=result.state_valid,
-                           state_reset=result.state_reset, reset_reason=result.reset_reason,
-                           replayed=result.replayed, dt_s=result.dt_s)
-    return PlanResponse(
-        request_id=rid,
-        model=ModelInfo(id=result.model_id, version=INTERFACE_VERSION, backend=engine.backend),
-        command=COMMANDS[meta.command],
-        trajectory=_points(o["plan"]),
-        plan_mode_scores=[float(v) for v in o["plan_mode_scores"]],
-        plan_modes=_points(o["plan_modes"]) if "plan_modes" in meta.include else None,
-        routing=Routing(motion={n: float(w) for n, w in zip(names, o["route_motion"])},
-                        planning={n: float(w) for n, w in zip(names, o["route_plan"])}),
-        active_experts=[n for n, a in zip(names, o["expert_active"]) if a],
-        sequence=seq, agents=agents, map=maps, batch_size=result.batch_size,
-        timing_ms=Timing(decode=round(decode_ms, 3), queue=round(result.queue_ms, 3),
-                         inference=round(result.inference_ms, 3),
-                         total=round((time.perf_counter() - t_start) * 1e3, 3)))
+def _json(doc) -> Response:
+    return Response(dumps(doc), media_type="application/json")
 
 
 # -- routes --------------------------------------------------------------------------------
 @router.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
              responses=_ERRORS, openapi_extra=_body_doc("JsonFrame", _MULTIPART_SCHEMA),
              summary="Plan one frame (multipart JPEG/PNG per camera + meta, or JSON base64)")
-async def plan(request: Request, owner: str = Depends(authenticate)) -> PlanResponse:
+async def plan(request: Request, owner: str = Depends(authenticate)) -> Response:
     t_start = time.perf_counter()
     service = get_service(request)
     engine = service.require_engine()
@@ -133,7 +89,7 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> PlanResp
         del images
         result = await service.infer(req, request)
     log_field(request, "batch", result.batch_size)
-    return plan_response(result, engine, meta, request_id(request), decode_ms, t_start)
+    return _json(plan_document(result, engine, meta, request_id(request), decode_ms, t_start))
 
 
 _BATCH_MULTIPART = {"type": "object", "description": "parts named <index>.meta and "
@@ -144,13 +100,13 @@ _BATCH_MULTIPART = {"type": "object", "description": "parts named <index>.meta a
 @router.post("/plan/batch", response_model=BatchResponse, response_model_exclude_none=True,
              responses=_ERRORS, openapi_extra=_body_doc("BatchRequest", _BATCH_MULTIPART),
              summary="Plan many frames; each frame gets its own result or error")
-async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> BatchResponse:
+async def plan_batch(request: Request, owner: str = Depends(authenticate)) -> Response:
     service = get_service(request)
     with service.admit():
         return await _plan_batch(request, service, owner)
 
 
-async def _plan_batch(request: Request, service, owner: str) -> BatchResponse:
+async def _plan_batch(request: Request, service, owner: str) -> Response:
     t_start = time.perf_counter()
     engine = service.require_engine()
     ctype = _content_type(request)
@@ -192,8 +148,8 @@ async def _plan_batch(request: Request, service, owner: str) -> BatchResponse:
                 item[1].hold.release()
 
 
-async def _submit_batch(request, engine, raw, prepared, rid, t_start) -> BatchResponse:
-    entries: list[BatchEntry | None] = [None] * len(raw)
+async def _submit_batch(request, engine, raw, prepared, rid, t_start) -> Response:
+    entries: list[dict | None] = [None] * len(raw)
     futures = {}
     # Frames of one sequence enter the engine in timestamp order, so a later frame never
     # overtakes an earlier one of the same request; the engine then runs them one by one.
@@ -203,28 +159,28 @@ async def _submit_batch(request, engine, raw, prepared, rid, t_start) -> BatchRe
     for i in order:
         item = prepared[i]
         if isinstance(item, ServingError):
-            entries[i] = BatchEntry(index=i, status=item.status, error=item.message)
+            entries[i] = batch_entry(i, item.status, error=item.message)
             continue
         try:
             futures[i] = engine.submit(item[1])
         except ServingError as exc:
-            entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
+            entries[i] = batch_entry(i, exc.status, error=exc.message)
 
     async def answer(i: int, gone) -> None:
         meta, req, decode_ms = prepared[i]
         try:
             result = await engine.wait(futures[i], req, gone)
-            entries[i] = BatchEntry(index=i, status=200, result=plan_response(
+            entries[i] = batch_entry(i, 200, plan_document(
                 result, engine, meta, f"{rid}/{i}", decode_ms, t_start))
         except ServingError as exc:
-            entries[i] = BatchEntry(index=i, status=exc.status, error=exc.message)
+            entries[i] = batch_entry(i, exc.status, error=exc.message)
 
     async with watch_disconnect(request) as gone:
         await asyncio.gather(*(answer(i, gone) for i in futures))
         if gone is not None and gone.done():
             raise ClientGone(f"the client closed the connection before the answers "
                              f"({len(futures)} frames)")
-    return BatchResponse(results=entries)
+    return _json({"results": entries})
 
 
 @router.delete("/sequences/{sequence_id}", status_code=204, responses=_ERRORS,
@@ -248,4 +204,5 @@ async def model_metadata(request: Request, _: str = Depends(authenticate)) -> Mo
                          image_width=cfg.image_width, experts=list(engine.expert_names),
                          default_top_k=cfg.default_top_k, use_ego_status=cfg.use_ego_status,
                          commands=list(COMMANDS), max_batch_size=service.config.max_batch_size,
-                         execution_provider=getattr(engine.planners[0], "execution_provider", None))
+                         execution_provider=getattr(engine.planners[0], "execution_provider", None),
+                         decode=describe_decode(cfg, service.config.fast_decode))

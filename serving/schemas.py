@@ -213,3 +213,6 @@ class ModelMetadata(BaseModel):
     # what runs the model: torch-cpu / torch-cuda (-compile), or the ONNX Runtime execution
     # provider (CPUExecutionProvider, CUDAExecutionProvider, ...)
     execution_provider: str | None = None
+    # how camera images are decoded: fast_decode on/off, the JPEG reduction a native image
+    # gets, the resize filter, the decoder (serving.frames.describe_decode)
+    decode: dict | None = None

@@ -90,6 +90,17 @@ def test_not_ready_until_loaded(ckpt):
         assert c.get("/readyz").status_code == 200
 
 
+def test_model_metadata_says_which_decode_is_on(client, ckpt):
+    doc = client.get("/v1/model").json()
+    d = doc["decode"]
+    assert d["fast_decode"] is True and d["jpeg_reduction"].startswith("1/")
+    assert "INTER_AREA" in d["resize"] and d["native_image"] == "1600x900"
+    app = create_app(make_config(ckpt, fast_decode=False))
+    with TestClient(app) as c:
+        assert app.state.service.wait_ready(60)
+        assert c.get("/v1/model").json()["decode"]["jpeg_reduction"] == "none (full decode)"
+
+
 def test_openapi_documents_both_body_types(client):
     doc = client.get("/openapi.json").json()
     content = doc["paths"]["/v1/plan"]["post"]["requestBody"]["content"]
