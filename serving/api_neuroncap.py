@@ -262,8 +262,8 @@ def parse_input(body: bytes) -> NeuroncapInput:
 
 
 def frame_meta(data: NeuroncapInput, sequence_id: str, start: bool) -> FrameMeta:
+    """The frame's metadata in the /v1 schema (``_decode`` has checked the camera names)."""
     cal = data.calibration
-    check_camera_names(data.images, "images.")
     unpaired = sorted(set(cal.camera2image) ^ set(cal.camera2ego))
     if unpaired:
         raise InvalidFrame(f"calibration: camera {unpaired[0]} needs both camera2image and "
