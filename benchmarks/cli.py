@@ -66,7 +66,10 @@ def _http(args) -> int:
         top_k=args.top_k, warmup_requests=args.warmup_requests,
         server_threads=args.server_threads, max_batch_size=args.max_batch_size,
         max_queue_delay_ms=args.max_queue_delay_ms, direct_threads=args.direct_threads,
-        direct_iters=args.direct_iters, timeout_s=args.timeout_s, note=args.note, log=_log)
+        direct_iters=args.direct_iters, timeout_s=args.timeout_s, note=args.note,
+        peers=[p.strip() for p in (args.peer or "").split(",") if p.strip()],
+        with_full_decode=args.with_full_decode, stateless=args.stateless,
+        check_frames=args.check_frames, log=_log)
     text = http_markdown(report)
     print(text)
     write_json(args.json, report)
@@ -269,6 +272,15 @@ def register(sub) -> None:
                    "(0: the spawned server's model threads, else the CPUs available)")
     h.add_argument("--direct-iters", type=int, default=10)
     h.add_argument("--timeout-s", type=float, default=60.0, help="per request")
+    h.add_argument("--peer", default=None, metavar="NAMES", help="comma list of peer servers "
+                   "run after prismad serve on the same ONNX file, frames and load (naive: "
+                   "FastAPI + ONNX Runtime, one request -> one session run, full decode; "
+                   "benchmarks/peer.py); needs --serve MODEL.onnx, implies --stateless")
+    h.add_argument("--with-full-decode", action="store_true", help="also run prismad serve "
+                   "--no-fast-decode (the peers' decode work) on the same load")
+    h.add_argument("--stateless", action="store_true", help="frames without sequence_id")
+    h.add_argument("--check-frames", type=int, default=4, help="frames whose served "
+                   "trajectories are compared with the planner called directly (0: none)")
     h.add_argument("--note", default=None)
     h.add_argument("--json", metavar="PATH")
     h.add_argument("--markdown", metavar="PATH")

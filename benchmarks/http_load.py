@@ -18,6 +18,15 @@ frames/s / served frames/s (1.0: the service adds nothing).
 
 ``--serve MODEL`` starts ``prismad serve`` on a free loopback port for the run (and stops it);
 ``--url`` targets a running server (``--model`` then names its model for the direct figures).
+
+Peers (``--peer naive``, with ``--serve MODEL.onnx``): after ``prismad serve`` (and, with
+``--with-full-decode``, ``prismad serve --no-fast-decode``: the peers' decode work), each peer
+server of :mod:`benchmarks.peer` is started on the same ONNX file and driven by the same load
+generator with the same frames, one server at a time (they would share the cores otherwise).
+Peers are stateless, so every server then gets stateless frames (``--stateless``: no
+``sequence_id``). Each server's answers are checked against the planner called directly on
+the same frames (its own decode: reduced-scale or full), fresh state per frame: the largest
+trajectory difference is in the report (``trajectory_max_abs_diff_m``).
 """
 
 from __future__ import annotations
@@ -123,7 +132,7 @@ class _Budget:
 
 
 async def _worker(wid: int, client, url: str, corpus: Corpus, budget: _Budget, run_id: str,
-                  top_k: int | None, out: list) -> None:
+                  top_k: int | None, out: list, stateless: bool = False) -> None:
     headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
     seq_no = 0
     while True:
@@ -132,8 +141,9 @@ async def _worker(wid: int, client, url: str, corpus: Corpus, budget: _Budget, r
         for i, frame in enumerate(frames):
             if not budget.take():
                 return
-            meta = dict(frame["meta"], sequence_id=seq_id, sequence_start=i == 0,
-                        sequence_end=i == len(frames) - 1)
+            meta = dict(frame["meta"]) if stateless else dict(
+                frame["meta"], sequence_id=seq_id, sequence_start=i == 0,
+                sequence_end=i == len(frames) - 1)
             if top_k is not None:
                 meta["top_k"] = top_k
             body = Corpus.body(frame, meta)
@@ -155,7 +165,8 @@ async def _worker(wid: int, client, url: str, corpus: Corpus, budget: _Budget, r
 
 
 async def _level(url: str, corpus: Corpus, concurrency: int, duration_s: float,
-                 max_requests: int | None, top_k: int | None, timeout_s: float) -> tuple[list, float]:
+                 max_requests: int | None, top_k: int | None, timeout_s: float,
+                 stateless: bool = False) -> tuple[list, float]:
     import httpx
 
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
@@ -164,8 +175,8 @@ async def _level(url: str, corpus: Corpus, concurrency: int, duration_s: float,
     async with httpx.AsyncClient(timeout=timeout_s, limits=limits, trust_env=False) as client:
         t0 = time.perf_counter()
         budget = _Budget(max_requests, t0 + duration_s)
-        await asyncio.gather(*(_worker(w, client, url, corpus, budget, run_id, top_k, out)
-                               for w in range(concurrency)))
+        await asyncio.gather(*(_worker(w, client, url, corpus, budget, run_id, top_k, out,
+                                       stateless) for w in range(concurrency)))
         wall = time.perf_counter() - t0
     return out, wall
 
@@ -298,20 +309,24 @@ class LocalServer:
 
     def __init__(self, model: str, backend: str = "auto", threads: int = 0,
                  max_batch_size: int = 8, max_queue_delay_ms: float = 5.0, ready_s: float = 600,
-                 log=print):
+                 log=print, extra_args=(), cmd: list[str] | None = None, name: str = "prismad serve"):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        cmd = [sys.executable, "-m", "prismad.cli", "serve", "--model", str(model),
-               "--backend", backend, "--host", "127.0.0.1", "--port", str(self.port),
-               "--max-batch-size", str(max_batch_size),
-               "--max-queue-delay-ms", str(max_queue_delay_ms),
-               "--threads", str(threads), "--log-level", "warning"]
+        self.name = name
+        if cmd is None:
+            cmd = [sys.executable, "-m", "prismad.cli", "serve", "--model", str(model),
+                   "--backend", backend, "--host", "127.0.0.1", "--port", str(self.port),
+                   "--max-batch-size", str(max_batch_size),
+                   "--max-queue-delay-ms", str(max_queue_delay_ms),
+                   "--threads", str(threads), "--log-level", "warning", *extra_args]
+        else:
+            cmd = [c.replace("{port}", str(self.port)) for c in cmd]
         self.cmd = cmd
         env = dict(os.environ)
         self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, cwd=str(Path(__file__).resolve().parents[1]))
         self._wait_ready(ready_s)
-        log(f"started prismad serve (pid {self.proc.pid}) at {self.url}")
+        log(f"started {name} (pid {self.proc.pid}) at {self.url}")
 
     def _wait_ready(self, limit: float) -> None:
         import httpx
@@ -320,7 +335,7 @@ class LocalServer:
         while time.time() - t0 < limit:
             if self.proc.poll() is not None:
                 err = self.proc.stderr.read().decode(errors="replace").strip().splitlines()
-                raise RuntimeError("prismad serve exited: " + (err[-1] if err else "no message"))
+                raise RuntimeError(f"{self.name} exited: " + (err[-1] if err else "no message"))
             try:
                 if httpx.get(self.url + "/readyz", timeout=2, trust_env=False).status_code == 200:
                     return
@@ -328,7 +343,7 @@ class LocalServer:
                 pass
             time.sleep(0.3)
         self.stop()
-        raise RuntimeError(f"prismad serve was not ready after {limit:.0f} s")
+        raise RuntimeError(f"{self.name} was not ready after {limit:.0f} s")
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -347,14 +362,81 @@ class LocalServer:
 
 
 # -- the run --------------------------------------------------------------------------------------
+def _drive(url: str, corpus: Corpus, concurrency, duration_s: float, max_requests, top_k,
+           timeout_s: float, warmup_requests: int, stateless: bool, log, label: str = "") -> list:
+    """Warm-up, then one level per concurrency against ``url``: the rows of the report."""
+    if warmup_requests:
+        asyncio.run(_level(url, corpus, 1, 1e9, warmup_requests, top_k, timeout_s, stateless))
+    levels = []
+    for c in concurrency:
+        before = _metrics_batch_hist(url)
+        cpu0 = time.process_time()
+        records, wall = asyncio.run(_level(url, corpus, c, duration_s, max_requests, top_k,
+                                           timeout_s, stateless))
+        row = _summarise(records, wall, c, time.process_time() - cpu0)
+        row["server_metrics"] = _hist_delta(before, _metrics_batch_hist(url))
+        levels.append(row)
+        log(f"  {label}concurrency {c}: {row['ok']}/{row['requests']} ok, "
+            f"{row['throughput_fps']:.2f} frames/s, p50 {row.get('latency_ms_p50', 0):.1f} ms, "
+            f"p99 {row.get('latency_ms_p99', 0):.1f} ms, mean batch {row.get('mean_batch_size')}")
+    return levels
+
+
+def served_trajectories(url: str, corpus: Corpus, n: int, top_k: int | None = None,
+                        timeout_s: float = 60.0) -> list[np.ndarray]:
+    """The trajectories ``url`` answers for the first ``n`` frames of the corpus, sent one at a
+    time as stateless frames."""
+    import httpx
+
+    frames = [f for seq in corpus.sequences for f in seq][:n]
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+    out = []
+    with httpx.Client(timeout=timeout_s, trust_env=False) as client:
+        for fr in frames:
+            meta = dict(fr["meta"])
+            if top_k is not None:
+                meta["top_k"] = top_k
+            r = client.post(url + "/v1/plan", content=Corpus.body(fr, meta), headers=headers)
+            r.raise_for_status()
+            out.append(np.asarray(r.json()["trajectory"], np.float64))
+    return out
+
+
+def direct_trajectories(planner, corpus: Corpus, n: int, fast: bool,
+                        top_k: int | None = None) -> list[np.ndarray]:
+    """The planner called directly on the same frames (the server's decode with ``fast``, a
+    fresh state per frame), trajectories rounded as the answers are (4 decimals)."""
+    from serving.frames import decode_frame
+    from serving.schemas import FrameMeta
+
+    out = []
+    for fr in [f for seq in corpus.sequences for f in seq][:n]:
+        row = decode_frame(planner.cfg, fr["parts"], FrameMeta(**fr["meta"]), fast=fast)
+        if top_k is not None:
+            row["top_k"] = np.int64(top_k)
+        inputs = {k: np.asarray(v)[None] for k, v in row.items()}
+        inputs["dt"] = np.zeros(1, np.float32)
+        res, _ = planner.plan(inputs, planner.initial_state(1))
+        out.append(np.asarray(res["plan"][0], np.float64).round(4))
+    return out
+
+
+def trajectory_diff(served: list, direct: list) -> float:
+    return float(max(np.abs(a - b).max() for a, b in zip(served, direct)))
+
+
 def run_http(url: str | None = None, serve: str | None = None, model: str | None = None,
              backend: str = "auto", concurrency=(1, 4, 16), duration_s: float = 20.0,
              max_requests: int | None = None, sequences: int = 4, frames: int = 10,
              height: int = 900, width: int = 1600, quality: int = 90, top_k: int | None = None,
              warmup_requests: int = 4, server_threads: int = 0, max_batch_size: int = 8,
              max_queue_delay_ms: float = 5.0, direct_threads: int = 0, direct_iters: int = 10,
-             timeout_s: float = 60.0, note: str | None = None, log=print) -> dict:
+             timeout_s: float = 60.0, note: str | None = None, peers=(),
+             with_full_decode: bool = False, stateless: bool = False, check_frames: int = 4,
+             serve_args=(), log=print) -> dict:
     from serving.config import ServingConfig
+
+    from benchmarks.peer import PEERS
 
     if (url is None) == (serve is None):
         raise ValueError("give exactly one of --url (a running server) and --serve MODEL")
@@ -362,6 +444,17 @@ def run_http(url: str | None = None, serve: str | None = None, model: str | None
         raise ValueError("--duration-s must be positive and --max-requests at least 1")
     if sequences < 1 or frames < 1:
         raise ValueError("--sequences and --frames must be at least 1")
+    peers = tuple(peers)
+    unknown = [p for p in peers if p not in PEERS]
+    if unknown:
+        raise ValueError(f"--peer: {unknown[0]!r} is not one of {', '.join(PEERS)}")
+    if (peers or with_full_decode) and serve is None:
+        raise ValueError("--peer and --with-full-decode need --serve MODEL (servers of their own)")
+    if peers and Path(serve).suffix != ".onnx":
+        raise ValueError("--peer needs --serve MODEL.onnx: the peers run the same ONNX file")
+    if peers and not stateless:
+        log("the peers are stateless: every server gets stateless frames (--stateless)")
+        stateless = True
     if url is not None:
         url = check_loopback(url)
     t0 = time.perf_counter()
@@ -369,32 +462,47 @@ def run_http(url: str | None = None, serve: str | None = None, model: str | None
     log(f"encoded {corpus.frames} frames ({sequences} sequences, six {width}x{height} JPEGs, "
         f"{corpus.jpeg_bytes / corpus.frames / 1e6:.2f} MB per frame) in "
         f"{time.perf_counter() - t0:.1f} s")
+    drive = dict(corpus=corpus, concurrency=concurrency, duration_s=duration_s,
+                 max_requests=max_requests, top_k=top_k, timeout_s=timeout_s,
+                 warmup_requests=warmup_requests, stateless=stateless, log=log)
+    check_frames = max(0, min(int(check_frames), corpus.frames))
+    served: dict[str, list] = {}
     server = None
     if serve is not None:
         server = LocalServer(serve, backend, server_threads, max_batch_size, max_queue_delay_ms,
-                             log=log)
+                             log=log, extra_args=tuple(serve_args))
         url, model = server.url, serve
     try:
         import httpx
 
         info = httpx.get(url + "/v1/model", timeout=30, trust_env=False).json()
-        if warmup_requests:
-            asyncio.run(_level(url, corpus, 1, 1e9, warmup_requests, top_k, timeout_s))
-        levels = []
-        for c in concurrency:
-            before = _metrics_batch_hist(url)
-            cpu0 = time.process_time()
-            records, wall = asyncio.run(_level(url, corpus, c, duration_s, max_requests, top_k,
-                                               timeout_s))
-            row = _summarise(records, wall, c, time.process_time() - cpu0)
-            row["server_metrics"] = _hist_delta(before, _metrics_batch_hist(url))
-            levels.append(row)
-            log(f"  concurrency {c}: {row['ok']}/{row['requests']} ok, "
-                f"{row['throughput_fps']:.2f} frames/s, p50 {row.get('latency_ms_p50', 0):.1f} ms, "
-                f"mean batch {row.get('mean_batch_size')}")
+        levels = _drive(url, **drive)
+        if check_frames:
+            served["prismad serve"] = served_trajectories(url, corpus, check_frames, top_k,
+                                                          timeout_s)
     finally:
         if server is not None:
             server.stop()
+
+    others = []  # the same load against the other servers, one at a time
+    variants = []
+    if with_full_decode:
+        variants.append(("prismad serve --no-fast-decode", None, ("--no-fast-decode",)))
+    for peer in peers:
+        cmd = [sys.executable, "-m", "benchmarks.peer", "--peer", peer, "--model", str(serve),
+               "--port", "{port}", "--threads", str(server_threads)]
+        variants.append((f"{peer} (FastAPI + ONNX Runtime)", cmd, ()))
+    for name, cmd, extra in variants:
+        other = LocalServer(serve, backend, server_threads, max_batch_size, max_queue_delay_ms,
+                            log=log, extra_args=tuple(serve_args) + extra, cmd=cmd, name=name)
+        try:
+            rows = _drive(other.url, **drive, label=f"{name}: ")
+            if check_frames:
+                served[name] = served_trajectories(other.url, corpus, check_frames, top_k,
+                                                   timeout_s)
+        finally:
+            other.stop()
+        others.append({"name": name, "command": other.cmd, "levels": rows})
 
     direct = None
     if model is not None:
@@ -408,6 +516,19 @@ def run_http(url: str | None = None, serve: str | None = None, model: str | None
                                              for k, v in t.items()} for b, t in d.items()}}
         for row in levels:
             _cost_at_direct(row, d)
+        if served:
+            fast = bool(info.get("decode", {}).get("fast_decode", True))
+            want = {True: direct_trajectories(planner, corpus, check_frames, True, top_k),
+                    False: direct_trajectories(planner, corpus, check_frames, False, top_k)}
+            checks = {}
+            for name, got in served.items():
+                uses_fast = fast if name == "prismad serve" else False
+                checks[name] = {"frames": len(got), "decode": "reduced" if uses_fast else "full",
+                                "trajectory_max_abs_diff_m": round(trajectory_diff(
+                                    got, want[uses_fast]), 6)}
+                log(f"  {name}: trajectories vs the planner called directly: max abs diff "
+                    f"{checks[name]['trajectory_max_abs_diff_m']:.2e} m")
+            direct["trajectory_checks"] = checks
     return {
         "benchmark": "http",
         "machine": machine_info(direct["threads"] if direct else available_cpus()),
@@ -421,11 +542,29 @@ def run_http(url: str | None = None, serve: str | None = None, model: str | None
                  "max_requests": max_requests, "sequences": sequences,
                  "frames_per_sequence": frames, "image": f"{width}x{height} JPEG q{quality}",
                  "bytes_per_frame": round(corpus.jpeg_bytes / corpus.frames),
-                 "top_k": top_k, "warmup_requests": warmup_requests},
+                 "top_k": top_k, "warmup_requests": warmup_requests, "stateless": stateless},
         "note": note,
         "levels": levels,
+        "others": others,
         "direct": direct,
     }
+
+
+def servers_markdown(report: dict) -> list[str]:
+    """Server x concurrency: frames/s, p50, p99 (prismad serve first, then the others)."""
+    servers = [("prismad serve", report["levels"])] + [(o["name"], o["levels"])
+                                                        for o in report.get("others", [])]
+    checks = (report.get("direct") or {}).get("trajectory_checks", {})
+    lines = ["| Server | Concurrency | frames/s | p50 ms | p99 ms | mean batch | statuses "
+             "| trajectory vs direct (max abs, m) |", "|---|---|---|---|---|---|---|---|"]
+    for name, levels in servers:
+        diff = checks.get(name, {}).get("trajectory_max_abs_diff_m", "")
+        for r in levels:
+            lines.append(f"| {name} | {r['concurrency']} | {r['throughput_fps']:.2f} "
+                         f"| {r.get('latency_ms_p50', float('nan')):.1f} "
+                         f"| {r.get('latency_ms_p99', float('nan')):.1f} "
+                         f"| {r.get('mean_batch_size')} | {r['statuses']} | {diff} |")
+    return lines
 
 
 def http_markdown(report: dict) -> str:
@@ -459,6 +598,9 @@ def http_markdown(report: dict) -> str:
             f"| {t.get('decode', '')} / {t.get('queue', '')} / {t.get('inference', '')} "
             f"| {r.get('direct_fps_at_server_batches', '')} | {r.get('overhead_ratio', '')} "
             f"| {r['statuses']} |")
+    if report.get("others"):
+        lines += ["", "Every server on the same frames and load, one after the other:", "",
+                  *servers_markdown(report)]
     d = report.get("direct")
     if d:
         lines += ["", f"Planner called directly ({d['backend']}, {d['threads']} threads):", "",
