@@ -22,10 +22,11 @@ def backend_of(model: str | Path, backend: str = "auto") -> str:
 
 def load_planner(model: str | Path, backend: str = "auto", threads: int | None = None, *,
                  device: str = "cpu", compile: bool = False, providers: list[str] | None = None,
-                 allow_stage1: bool = False):
+                 spin_wait: bool | None = None, allow_stage1: bool = False):
     """A planner for ``model`` on ``backend`` (see :func:`backend_of`). ``threads``: the
     planner's intra-op threads (None: the backend's default); ``device`` and ``compile``
-    apply to PyTorch, ``providers`` to ONNX Runtime. A PyTorch checkpoint must be of stage 3
+    apply to PyTorch, ``providers`` and ``spin_wait`` (None: the session's default) to ONNX
+    Runtime. A PyTorch checkpoint must be of stage 3
     unless ``allow_stage1``: then a stage-1 checkpoint runs its single base planner (the
     planner's ``stage`` is 1)."""
     path = Path(model)
@@ -33,7 +34,7 @@ def load_planner(model: str | Path, backend: str = "auto", threads: int | None =
         from export.ort_planner import OrtPlanner
 
         onnx = path / "model.onnx" if path.is_dir() else path
-        return OrtPlanner(str(onnx), threads=threads, providers=providers)
+        return OrtPlanner(str(onnx), threads=threads, providers=providers, spin_wait=spin_wait)
     from prismad.planner import TorchPlanner
 
     if allow_stage1:

@@ -42,7 +42,10 @@ def load_planners(config: ServingConfig) -> list:
         except ImportError as exc:
             raise ValueError(f"the onnx backend is not available ({exc}); "
                              "use --backend torch with a checkpoint directory") from None
-        return [load_planner(path, "onnx", threads, providers=config.providers)
+        # no spin-waiting: the decode threads share the cores with the model's (measured on
+        # 2 cores: spinning intra-op threads made a frame's decode 40 ms instead of 27 and
+        # its batch-1 run 52 ms instead of 32)
+        return [load_planner(path, "onnx", threads, providers=config.providers, spin_wait=False)
                 for _ in range(config.instances)]
     if path.suffix == ".onnx":
         raise ValueError(f"{path}: an .onnx file needs --backend onnx")
