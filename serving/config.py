@@ -51,7 +51,7 @@ class ServingConfig:
     max_batch_size: int = _opt(8, "most frames in one model call")
     max_queue_delay_ms: float = _opt(5.0, "longest wait for more frames after the first "
                                      "frame of a batch was queued")
-    max_decode_wait_ms: float = _opt(50.0, "longest a batch stays open, from its first "
+    max_decode_wait_ms: float = _opt(100.0, "longest a batch stays open, from its first "
                                      "frame's queueing, for frames it sees being decoded "
                                      "(with none decoding and none queued a frame runs at "
                                      "once)")

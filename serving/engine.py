@@ -183,7 +183,7 @@ class EngineOptions:
     sequence_max_gap_s: float = 5.0
     max_sequences_per_key: int = 1024
     # longest a batch waits, from its first frame's queueing, for frames it sees decoding
-    max_decode_wait_ms: float = 50.0
+    max_decode_wait_ms: float = 100.0
 
     @classmethod
     def from_config(cls, cfg) -> "EngineOptions":
@@ -219,6 +219,7 @@ class Engine:
         self._decoding: dict[int, tuple[tuple | None, float]] = {}
         self._decode_tokens = itertools.count()
         self.decode_estimate_s: float | None = None  # moving average, hold -> queued
+        self._last_decoded = -math.inf  # when a frame last finished decoding (hold released)
         self._ids = itertools.count()
         self._workers: list[threading.Thread | None] = [None] * len(planners)
         self._janitor_thread: threading.Thread | None = None
@@ -463,16 +464,21 @@ class Engine:
                     self._holds.pop(key, None)
             entry = self._decoding.pop(token, None)
             if entry is not None:
-                took = max(0.0, self.clock() - entry[1])
+                # the decode's own time: from its announcement, or from the previous frame's
+                # end when it waited behind it (frames decode one after another under load)
+                now, prev = self.clock(), self._last_decoded
+                self._last_decoded = now
+                took = max(0.0, now - max(entry[1], prev))
                 est = self.decode_estimate_s
                 self.decode_estimate_s = took if est is None else 0.8 * est + 0.2 * took
             self._cond.notify_all()  # a batch held open for this frame looks again
 
     def _coming(self, instance: int, now: float) -> float | None:
         """When the last frame this instance could batch now, of those being decoded, is
-        expected to be queued (lock held); None when none is being decoded. Frames decoding
-        for longer than twice the usual decode time (or any, with no estimate yet, after
-        ``max_decode_wait_ms``) are not waited for."""
+        expected to be queued (lock held); None when none is being decoded. A frame is
+        expected within twice the usual decode time (with no estimate yet:
+        ``max_decode_wait_ms``) from when it was announced or, when frames decode one after
+        another, from when the last one finished; later than that it is not waited for."""
         if not self._decoding:
             return None
         cap = self.options.max_decode_wait_ms / 1e3
@@ -482,7 +488,7 @@ class Engine:
         for key, started in self._decoding.values():
             if key is not None and (key in self._busy or self._instance_of(key) != instance):
                 continue  # it could not join this batch
-            due = started + horizon
+            due = max(started, self._last_decoded) + horizon
             if due > now and (latest is None or due > latest):
                 latest = due
         return latest
