@@ -62,7 +62,7 @@ def test_fps_cli_smoke(ckpt, tmp_path):
     assert {(e["part"], e["execution"], e["batch_size"]) for e in eff} == {
         (p, e, b) for p in ("model", "head") for e in ("sparse", "dense") for b in (1, 2)}
     assert all(0 < e["flop_saving"] < 1 for e in eff)
-    assert rep["profile"]["top_ops"] and len(rep["profile"]["top_ops"]) == 3
+    assert rep["profile"]["top_ops"] and len(rep["profile"]["top_ops"]) == 8  # the eight largest operators by self time
     assert "| Top-K |" in (tmp_path / "fps.md").read_text()
     assert (tmp_path / "fps.png").read_bytes()[:4] == b"\x89PNG"
 
