@@ -325,10 +325,15 @@ def decode_into(cfg: ModelConfig, parts: dict[str, bytes], plans: dict, prefix: 
     helpers = []
     if parallel and n > 1:
         pool = image_pool()
-        helpers = [pool.submit(work) for _ in range(min(n - 1, _POOL_WORKERS))]
+        try:
+            for _ in range(min(n - 1, _POOL_WORKERS)):
+                helpers.append(pool.submit(work))
+        except RuntimeError:  # the pool is shutting down (interpreter exit): decode here
+            pass
     work()
     for h in helpers:
-        h.result()
+        if not h.cancel():  # a helper that has not started has nothing left to do
+            h.result()
     for exc in errors:
         if exc is not None:
             if isinstance(exc, ValueError) and not isinstance(exc, BadRequest):
