@@ -271,8 +271,10 @@ def _tiny() -> ModelConfig:
                                   num_learnable_points=2, ffn_dims=128, range_xy=40.0),
         map=MapConfig(num_anchors=24, num_temporal=8, num_layers=2, fix_heights=(0.0,),
                       num_learnable_points=0, ffn_dims=128),
+        # one plan mode per command: at this data scale choosing among six modes cost twice the
+        # L2 of regressing one (docs/ARCHITECTURE.md, "Plan modes of the tiny config")
         planner=PlannerConfig(num_layers=2, num_agents=12, queue_length=2,
-                              k_interaction=16, k_geometry=8, ffn_dims=128),
+                              k_interaction=16, k_geometry=8, ffn_dims=128, plan_modes=1),
         router=RouterConfig(hidden_dims=64),
     )
 

@@ -59,11 +59,14 @@ def test_config_switch_round_trip_and_old_configs():
     assert "kind" not in old["planner"]
     assert ModelConfig.from_dict(old).planner.kind == "anchor"
     assert get_config("tiny").planner.kind == "anchor"
-    # the shipped diffusion config is tiny with the diffusion planner, nothing else
+    # the shipped diffusion config is tiny with the diffusion planner and six anchors to denoise
+    # from (tiny's anchor planner regresses one mode per command), nothing else
     tiny_d = get_config(ROOT / "configs" / "tiny_diffusion.json")
-    assert tiny_d.planner.kind == "diffusion"
+    assert tiny_d.planner.kind == "diffusion" and tiny_d.planner.plan_modes == 6
+    assert get_config("tiny").planner.plan_modes == 1
     a, b = tiny_d.to_dict(), get_config("tiny").to_dict()
-    a["planner"].pop("kind"), b["planner"].pop("kind")
+    for k in ("kind", "plan_modes"):
+        a["planner"].pop(k), b["planner"].pop(k)
     assert a.pop("name") == "tiny_diffusion" and b.pop("name") == "tiny" and a == b
     bad = cfg.to_dict()
     bad["planner"]["kind"] = "flow"

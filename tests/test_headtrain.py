@@ -88,8 +88,10 @@ def test_head_training_changes_only_the_planners(xs_set, stage1_ckpt, tmp_path, 
     assert report["steps"] == 4 * (len(xs_set) // 16)
     after = trainer.model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
-    prefix = ("base_planner.",) if stage == 1 else ("experts.",)
+    # stage 1 also trains the intent tokens' encoder (command, ego status: planner-side)
+    prefix = ("base_planner.", "partition.intent.") if stage == 1 else ("experts.",)
     assert changed and all(k.startswith(prefix) for k in changed), sorted(changed)[:5]
+    assert any(k.startswith("partition.intent.status_fc.") for k in changed) == (stage == 1)
     assert perception_hash(trainer.model) == h0  # so the cache stays valid
     saved = load_state_dict(tmp_path / f"stage{stage}")
     assert all(torch.equal(saved[k], after[k]) for k in changed)
@@ -139,3 +141,34 @@ def test_head_training_resumes_exactly(xs_set, stage1_ckpt, tmp_path):
     a, b = full.model.state_dict(), resumed.model.state_dict()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_stage1_head_takes_the_configs_planner_on_the_checkpoints_perception(xs_set, stage1_ckpt, tmp_path):
+    """--config decides the planner side (no ego status, other plan modes) on a checkpoint's
+    perception: the result has --config's settings, k-means plan anchors for its modes, and the
+    checkpoint's perception weights bit for bit; a config whose perception differs is refused."""
+    import json
+
+    from prismad.checkpoint import read_config
+    from prismad.cli import main
+
+    cfg = get_config("xs").to_dict()
+    cfg.update(name="xs_blindless", use_ego_status=False)
+    cfg["planner"]["plan_modes"] = 2
+    path = tmp_path / "xs_no_ego.json"
+    path.write_text(json.dumps(cfg))
+    data = f"synthetic:{tmp_path / 'data'}"
+    base = ["train", "--data", data, "--num-scenes", "1", "--freeze-perception", "--stage", "1",
+            "--init", str(stage1_ckpt), "--epochs", "1", "--batch-size", "8", "--max-steps", "1"]
+    assert main(base + ["--config", str(path), "--out", str(tmp_path / "a")]) == 0
+    got = read_config(tmp_path / "a" / "stage1")
+    assert got.use_ego_status is False and got.planner.plan_modes == 2
+    sd, init = load_state_dict(tmp_path / "a" / "stage1"), load_state_dict(stage1_ckpt)
+    assert sd["plan_anchors"].shape[1] == 2 and torch.isfinite(sd["plan_anchors"]).all()
+    assert not any("status_fc" in k for k in sd if k.startswith("partition."))
+    for k, v in init.items():
+        if k.startswith(("encoder.", "det_head.", "map_head.", "ego_encoder.")):
+            assert torch.equal(sd[k], v), k
+    cfg["neck"]["out_channels"] = 16
+    path.write_text(json.dumps(cfg))
+    assert main(base + ["--config", str(path), "--out", str(tmp_path / "b")]) == 2

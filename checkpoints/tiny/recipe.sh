@@ -7,9 +7,11 @@
 # Steps (the schedule is fixed here, before training; nothing is picked by validation or test):
 #   1. perception + base planner on sequence lanes (8 scenes in parallel), 4 epochs, with query
 #      denoising and dense image supervision (prismad/train/perception_aux.py)
-#   2-4. perception frozen and cached: base planner 30 epochs, three experts 30 epochs, router
+#   2-4. perception frozen and cached: base planner 30 epochs (it also trains the intent
+#      tokens' status encoder), three experts 30 epochs, router
 #      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
 #      paper-protocol model (configs/tiny_no_ego_status.json: no ego status anywhere), both
+#      at lr 1e-3 given explicitly (a config file is not named tiny, and would get the paper's 1e-4)
 #      from step 1's perception
 #   5. controls: a single planner with the mixture's planner budget (60 epochs), and a router
 #      trained without the learned noise (the fusion ablation's "gating" row)
@@ -26,11 +28,11 @@ step() {  # step NAME CMD...: run CMD unless NAME is done; mark it done after
 heads() {  # heads CONFIG OUT: steps 2-4 on step 1's frozen perception
   local cfg=$1 out=$2
   step "$(basename "$out")-planner" $P train --config "$cfg" --data "$DATA" --stage 1 --init "$RUNS/stage1" \
-    --freeze-perception --epochs 30 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage1.json"
+    --freeze-perception --epochs 30 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage1.json"
   step "$(basename "$out")-experts" $P train --config "$cfg" --data "$DATA" --stage 2 --init "$out/stage1" \
-    --freeze-perception --epochs 30 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage2.json"
+    --freeze-perception --epochs 30 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage2.json"
   step "$(basename "$out")-router" $P train --config "$cfg" --data "$DATA" --stage 3 --freeze-perception \
-    --epochs 5 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage3.json"
+    --epochs 5 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage3.json"
 }
 step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 4 --lr 1e-3 \
   --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"

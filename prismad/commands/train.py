@@ -41,6 +41,25 @@ def compute_anchors(model, dataset) -> dict:
         for c in range(cfg.num_det_classes)))}
 
 
+def compute_plan_anchors(model, dataset) -> str:
+    """k-means plan anchors from the training split into ``model`` (when the checkpoint a
+    stage 1 continues has other plan modes)."""
+    from prismad.train.anchors import plan_anchors
+
+    p, t = model.cfg.planner, dataset.all_targets()
+    plan = plan_anchors(t["gt_ego_future"], t["gt_ego_future_mask"], t["command"], p.num_commands,
+                        p.plan_modes, p.plan_steps, fallback=model.plan_anchors.numpy())
+    with torch.no_grad():
+        model.plan_anchors.copy_(plan)
+    return f"k-means, {p.plan_modes} per command"
+
+
+def _plan_anchors_differ(model, init) -> bool:
+    from prismad.checkpoint import load_state_dict
+
+    return init is not None and load_state_dict(init)["plan_anchors"].shape != model.plan_anchors.shape
+
+
 def check_same_perception(cfg, init_cfg, init) -> None:
     """``cfg`` may differ from the checkpoint's config in its plan decoder only (kind and its
     settings; name): the perception, its cache and the rest of the planner are the checkpoint's."""
@@ -49,14 +68,17 @@ def check_same_perception(cfg, init_cfg, init) -> None:
     def rest(c):
         d = c.to_dict()
         d.pop("name")
-        d["planner"] = {k: v for k, v in d["planner"].items() if k not in ("kind", "diffusion")}
+        # the plan decoder (kind, its settings, modes) and whether ego status enters the intent
+        # tokens and the router are planner-side: they may differ
+        d.pop("use_ego_status")
+        d["planner"] = {k: v for k, v in d["planner"].items() if k not in ("kind", "diffusion", "plan_modes")}
         return d
 
     a, b = rest(cfg), rest(init_cfg)
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise UserError(f"{init}: its config differs from --config in {', '.join(diff)} "
-                        "(only the plan decoder, planner.kind, may change on a trained perception)")
+                        "(only the plan decoder and use_ego_status may change on a trained perception)")
 
 
 def _head_trainer(args, cfg, train_set, out, sc, init):
@@ -70,10 +92,10 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
         if not any(k.startswith("base_planner.") for k in load_state_dict(init)):
             raise UserError(f"{init}: not a stage-1 checkpoint (no base planner)")
         init_cfg = read_config(init)
-        if cfg.planner.kind == init_cfg.planner.kind:
-            cfg = init_cfg
-        else:  # another plan decoder on this checkpoint's perception (e.g. a diffusion planner)
-            check_same_perception(cfg, init_cfg, init)
+        # --config's planner on the checkpoint's perception: another plan decoder (e.g. a
+        # diffusion planner, other plan modes) or no ego status (the paper protocol); the base
+        # planner's weights that fit are continued
+        check_same_perception(cfg, init_cfg, init)
     trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size,
                           device=getattr(args, "device_resolved", None), precision=args.precision)
     if args.val_scenes:
@@ -134,6 +156,8 @@ def _run(args) -> int:
         resumed = args.resume and trainer.try_resume()
         if stage == 1 and not resumed and init is None:
             report["anchors"] = compute_anchors(trainer.model, train_set)
+        elif stage == 1 and not resumed and _plan_anchors_differ(trainer.model, init):
+            report["anchors"] = {"plan": compute_plan_anchors(trainer.model, train_set)}
         t0 = time.time()
         result = trainer.fit()
         result.update({"resumed": bool(resumed), "wall_seconds": round(time.time() - t0, 1),

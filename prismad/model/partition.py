@@ -48,13 +48,17 @@ def ego_motion_from(prev2cur, dt, valid):
 
 
 class IntentEncoder(nn.Module):
-    """Intent tokens: the command embedding, and an ego-status token when configured."""
+    """Intent tokens: the command embedding, and an ego-status token when configured.
+
+    The status MLP has no LayerNorm: the status is dominated by the speed, and a norm after
+    the first layer divides its magnitude out (with one, a planner on these tokens regressed
+    its trajectory no better than from the command alone: docs/ARCHITECTURE.md, "Ego status")."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         d = cfg.embed_dims
         self.command_embed = nn.Embedding(cfg.planner.num_commands, d)
-        self.status_fc = mlp(EGO_STATUS_DIM, d, d, num_hidden=1) if cfg.use_ego_status else None
+        self.status_fc = mlp(EGO_STATUS_DIM, d, d, num_hidden=2, norm=False) if cfg.use_ego_status else None
 
     @property
     def num_tokens(self) -> int:

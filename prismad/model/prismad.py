@@ -54,7 +54,10 @@ class PrismAD(nn.Module):
 
     # -- training hooks ------------------------------------------------------------------
     def perception_modules(self) -> list[nn.Module]:
-        return [self.encoder, self.det_head, self.map_head, self.ego_encoder, self.partition]
+        """What perception computes from the cameras and the ego's own motion (frozen and
+        cached with ``--freeze-perception``). The partition's intent encoder (command and ego
+        status) is planner-side: it trains with the base planner in stage 1."""
+        return [self.encoder, self.det_head, self.map_head, self.ego_encoder]
 
     def set_stage(self, stage: int) -> None:
         """1: perception + base planner; 2: perception + experts on their own losses, router off;
@@ -68,7 +71,7 @@ class PrismAD(nn.Module):
             raise ValueError("stage 1 needs a model built with with_base_planner=True")
         self.stage = stage
         trained = {
-            1: self.perception_modules() + [self.base_planner],
+            1: self.perception_modules() + [self.partition, self.base_planner],
             2: self.perception_modules() + list(self.experts),
             3: [self.router],
         }[stage]
