@@ -225,14 +225,21 @@ def plan_shift_report(checkpoint: str, n_frames: int, height: int, width: int, q
     from benchmarks.http_load import Corpus
     from serving.frames import describe_decode
 
-    if checkpoint == "auto":
+    auto = checkpoint == "auto"
+    if auto:
         checkpoint = DEFAULT_SHIFT_CHECKPOINT
         if not Path(checkpoint).is_dir():
             log(f"  plan shift: no {checkpoint}, skipped")
             return None
     from prismad.planner import TorchPlanner
 
-    planner = TorchPlanner.from_checkpoint(checkpoint, threads=1)
+    try:
+        planner = TorchPlanner.from_checkpoint(checkpoint, threads=1)
+    except ValueError as exc:
+        if not auto:
+            raise
+        log(f"  plan shift: {checkpoint} does not load ({exc}), skipped")
+        return None
     sequences = max(1, min(4, n_frames))
     corpus = Corpus(sequences, -(-n_frames // sequences), height, width, quality)
     frames = [f for i in range(corpus.frames // sequences) for f in
