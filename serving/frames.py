@@ -280,12 +280,14 @@ def image_pool(workers: int | None = None) -> ThreadPoolExecutor:
     ``workers`` (default: the CPUs this process may use) is a ceiling: threads start only
     when images wait, so decoding takes every core when decoding is the queue and leaves
     them to the model when it is not (the OS shares the cores between the pool and the
-    model's threads; an image is never split across threads). The first call sizes it;
-    asking for more later grows it.
+    model's threads; an image is never split across threads). The first call sizes it (the
+    server: its thread budget); asking for more later grows it, asking for no size keeps it.
     """
     global _POOL, _POOL_WORKERS
-    want = max(1, int(workers or available_cpus()))
     with _POOL_LOCK:
+        if workers is None and _POOL is not None:
+            return _POOL
+        want = max(1, int(workers or available_cpus()))
         if _POOL is None or want > _POOL_WORKERS:
             old, _POOL = _POOL, ThreadPoolExecutor(want, thread_name_prefix="prismad-image")
             _POOL_WORKERS = want

@@ -19,7 +19,7 @@ from export.planners import load_planner
 from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
 from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
-from serving.frames import ByteBudget, DecodeLimits, assemble_frame, decode_frame
+from serving.frames import ByteBudget, DecodeLimits, assemble_frame, decode_frame, image_pool
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
 from serving.state_store import open_store
@@ -89,6 +89,7 @@ class PlanService:
         self.budget = config.thread_budget()
         self.decode_pool = ThreadPoolExecutor(self.budget["decode_workers"],
                                               thread_name_prefix="prismad-decode")
+        image_pool(self.budget["total"])  # a frame's images decode on up to the whole budget
         self.api_keys = load_api_keys(config.api_key_file) if config.api_key_file else {}
         self.decode_budget = ByteBudget(int(config.max_decoded_mb_in_flight * 2**20))
         self.decode_limits = DecodeLimits(max_image_bytes=int(config.max_image_mb * 2**20),
