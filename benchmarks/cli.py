@@ -1,8 +1,9 @@
-"""``prismad bench fps|http|preprocess|faults|state|scale|gemm``: the benchmarks on the command line."""
+"""``prismad bench fps|http|preprocess|faults|soak|state|scale|gemm``: the benchmarks on the command line."""
 
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -69,7 +70,7 @@ def _http(args) -> int:
         direct_iters=args.direct_iters, timeout_s=args.timeout_s, note=args.note,
         peers=[p.strip() for p in (args.peer or "").split(",") if p.strip()],
         with_full_decode=args.with_full_decode, stateless=args.stateless,
-        check_frames=args.check_frames, log=_log)
+        check_frames=args.check_frames, serve_args=shlex.split(args.serve_args or ""), log=_log)
     text = http_markdown(report)
     print(text)
     write_json(args.json, report)
@@ -112,6 +113,34 @@ def _faults(args) -> int:
     report = run_faults(model, args.backend, cases or None, log=_log)
     report["weights"] = source
     text = faults_markdown(report)
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text + "\n")
+    return 0
+
+
+def _soak(args) -> int:
+    from benchmarks.soak import run_soak, soak_markdown
+    from prismad.errors import write_json
+
+    model, source = args.serve, "given"
+    if model is None:
+        from benchmarks.common import resolve_checkpoint
+
+        path, _, source = resolve_checkpoint(args.config, None, Path(args.workdir))
+        model = str(path)
+    report = run_soak(
+        model, args.backend, duration_s=args.duration_s, rate=args.rate, fraction=args.fraction,
+        capacity_s=args.capacity_s, capacity_concurrency=args.capacity_concurrency,
+        lanes=args.lanes, stateless_share=args.stateless_share, sequences=args.sequences,
+        frames=args.frames, height=args.height, width=args.width, quality=args.quality,
+        top_k=args.top_k, sample_s=args.sample_s, warmup_fraction=args.warmup_fraction,
+        sigterm=args.sigterm, sigterm_in_flight=args.sigterm_in_flight,
+        server_threads=args.server_threads, max_batch_size=args.max_batch_size,
+        max_queue_delay_ms=args.max_queue_delay_ms, timeout_s=args.timeout_s, note=args.note,
+        log=_log)
+    report["weights"] = source
+    text = soak_markdown(report)
     print(text)
     write_json(args.json, report)
     _write(args.markdown, text + "\n")
@@ -279,6 +308,9 @@ def register(sub) -> None:
     h.add_argument("--with-full-decode", action="store_true", help="also run prismad serve "
                    "--no-fast-decode (the peers' decode work) on the same load")
     h.add_argument("--stateless", action="store_true", help="frames without sequence_id")
+    h.add_argument("--serve-args", default="", metavar="ARGS", help="more flags for the "
+                   "spawned prismad serve (and its --no-fast-decode run), e.g. "
+                   "\"--decode-workers 2 --max-decode-wait-ms 50\"")
     h.add_argument("--check-frames", type=int, default=4, help="frames whose served "
                    "trajectories are compared with the planner called directly (0: none)")
     h.add_argument("--note", default=None)
@@ -329,6 +361,57 @@ def register(sub) -> None:
     x.add_argument("--json", metavar="PATH", help="write the report here")
     x.add_argument("--markdown", metavar="PATH", help="write the table here")
     x.set_defaults(func=_faults)
+
+    so = bench.add_parser(
+        "soak", help="a long open-loop run at a fraction of capacity: nothing lost, memory "
+        "flat after the warm-up, then SIGTERM with requests in flight",
+        description="Starts prismad serve on 127.0.0.1 with MODEL, measures its capacity "
+                    "briefly (closed loop) unless --rate, then posts stateful sequences (frames "
+                    "in order) and stateless frames open loop at --fraction of it for "
+                    "--duration-s, reading the server's RSS from /proc every --sample-s; then "
+                    "SIGTERM with --sigterm-in-flight requests in flight (each must get 200, "
+                    "the process must exit 0). Report: requests sent, answered by status, lost, "
+                    "latency p50/p99, RSS at the warm-up's end and at the end (growth %%).")
+    so.add_argument("--serve", metavar="MODEL", help="checkpoint directory or .onnx file to "
+                    "serve (default: a seeded random initialisation of --config, saved under "
+                    "--workdir)")
+    so.add_argument("--config", default="tiny", help="preset of the random model (no --serve)")
+    so.add_argument("--workdir", default="runs/bench", help="where the random model is saved")
+    so.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
+    so.add_argument("--duration-s", type=float, default=600.0, help="seconds of load")
+    so.add_argument("--rate", type=float, default=None, help="frames/s to send (default: "
+                    "--fraction of the capacity measured first)")
+    so.add_argument("--fraction", type=float, default=0.8, help="of the measured capacity")
+    so.add_argument("--capacity-s", type=float, default=20.0, help="seconds of the capacity "
+                    "measurement")
+    so.add_argument("--capacity-concurrency", type=int, default=8, help="closed-loop clients "
+                    "of the capacity measurement")
+    so.add_argument("--lanes", type=int, default=4, help="stateful sequences sent at once "
+                    "(each frame after the previous one's answer)")
+    so.add_argument("--stateless-share", type=float, default=0.25, help="share of the rate "
+                    "sent as stateless frames (no sequence_id)")
+    so.add_argument("--sequences", type=int, default=4, help="sequences rendered")
+    so.add_argument("--frames", type=int, default=10, help="frames per sequence")
+    so.add_argument("--height", type=int, default=900, help="height of the JPEGs sent")
+    so.add_argument("--width", type=int, default=1600, help="width of the JPEGs sent")
+    so.add_argument("--quality", type=int, default=90, help="JPEG quality")
+    so.add_argument("--top-k", type=int, default=None, choices=(1, 2, 3))
+    so.add_argument("--sample-s", type=float, default=5.0, help="seconds between RSS samples")
+    so.add_argument("--warmup-fraction", type=float, default=0.2, help="share of the run "
+                    "after which the RSS growth is measured")
+    so.add_argument("--sigterm", action=argparse.BooleanOptionalAction, default=True,
+                    help="end with SIGTERM while requests are in flight")
+    so.add_argument("--sigterm-in-flight", type=int, default=8, help="requests in flight at "
+                    "the SIGTERM")
+    so.add_argument("--server-threads", type=int, default=0, help="--threads of the server")
+    so.add_argument("--max-batch-size", type=int, default=8, help="of the server")
+    so.add_argument("--max-queue-delay-ms", type=float, default=5.0, help="of the server")
+    so.add_argument("--timeout-s", type=float, default=60.0, help="per request (no answer "
+                    "within it: lost)")
+    so.add_argument("--note", default=None, help="free text stored in the report (e.g. load)")
+    so.add_argument("--json", metavar="PATH", help="write the report here")
+    so.add_argument("--markdown", metavar="PATH", help="write the table here")
+    so.set_defaults(func=_soak)
 
     st = bench.add_parser(
         "state", help="bytes per sequence and store work per frame, memory vs Redis",

@@ -537,7 +537,7 @@ def run_http(url: str | None = None, serve: str | None = None, model: str | None
                    "max_batch_size": max_batch_size if serve else info.get("max_batch_size"),
                    "max_queue_delay_ms": max_queue_delay_ms if serve else None,
                    "thread_budget": ServingConfig(threads=server_threads).thread_budget()
-                   if serve else None},
+                   if serve else None, "serve_args": list(serve_args)},
         "load": {"concurrency": list(concurrency), "duration_s": duration_s,
                  "max_requests": max_requests, "sequences": sequences,
                  "frames_per_sequence": frames, "image": f"{width}x{height} JPEG q{quality}",
