@@ -16,7 +16,9 @@ loop at ``--fraction`` of that rate (default 0.8) for ``--duration-s`` (default 
 Every request sent is accounted for: answered with some HTTP status, or lost (no answer: a
 connection error or the client's ``--timeout-s``). The server's ``VmRSS``, thread count and open
 file descriptors are read from ``/proc`` every ``--sample-s`` (Linux); memory growth is the RSS at
-the end of the load against the RSS when the warm-up ends (``--warmup-fraction`` of the run).
+the end of the load (the last sample before ``--duration-s``) against the RSS when the warm-up
+ends (``--warmup-fraction`` of the run), both under load; the RSS once the last answer is in is
+reported beside it.
 
 Then (``--sigterm``, default on) ``--sigterm-in-flight`` stateless frames are posted at once, and
 as soon as the server counts them in flight (``prismad_requests_in_flight`` of ``/metrics``) the
@@ -108,7 +110,7 @@ class StderrTail:
         self._thread.join(timeout)
 
 
-# -- the load ---------------------------------------------------------------------------------------
+# -- the load -------------------------------------------------------------------------------------
 class Tally:
     """Requests sent and what came back (event loop only)."""
 
@@ -177,8 +179,8 @@ async def _stateless(client, url: str, corpus: Corpus, tally: Tally, interval: f
         if time.perf_counter() >= deadline:
             break
         frame = flat[n % len(flat)]
-        task = asyncio.ensure_future(tally.post(client, url, Corpus.body(frame, _meta(frame, top_k)),
-                                                "stateless"))
+        body = Corpus.body(frame, _meta(frame, top_k))
+        task = asyncio.ensure_future(tally.post(client, url, body, "stateless"))
         tasks.add(task)
         task.add_done_callback(tasks.discard)
         n += 1
@@ -279,25 +281,33 @@ def _latency(records: list[dict]) -> dict:
     return latency_summary(ok, "latency_ms", (50, 99)) if ok else {}
 
 
-def memory_summary(samples: list[dict], warmup_end_s: float) -> dict:
-    """RSS when the warm-up ends (the first sample at or after ``warmup_end_s``), at the end (the
-    last sample) and the growth between them in %."""
-    after = [s for s in samples if s["t_s"] >= warmup_end_s]
-    if not samples or not after:
-        return {"warmup_end_s": round(warmup_end_s, 2), "rss_start_mb": None,
-                "rss_warmup_mb": None, "rss_end_mb": None, "growth_pct": None,
-                "rss_max_after_warmup_mb": None, "samples": samples}
-    warm, end = after[0], samples[-1]
-    return {"warmup_end_s": round(warmup_end_s, 2),
-            "rss_start_mb": samples[0]["rss_mb"], "rss_warmup_mb": warm["rss_mb"],
-            "rss_end_mb": end["rss_mb"],
+def memory_summary(samples: list[dict], warmup_end_s: float,
+                   load_end_s: float | None = None) -> dict:
+    """RSS when the warm-up ends (the first sample at or after ``warmup_end_s``) and at the end
+    of the load (the last sample before ``load_end_s``: under the same load as the warm-up
+    sample), the growth between them in %; and the last sample of all (after the last answer,
+    ``rss_after_drain_mb``)."""
+    load_end_s = float("inf") if load_end_s is None else load_end_s
+    after = [s for s in samples if warmup_end_s <= s["t_s"] <= load_end_s]
+    out = {"warmup_end_s": round(warmup_end_s, 2),
+           "load_end_s": None if load_end_s == float("inf") else round(load_end_s, 2),
+           "rss_start_mb": samples[0]["rss_mb"] if samples else None,
+           "rss_warmup_mb": None, "rss_end_mb": None, "growth_pct": None,
+           "rss_max_after_warmup_mb": None,
+           "rss_after_drain_mb": samples[-1]["rss_mb"] if samples else None}
+    if after:
+        warm, end = after[0], after[-1]
+        out.update({
+            "rss_warmup_mb": warm["rss_mb"], "rss_end_mb": end["rss_mb"],
             "growth_pct": round((end["rss_mb"] - warm["rss_mb"]) / warm["rss_mb"] * 100, 2),
             "rss_max_after_warmup_mb": max(s["rss_mb"] for s in after),
             "threads_warmup": warm["threads"], "threads_end": end["threads"],
-            "fds_warmup": warm["fds"], "fds_end": end["fds"], "samples": samples}
+            "fds_warmup": warm["fds"], "fds_end": end["fds"]})
+    out["samples"] = samples
+    return out
 
 
-# -- the run ----------------------------------------------------------------------------------------
+# -- the run --------------------------------------------------------------------------------------
 def run_soak(model: str, backend: str = "auto", duration_s: float = 600.0,
              rate: float | None = None, fraction: float = 0.8, capacity_s: float = 20.0,
              capacity_concurrency: int = 8, lanes: int = 4, stateless_share: float = 0.25,
@@ -364,17 +374,19 @@ def run_soak(model: str, backend: str = "auto", duration_s: float = 600.0,
             by_kind[kind] = {"sent": len(recs), "ok": sum(r["status"] == 200 for r in recs),
                              **_latency(recs)}
         ok = statuses.get("200", 0)
-        soak = {"duration_s": round(wall, 3), "rate_fps": round(rate, 3), "sent": tally.sent,
+        soak = {"duration_s": duration_s, "drain_s": round(max(0.0, wall - duration_s), 3),
+                "wall_s": round(wall, 3), "rate_fps": round(rate, 3), "sent": tally.sent,
                 "answered": statuses, "lost": lost, "errors": _errors(tally), "ok": ok,
-                "offered_fps": round(tally.sent / wall, 3) if wall else 0.0,
+                "offered_fps": round(tally.sent / duration_s, 3),
                 "throughput_fps": round(ok / wall, 3) if wall else 0.0,
                 **_latency(tally.records), "by_kind": by_kind,
                 "lanes_behind": tally.lanes_behind}
-        memory = memory_summary(sampler.samples, warmup_fraction * duration_s)
-        log(f"soak {wall:.0f} s: sent {tally.sent}, answered {statuses}, lost {lost}, "
+        memory = memory_summary(sampler.samples, warmup_fraction * duration_s, duration_s)
+        log(f"soak {duration_s:.0f} s (+{soak['drain_s']:.1f} s for the last answers): sent "
+            f"{tally.sent}, answered {statuses}, lost {lost}, "
             f"p50 {soak.get('latency_ms_p50', 0):.1f} ms, p99 {soak.get('latency_ms_p99', 0):.1f} "
             f"ms; RSS {memory['rss_warmup_mb']} -> {memory['rss_end_mb']} MB "
-            f"({memory['growth_pct']} %)")
+            f"({memory['growth_pct']} %), {memory['rss_after_drain_mb']} MB after the last answer")
         sig = None
         if sigterm:
             sig = asyncio.run(_sigterm(url, server.proc, corpus, sigterm_in_flight, top_k,
@@ -404,7 +416,10 @@ def run_soak(model: str, backend: str = "auto", duration_s: float = 600.0,
         "soak": soak,
         "memory": memory,
         "sigterm": sig,
-        "verdict": {"lost_zero": lost == 0 and (sig is None or sig["lost"] == 0),
+        # kept_up: the load went out at the rate asked (a server that falls behind slows the
+        # lanes, and its backlog is memory in flight: the growth is then not a leak figure)
+        "verdict": {"kept_up": soak["offered_fps"] >= 0.95 * rate and tally.lanes_behind == 0,
+                    "lost_zero": lost == 0 and (sig is None or sig["lost"] == 0),
                     "growth_under_5_pct": None if growth is None else growth < 5.0,
                     "sigterm_clean": None if sig is None else bool(
                         sig["all_answered_200"] and sig["exit_code"] == 0)},
@@ -434,21 +449,26 @@ def soak_markdown(report: dict) -> str:
     ]
     if mem["rss_warmup_mb"] is not None:
         memtxt = (f"RSS {mem['rss_warmup_mb']:.0f} MB at {mem['warmup_end_s']:.0f} s -> "
-                  f"{mem['rss_end_mb']:.0f} MB at the end ({mem['growth_pct']:+.2f} %), max "
-                  f"{mem['rss_max_after_warmup_mb']:.0f}")
+                  f"{mem['rss_end_mb']:.0f} MB at the load's end ({mem['growth_pct']:+.2f} %), "
+                  f"max {mem['rss_max_after_warmup_mb']:.0f}, {mem['rss_after_drain_mb']:.0f} "
+                  "after the last answer")
     else:
         memtxt = "no RSS sample after the warm-up"
-    lines.append(f"| soak {s['duration_s']:.0f} s at {s['rate_fps']:.2f} frames/s | {s['sent']:,} "
+    lines.append(f"| soak {s['duration_s']:.0f} s (+{s['drain_s']:.1f} s drain) at "
+                 f"{s['rate_fps']:.2f} frames/s | {s['sent']:,} "
                  f"| {_fmt_statuses(s['answered'])} | {s['lost']} "
                  f"| {s.get('latency_ms_p50', float('nan')):.1f} "
                  f"| {s.get('latency_ms_p99', float('nan')):.1f} | {memtxt} |")
     if sig:
         lines.append(f"| SIGTERM, {sig['in_flight']} of {sig['requested']} in flight (server: "
-                     f"{sig['server_in_flight']}) | {sig['sent']} | {_fmt_statuses(sig['answered'])} "
+                     f"{sig['server_in_flight']}) | {sig['sent']} "
+                     f"| {_fmt_statuses(sig['answered'])} "
                      f"| {sig['lost']} | | | exit code {sig['exit_code']} after "
                      f"{sig['exit_within_s']:.1f} s |")
     v = report["verdict"]
-    lines += ["", f"0 lost: {v['lost_zero']}; memory growth after warm-up < 5 %: "
+    lines += ["", f"Load sent at the rate asked ({s['offered_fps']:.2f} of {s['rate_fps']:.2f} "
+              f"frames/s, no lane behind): {v['kept_up']}; "
+              f"0 lost: {v['lost_zero']}; memory growth after warm-up < 5 %: "
               f"{v['growth_under_5_pct']}; SIGTERM answered all 200 and exited 0: "
               f"{v['sigterm_clean']}. Lanes behind schedule: {s['lanes_behind']}; server log "
               f"tracebacks: {report['server']['log_tracebacks']}."]

@@ -37,15 +37,18 @@ def test_soak_cli_accounting_and_sigterm(ckpt, tmp_path):
     assert sum(k["sent"] for k in s["by_kind"].values()) == s["sent"]
     assert s["by_kind"]["sequence"]["sent"] > 0 and s["by_kind"]["stateless"]["sent"] > 0
     assert s["answered"].get("200", 0) > 0 and "latency_ms_p50" in s and "latency_ms_p99" in s
-    for key in ("rss_start_mb", "rss_warmup_mb", "rss_end_mb", "rss_max_after_warmup_mb"):
+    assert s["duration_s"] == 3 and s["drain_s"] >= 0
+    for key in ("rss_start_mb", "rss_warmup_mb", "rss_end_mb", "rss_max_after_warmup_mb",
+                "rss_after_drain_mb"):
         assert mem[key] > 0, key
     assert mem["growth_pct"] is not None and len(mem["samples"]) >= 3
-    assert mem["warmup_end_s"] == pytest.approx(0.6)
+    assert mem["warmup_end_s"] == pytest.approx(0.6) and mem["load_end_s"] == 3
     # SIGTERM: every request in flight answered 200, the process exited 0
     assert sig["sent"] == sig["requested"] == 4 and sig["lost"] == 0
     assert sig["answered"] == {"200": 4} and sig["all_answered_200"]
     assert sig["exit_code"] == 0
     assert rep["verdict"]["lost_zero"] and rep["verdict"]["sigterm_clean"]
+    assert isinstance(rep["verdict"]["kept_up"], bool)  # no timing assertion: shared CPUs
     assert rep["server"]["log_tracebacks"] == 0, rep["server"]["log_tail"]
     text = md.read_text()
     assert "| soak " in text and "| SIGTERM, " in text and "exit code 0" in text
@@ -57,6 +60,10 @@ def test_memory_summary_picks_the_warmup_sample():
     mem = memory_summary(samples, 4.0)
     assert mem["rss_warmup_mb"] == 200.0 and mem["rss_end_mb"] == 202.0
     assert mem["growth_pct"] == pytest.approx(1.0) and mem["rss_max_after_warmup_mb"] == 204.0
+    # the end is the last sample of the load; the one after the drain is reported beside it
+    mem = memory_summary(samples, 4.0, load_end_s=12.0)
+    assert mem["rss_end_mb"] == 204.0 and mem["growth_pct"] == pytest.approx(2.0)
+    assert mem["rss_after_drain_mb"] == 202.0
     assert memory_summary(samples, 20.0)["growth_pct"] is None
 
 
