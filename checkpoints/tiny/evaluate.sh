@@ -19,14 +19,18 @@ for split in test turning; do
   $P eval --checkpoint "$S" --data "$DATA" --split $split --baselines --stage1 "$RUNS/planner/stage1" \
     --json "$OUT/eval_tiny_$split.json"
 done
-# the paper's claim: the mixture against one planner with the mixture's planner budget
-for split in val test; do
-  $P eval --checkpoint "$S" --data "$DATA" --split $split --baselines --stage1 "$RUNS/single60/stage1" \
-    --json "$OUT/eval_tiny_${split}_single60.json"
-done
-# expert / fusion / top-K ablations
-$P eval --checkpoint "$S" --data "$DATA" --split val --ablations --gating-checkpoint "$RUNS/gating/stage3" \
-  --json "$OUT/ablations_tiny_val.json"
+# the paper's claim: the mixture against one planner with the mixture's planner budget, and
+# the expert / fusion / top-K ablations (with the recipe's controls; CONTROLS=0 skips them)
+if [[ -d "$RUNS/single60/stage1" && -d "$RUNS/gating/stage3" ]]; then
+  for split in val test; do
+    $P eval --checkpoint "$S" --data "$DATA" --split $split --baselines --stage1 "$RUNS/single60/stage1" \
+      --json "$OUT/eval_tiny_${split}_single60.json"
+  done
+  $P eval --checkpoint "$S" --data "$DATA" --split val --ablations --gating-checkpoint "$RUNS/gating/stage3" \
+    --json "$OUT/ablations_tiny_val.json"
+else
+  echo "evaluate: no controls in $RUNS (recipe CONTROLS=0): single-planner and ablation tables skipped"
+fi
 # the paper protocol: no ego status at all
 for split in val test; do
   $P eval --checkpoint "$RUNS/noego/stage3" --data "$DATA" --split $split --baselines \
