@@ -382,7 +382,8 @@ def test_head_training_on_an_anchor_planners_frozen_perception(xs_set, tmp_path,
                              "--epochs", "1", "--batch-size", "8", "--lr", "1e-3"]) == 0
     capsys.readouterr()
     sd_anchor, sd1 = load_state_dict(anchor_ckpt), load_state_dict(tmp_path / "d" / "stage1")
-    perception = [k for k in sd_anchor if not k.startswith(("base_planner.", "experts.", "router."))]
+    # (the intent tokens' encoder is planner-side: it trains with the base planner)
+    perception = [k for k in sd_anchor if not k.startswith(("base_planner.", "experts.", "router.", "partition.intent."))]
     assert perception and all(torch.equal(sd_anchor[k], sd1[k]) for k in perception)
     assert any(k.startswith("base_planner.plan_decoder.") for k in sd1)
     m1 = PrismAD(diffusion_cfg(), with_base_planner=True)
