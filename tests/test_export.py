@@ -448,7 +448,9 @@ def test_precision_variants_keep_the_expert_gates(exported_precisions, ort_spars
     assert planner.expert_rows == [4, 0, 0]
     ref, _ = ort_sparse.plan(inputs, ort_sparse.initial_state(4))
     assert np.isfinite(got["plan"]).all()
-    assert float(np.abs(got["plan"] - ref["plan"]).max()) < 0.5  # random weights: a loose bound
+    # mode by mode (random weights score the modes nearly alike, so which one is best may flip
+    # under fp16 rounding; the modes themselves must not move): a loose bound
+    assert float(np.abs(got["plan_modes"] - ref["plan_modes"]).max()) < 0.5
     inputs = np_batch(xs_cfg, 4, seed=4, top_k=[3, 3, 3, 3])
     planner.plan(inputs, planner.initial_state(4))
     assert planner.expert_rows == [4, 4, 4]
