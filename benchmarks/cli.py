@@ -100,17 +100,23 @@ def _preprocess(args) -> int:
     return 0
 
 
+def _served_model(args) -> tuple[str, str]:
+    """--serve MODEL, else a seeded random initialisation of --config saved under --workdir;
+    and where its weights come from."""
+    if args.serve is not None:
+        return args.serve, "given"
+    from benchmarks.common import resolve_checkpoint
+
+    path, _, source = resolve_checkpoint(args.config, None, Path(args.workdir))
+    return str(path), source
+
+
 def _faults(args) -> int:
     from benchmarks.faults import faults_markdown, run_faults
     from prismad.errors import write_json
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
-    model, source = args.serve, "given"
-    if model is None:
-        from benchmarks.common import resolve_checkpoint
-
-        path, _, source = resolve_checkpoint(args.config, None, Path(args.workdir))
-        model = str(path)
+    model, source = _served_model(args)
     report = run_faults(model, args.backend, cases or None, log=_log)
     report["weights"] = source
     text = faults_markdown(report)
@@ -124,12 +130,7 @@ def _soak(args) -> int:
     from benchmarks.soak import run_soak, soak_markdown
     from prismad.errors import write_json
 
-    model, source = args.serve, "given"
-    if model is None:
-        from benchmarks.common import resolve_checkpoint
-
-        path, _, source = resolve_checkpoint(args.config, None, Path(args.workdir))
-        model = str(path)
+    model, source = _served_model(args)
     report = run_soak(
         model, args.backend, duration_s=args.duration_s, rate=args.rate, fraction=args.fraction,
         capacity_s=args.capacity_s, capacity_concurrency=args.capacity_concurrency,

@@ -17,7 +17,7 @@ TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 1, 1), "lanes": 32}
 
 def compute_anchors(model, dataset) -> dict:
     """k-means motion/plan anchors from the training split, written into ``model``'s buffers."""
-    from prismad.train.anchors import detection_anchors, map_anchors, motion_anchors, plan_anchors
+    from prismad.train.anchors import detection_anchors, map_anchors, motion_anchors
 
     cfg = model.cfg
     p = cfg.planner
@@ -26,14 +26,12 @@ def compute_anchors(model, dataset) -> dict:
     mot = motion_anchors(t["gt_agent_future"][valid], t["gt_agent_future_mask"][valid], t["gt_boxes"][valid],
                          t["gt_labels"][valid], cfg.num_det_classes, p.motion_modes, p.motion_steps,
                          fallback=model.motion_anchors.numpy())
-    plan = plan_anchors(t["gt_ego_future"], t["gt_ego_future_mask"], t["command"], p.num_commands,
-                        p.plan_modes, p.plan_steps, fallback=model.plan_anchors.numpy())
+    _set_plan_anchors(model, t)
     det = detection_anchors(t["gt_boxes"][valid], cfg.detection.num_anchors)
     mvalid = t["gt_map_labels"] >= 0
     lines = map_anchors(t["gt_map_polylines"][mvalid], cfg.map.num_anchors)
     with torch.no_grad():
         model.motion_anchors.copy_(mot)
-        model.plan_anchors.copy_(plan)
         model.det_head.anchor.copy_(det)
         model.map_head.anchor.copy_(lines)
     return {"motion_classes_from_data": int(sum(
@@ -41,17 +39,22 @@ def compute_anchors(model, dataset) -> dict:
         for c in range(cfg.num_det_classes)))}
 
 
-def compute_plan_anchors(model, dataset) -> str:
-    """k-means plan anchors from the training split into ``model`` (when the checkpoint a
-    stage 1 continues has other plan modes)."""
+def _set_plan_anchors(model, t: dict) -> None:
+    """k-means plan anchors of the training targets ``t`` into ``model``'s buffer."""
     from prismad.train.anchors import plan_anchors
 
-    p, t = model.cfg.planner, dataset.all_targets()
+    p = model.cfg.planner
     plan = plan_anchors(t["gt_ego_future"], t["gt_ego_future_mask"], t["command"], p.num_commands,
                         p.plan_modes, p.plan_steps, fallback=model.plan_anchors.numpy())
     with torch.no_grad():
         model.plan_anchors.copy_(plan)
-    return f"k-means, {p.plan_modes} per command"
+
+
+def compute_plan_anchors(model, dataset) -> str:
+    """k-means plan anchors from the training split into ``model`` (when the checkpoint a
+    stage 1 continues has other plan modes)."""
+    _set_plan_anchors(model, dataset.all_targets())
+    return f"k-means, {model.cfg.planner.plan_modes} per command"
 
 
 def _plan_anchors_differ(model, init) -> bool:
