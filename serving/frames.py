@@ -2,7 +2,7 @@
 
 Decoding (JPEG/PNG, reduced-size JPEG decoding), multipart parsing and the translation of a
 frame's metadata to model inputs through THE preprocessing function
-(:func:`prismad.data.preprocess.preprocess_frame`). Everything here is blocking CPU work: the
+(:func:`prismad.preprocess.preprocess_frame`). Everything here is blocking CPU work: the
 HTTP layer runs it in the decode pool, never on the event loop. Adapters that already hold
 decoded pixels (NeuroNCAP) call :func:`build_inputs` directly. All three protocols (/v1, /v2,
 NeuroNCAP) turn one frame's inputs and sequence fields into the engine's request through
@@ -26,8 +26,8 @@ import numpy as np
 from pydantic import ValidationError
 
 from prismad.config import CAMERA_NAMES, EXPERT_NAMES, ModelConfig
-from prismad.data.cameras import default_rig, native_hw
-from prismad.data.preprocess import adjust_intrinsics, ego2img_matrix, preprocess_frame, preprocess_into
+from prismad.camera import default_rig, native_hw
+from prismad.preprocess import adjust_intrinsics, ego2img_matrix, preprocess_frame, preprocess_into
 from prismad.devices import available_cpus
 from prismad.interface import OPTIONAL_INPUTS, input_defaults
 from serving import limits
@@ -201,13 +201,22 @@ def image_size(data: bytes) -> tuple[str, int, int]:
     return head.format, head.height, head.width
 
 
+# The decoded image must be at least this many times the input width before the area resize:
+# the DCT-scaled image differs from a full decode mostly in luma detail near the Nyquist limit,
+# which an area resize by a small factor keeps (six 1600x900 frames to 256 wide, mean |dY|
+# against full decode + area: 0.99 levels at 1/4 = 1.56x, 0.28 at 1/2 = 3.1x; to 704 wide at
+# 1/2 = 1.14x: 0.97). docs/ARCHITECTURE.md "Decoding".
+MIN_OVERSAMPLING = 2
+
+
 def jpeg_reduction(width: int, target_width: int | None) -> int:
     """The JPEG DCT-scaling factor for an image ``width`` wide going to ``target_width``: the
-    largest of 8, 4, 2 that still decodes at least ``target_width`` wide (1: none), so the
-    resize after it only shrinks (area averaging) and never enlarges."""
+    largest of 8, 4, 2 that still decodes at least :data:`MIN_OVERSAMPLING` times
+    ``target_width`` wide (1: none), so that the area resize after it shrinks by at least that
+    factor and the plan stays within 0.01 m of a full decode's."""
     if target_width:
         for r in (8, 4, 2):
-            if width // r >= target_width:
+            if width // r >= MIN_OVERSAMPLING * target_width:
                 return r
     return 1
 
@@ -296,12 +305,18 @@ def image_pool(workers: int | None = None) -> ThreadPoolExecutor:
         return _POOL
 
 
+# Below this many decoded bytes (1 MiB) per frame the images decode on the calling thread alone:
+# six model-size JPEGs (256x96, 0.4 MB decoded) take ~0.3 ms each, less than handing them to
+# the pool and waiting for it.
+PARALLEL_MIN_BYTES = 1 << 20
+
+
 def decode_into(cfg: ModelConfig, parts: dict[str, bytes], plans: dict, prefix: str = "",
                 parallel: bool = True):
     """Decode every camera straight into the frame's model-size array.
 
     Each image: ``cv2.imdecode`` at its planned reduction, then resize + crop + BGR->RGB in
-    one pass into its slot (:func:`~prismad.data.preprocess.preprocess_into`). With
+    one pass into its slot (:func:`~prismad.preprocess.preprocess_into`). With
     ``parallel`` the images are shared between this thread and the :func:`image_pool`
     (each thread takes the next image not yet taken, so this thread never waits for an
     image that has not started). Returns (pixels [N, H, W, 3], sent (H, W) per camera,
@@ -471,12 +486,13 @@ def decode_frame(cfg: ModelConfig, parts: dict[str, bytes], meta: FrameMeta, pre
     the server-wide budget (413 over the per-frame limit, 503 when the budget is full), and
     only then is anything decoded: the six images in parallel (:func:`decode_into`), each
     written straight into the model-size array; the intrinsics follow the same resize/crop
-    (:func:`~prismad.data.preprocess.preprocess_frame`'s geometry, bit for bit).
+    (:func:`~prismad.preprocess.preprocess_frame`'s geometry, bit for bit).
     """
     check_camera_names(parts, prefix)
     plans = {name: plan_decode(parts[name], f"{prefix}{name}", cfg.image_width, fast, limits_)
              for name in CAMERA_NAMES}
     total = sum(p[2] for p in plans.values())
+    parallel = parallel and total >= PARALLEL_MIN_BYTES  # a small frame: the pool costs more
     with limits_.reserve(total, f"{prefix}images" if prefix else "images"):
         pix, sent, decoded = decode_into(cfg, parts, plans, prefix, parallel)
     ks, ts = camera_matrices(meta, sent)

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 
 from prismad.config import CAMERA_NAMES
-from prismad.data.cameras import default_rig, native_hw
-from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+from prismad.camera import default_rig, native_hw
+from prismad.preprocess import adjust_intrinsics, preprocess_frame
 
 
 def camera_images(seed: int, h: int = 32, w: int = 64) -> list[np.ndarray]:

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from prismad.data.cameras import default_rig
+from prismad.camera import default_rig
 from prismad.data.groundtruth import command_from_future, frame_ground_truth, to_ego
-from prismad.data.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
+from prismad.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
 from prismad.data.render import Renderer, SceneCamera, StaticWorld
 from prismad.data.roads import Network
 from prismad.data.world import (RECORD_STEPS, SAMPLE_EVERY, load_split_scene, scene_seed,

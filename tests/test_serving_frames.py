@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from prismad.config import CAMERA_NAMES
-from prismad.data.cameras import default_rig, native_hw
-from prismad.data.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
+from prismad.camera import default_rig, native_hw
+from prismad.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
 from serving import config as serving_config
 from serving.errors import BadRequest, InvalidFrame
 from serving.frames import decode_frame, decode_image, image_size, parse_multipart

@@ -16,8 +16,8 @@ import torch
 
 from prismad.checkpoint import save_checkpoint
 from prismad.config import CAMERA_NAMES, DET_CLASSES
-from prismad.data.cameras import default_rig
-from prismad.data.preprocess import preprocess_frame
+from prismad.camera import default_rig
+from prismad.preprocess import preprocess_frame
 from prismad.planner import TorchPlanner
 from serving.app import create_app
 from serving.config import ServingConfig

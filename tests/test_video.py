@@ -41,7 +41,7 @@ def test_demo_video_has_one_frame_per_scene_frame(ckpt, tmp_path, capsys):
 def test_the_panel_shows_the_answer(ckpt):
     """Top-K 1: the geometry and intent bars stay empty; the plan is drawn in the BEV."""
     from prismad.data.playback import SceneFrames
-    from prismad.data.preprocess import preprocess_frame
+    from prismad.preprocess import preprocess_frame
     from prismad.eval.panels import EXPERT_RGB, PLAN, STRIP_H, TILE
 
     planner = TorchPlanner.from_checkpoint(ckpt)

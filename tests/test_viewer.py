@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from prismad.checkpoint import save_checkpoint
 from prismad.config import CAMERA_NAMES
-from prismad.data.preprocess import preprocess_frame
+from prismad.preprocess import preprocess_frame
 from prismad.planner import TorchPlanner
 from serving import config as serving_config
 from serving.app import create_app

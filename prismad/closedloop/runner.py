@@ -289,8 +289,8 @@ FIGURE_HW = (270, 480)  # the front camera of recorded runs, for pictures only
 
 def render_front(ep: Episode, hw: tuple[int, int]) -> np.ndarray:
     """CAM_FRONT at ``hw`` from the ego's current pose (same world as the sent frames)."""
-    from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import adjust_intrinsics
+    from prismad.camera import default_rig, native_hw
+    from prismad.preprocess import adjust_intrinsics
     from prismad.data.render import Renderer
 
     sim = ep.sim

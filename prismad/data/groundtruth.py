@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from prismad.config import DET_CLASSES, MAP_CLASSES
-from prismad.data.cameras import default_rig
+from prismad.camera import default_rig
 from prismad.data.world import (EGO_FUTURE, FUTURE_SAMPLES, RECORD_STEPS, SAMPLE_EVERY, SIM_DT,
                                 CLASS_INDEX, Scene)
 from prismad.geometry import se2_matrix

@@ -66,7 +66,7 @@ from prismad.config import CAMERA_NAMES, DET_CLASSES, MAP_CLASSES, WHEELBASE
 from prismad.data.dataset import CACHE_VERSION, MMAX, NMAX, frame_inputs, frame_targets
 from prismad.data.groundtruth import (DET_RANGE, MAP_POINTS, MAP_RANGE_X, MAP_RANGE_Y, clip_polyline,
                                       command_from_future, resample, wrap)
-from prismad.data.preprocess import preprocess_frame
+from prismad.preprocess import preprocess_frame
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 SPLITS = ("train", "val", "turning")

@@ -13,7 +13,7 @@ camera. Each frame then draws, per camera:
 Every polygon is clipped against the near plane z = 0.1 m in camera coordinates
 (Sutherland-Hodgman) before projection, so geometry behind a camera is never drawn and
 geometry straddling it is cut, not dropped. Rendering happens directly at the model's
-resolution with the intrinsics :mod:`prismad.data.preprocess` produces, so no 1600x900
+resolution with the intrinsics :mod:`prismad.preprocess` produces, so no 1600x900
 image is ever drawn for training.
 """
 
@@ -408,13 +408,13 @@ def scene_signal(scene, sample: int):
 class SceneCamera:
     """Renders the frames of one recorded scene at one output size (the dataset's view).
 
-    The intrinsics are the native rig's after :func:`prismad.data.preprocess.adjust_intrinsics`
+    The intrinsics are the native rig's after :func:`prismad.preprocess.adjust_intrinsics`
     to ``(height, width)``, so images match what the server's preprocessing would give.
     """
 
     def __init__(self, scene, height: int, width: int, intrinsics=None, cam2ego=None, src_hw=None):
-        from prismad.data.cameras import default_rig, native_hw
-        from prismad.data.preprocess import adjust_intrinsics, ego2img_matrix
+        from prismad.camera import default_rig, native_hw
+        from prismad.preprocess import adjust_intrinsics, ego2img_matrix
 
         if intrinsics is None or cam2ego is None:
             intrinsics, cam2ego = default_rig()

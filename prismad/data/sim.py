@@ -37,8 +37,8 @@ class ClosedLoopSim:
     """One scenario at a time: reset, move the ego, step, render, query collisions."""
 
     def __init__(self, height: int, width: int, intrinsics=None, cam2ego=None, src_hw=None):
-        from prismad.data.cameras import default_rig, native_hw
-        from prismad.data.preprocess import adjust_intrinsics, ego2img_matrix
+        from prismad.camera import default_rig, native_hw
+        from prismad.preprocess import adjust_intrinsics, ego2img_matrix
 
         if intrinsics is None or cam2ego is None:
             intrinsics, cam2ego = default_rig()

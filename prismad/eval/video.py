@@ -55,7 +55,7 @@ def scene_video(planner, path: str | Path, split: str = "val", scene: int = 0,
     from tqdm import tqdm
 
     from prismad.data.playback import SceneFrames
-    from prismad.data.preprocess import preprocess_frame
+    from prismad.preprocess import preprocess_frame
     from prismad.eval.panels import answer_from_outputs, frame_panel
 
     cfg = planner.cfg

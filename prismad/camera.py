@@ -6,6 +6,9 @@ camera is level (no pitch, no roll), so the horizon of a flat world is the row `
 horizontal fields of view are 70 degrees, CAM_BACK 110 degrees (nuScenes' specification).
 
 Camera frame: x right, y down, z forward (OpenCV).
+
+Runtime code (torch-free): the server's default calibration, and the rig the synthetic world
+renders and the export's example inputs use.
 """
 
 from __future__ import annotations
