@@ -5,6 +5,11 @@ Presets:
   SparseDrive's layer sizes).
 - ``tiny``: a narrow model that trains on a laptop CPU in minutes (the embedded default).
 - ``xs``: an extra-small model that keeps the test-suite fast.
+
+Beside each model preset a training preset of the same name (:class:`TrainConfig`: learning
+rate, epochs per stage, lanes). A model config JSON names its training preset in a top-level
+``"training"`` key (``configs/tiny_no_ego_status.json``: ``"tiny"``); without one, the preset
+of its ``name`` when that is a preset, else ``paper``'s (:func:`get_train_config`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ DET_CLASSES = (
 )
 MAP_CLASSES = ("divider", "ped_crossing", "boundary")
 EXPERT_NAMES = ("interaction", "geometry", "intent")
+INTERACTION = EXPERT_NAMES.index("interaction")
 # Command vocabulary (nuScenes / SparseDrive / NeuroNCAP order).
 COMMANDS = ("right", "left", "straight")
 EGO_STATUS_DIM = 10
@@ -45,6 +51,49 @@ EGO_STATUS_DIM = 10
 # world, the nuScenes converter, the closed-loop controller and the NeuroNCAP adapter share it.
 WHEELBASE = 2.588  # metres
 BOX_DIM = 11  # x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy, vz
+
+
+class RoutingError(ValueError):
+    """A routing input that breaks docs/ARCHITECTURE.md §1: ``field`` (``top_k`` or
+    ``expert_mask``) and ``reason``; its message is ``"{field} {reason}"``."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field} {reason}")
+        self.field, self.reason = field, reason
+
+
+def check_routing(top_k=None, expert_mask=None) -> None:
+    """The routing rules of docs/ARCHITECTURE.md §1, the one place they are written: K is 1, 2
+    or 3; an expert mask allows some expert and keeps the interaction expert.
+
+    ``top_k``: one K or one per row [B]; ``expert_mask``: [3] or [B, 3] (names in
+    ``EXPERT_NAMES`` order); either may be None (not checked). Array-likes (numpy, lists, CPU
+    tensors). Raises :class:`RoutingError` naming the field, and the row in a batch of more
+    than one. The model, ``interface.validate_batch``, the ``/v1`` schema and
+    ``ModelConfig.validate`` all call it.
+    """
+    import numpy as np
+
+    def where(bad):  # (row, " (row r)") of the first bad row; no row for a single one
+        rows = np.flatnonzero(bad)
+        if not rows.size:
+            return None, ""
+        return int(rows[0]), (f" (row {int(rows[0])})" if bad.size > 1 else "")
+
+    if top_k is not None:
+        k = np.atleast_1d(np.asarray(top_k))
+        row, at = where((k < 1) | (k > 3))
+        if row is not None:
+            got = f" (row {row}: {k[row]})" if at else f" (got {k[row]})"
+            raise RoutingError("top_k", f"must be 1, 2 or 3{got}")
+    if expert_mask is not None:
+        mask = np.asarray(expert_mask, bool).reshape(-1, len(EXPERT_NAMES))
+        row, at = where(~mask.any(1))
+        if row is not None:
+            raise RoutingError("expert_mask", f"allows no expert{at}")
+        row, at = where(~mask[:, INTERACTION])
+        if row is not None:
+            raise RoutingError("expert_mask", f"must keep the interaction expert{at}")
 
 
 @dataclass
@@ -195,8 +244,10 @@ class ModelConfig:
             raise ValueError("planner.k_interaction must not exceed detection.num_anchors")
         if self.planner.k_geometry > self.map.num_anchors:
             raise ValueError("planner.k_geometry must not exceed map.num_anchors")
-        if self.default_top_k not in (1, 2, 3):
-            raise ValueError("default_top_k must be 1, 2 or 3")
+        try:
+            check_routing(top_k=self.default_top_k)
+        except RoutingError as exc:
+            raise ValueError(f"default_top_k {exc.reason}") from None
         if self.backbone.block not in ("basic", "bottleneck"):
             raise ValueError("backbone.block must be 'basic' or 'bottleneck'")
         if self.neck.num_levels < 1 or self.neck.num_levels > 4:
@@ -226,6 +277,9 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        # a config file's "training" key names its training preset (get_train_config)
+        if isinstance(data, dict):
+            data = {k: v for k, v in data.items() if k != TRAINING_KEY}
         return _from_dict(cls, data).validate()
 
     @classmethod
@@ -251,6 +305,55 @@ def _from_dict(cls, data: dict[str, Any]):
         else:
             kwargs[name] = value
     return cls(**kwargs)
+
+
+TRAINING_KEY = "training"
+
+
+@dataclass
+class TrainConfig:
+    """The training schedule of a model preset: AdamW learning rate, epochs of stages 1-3 and
+    lanes (scenes advanced in parallel). ``prismad train`` flags override it; the values a run
+    used are stored in each stage's ``meta.json`` (``train_config``)."""
+
+    name: str = "paper"
+    lr: float = 1e-4
+    epochs: tuple[int, ...] = (24, 24, 5)
+    lanes: int = 8
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        tc = _from_dict(cls, data)
+        if len(tc.epochs) != 3:
+            raise ValueError("TrainConfig.epochs: one value per stage (3)")
+        return tc
+
+
+# (tiny: the schedule the shipped checkpoints' perception was trained with)
+TRAIN_PRESETS = {
+    "paper": TrainConfig(),
+    "tiny": TrainConfig(name="tiny", lr=1e-3, epochs=(3, 1, 1), lanes=32),
+    "xs": TrainConfig(name="xs", lr=1e-3, epochs=(3, 1, 1), lanes=32),
+}
+
+
+def get_train_config(name_or_path: str | Path) -> TrainConfig:
+    """The training preset of a model config: a preset's own by name; for a config .json the
+    preset its ``"training"`` key names, else that of its ``name`` when it is a preset, else
+    ``paper``'s."""
+    key = str(name_or_path)
+    if key not in PRESETS:
+        path = Path(key)
+        if not (path.suffix == ".json" and path.is_file()):
+            raise ValueError(f"unknown config {key!r}: use one of {sorted(PRESETS)} or a config .json file")
+        data = json.loads(path.read_text())
+        key = data.get(TRAINING_KEY, data.get("name") if data.get("name") in TRAIN_PRESETS else "paper")
+        if key not in TRAIN_PRESETS:
+            raise ValueError(f"{path}: training preset {key!r} is not one of {sorted(TRAIN_PRESETS)}")
+    return dataclasses.replace(TRAIN_PRESETS[key])
 
 
 def _paper() -> ModelConfig:

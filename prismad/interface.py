@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from prismad.config import BOX_DIM, EGO_STATUS_DIM, ModelConfig
+from prismad.config import BOX_DIM, EGO_STATUS_DIM, ModelConfig, check_routing
 
 INTERFACE_VERSION = "1.0"
 
@@ -215,14 +215,7 @@ def validate_batch(cfg: ModelConfig, inputs: dict, state: dict) -> int:
         if s.name not in state:
             raise ValueError(f"missing state tensor: {s.name}")
         s.check(state[s.name], batch)
-    top_k = np.asarray(inputs["top_k"])
-    mask = np.asarray(inputs["expert_mask"])
-    if ((top_k < 1) | (top_k > 3)).any():
-        raise ValueError("top_k must be 1, 2 or 3")
-    if (~mask.any(1)).any():
-        raise ValueError("expert_mask allows no expert")
-    if (~mask[:, 0]).any():
-        raise ValueError("expert_mask must keep the interaction expert")
+    check_routing(inputs["top_k"], inputs["expert_mask"])
     command = np.asarray(inputs["command"])
     if ((command < 0) | (command > 2)).any():
         raise ValueError("command must be 0 (right), 1 (left) or 2 (straight)")

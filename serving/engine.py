@@ -65,6 +65,7 @@ import numpy as np
 
 from prismad.interface import Planner, input_specs, validate_batch
 from serving import limits
+from serving.config import ServingConfig
 from serving.errors import (ClientGone, DeadlineExceeded, InvalidFrame, Overloaded, ServingError,
                             StaleFrame, TooManySequences, UnprocessableResult)
 from serving.state_store import (LEASE_MARGIN_S, MemorySequenceStore, SequenceConflict,
@@ -173,17 +174,24 @@ class _NullMetrics:
     def bind_engine(self, engine): pass
 
 
+def _serving_default(name: str):
+    """The default of ``prismad serve``'s option ``name`` (serving.config: one source)."""
+    return ServingConfig.__dataclass_fields__[name].default
+
+
 @dataclass
 class EngineOptions:
-    max_batch_size: int = 8
-    max_queue_delay_ms: float = 5.0
-    max_queue_size: int = 64
-    request_timeout_s: float = 30.0
-    sequence_idle_timeout_s: float = 60.0
-    sequence_max_gap_s: float = 5.0
-    max_sequences_per_key: int = 1024
+    """The engine's share of :class:`serving.config.ServingConfig`, with its defaults."""
+
+    max_batch_size: int = _serving_default("max_batch_size")
+    max_queue_delay_ms: float = _serving_default("max_queue_delay_ms")
+    max_queue_size: int = _serving_default("max_queue_size")
+    request_timeout_s: float = _serving_default("request_timeout_s")
+    sequence_idle_timeout_s: float = _serving_default("sequence_idle_timeout_s")
+    sequence_max_gap_s: float = _serving_default("sequence_max_gap_s")
+    max_sequences_per_key: int = _serving_default("max_sequences_per_key")
     # longest a batch waits, from its first frame's queueing, for frames it sees decoding
-    max_decode_wait_ms: float = 100.0
+    max_decode_wait_ms: float = _serving_default("max_decode_wait_ms")
 
     @classmethod
     def from_config(cls, cfg) -> "EngineOptions":

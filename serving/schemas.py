@@ -6,7 +6,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
 
-from prismad.config import CAMERA_NAMES, COMMANDS, EGO_STATUS_DIM, EXPERT_NAMES
+from prismad.config import (CAMERA_NAMES, COMMANDS, EGO_STATUS_DIM, EXPERT_NAMES, RoutingError,
+                            check_routing)
 from serving import limits
 
 CameraName = Literal[CAMERA_NAMES]  # type: ignore[valid-type]
@@ -30,6 +31,14 @@ class CameraCalibration(BaseModel):
     camera2ego: Matrix4 = Field(description="camera (x right, y down, z forward) -> ego")
 
 
+def _routing(**inputs) -> None:
+    """prismad.config.check_routing, its reason as the field's error (pydantic names the field)."""
+    try:
+        check_routing(**inputs)
+    except RoutingError as exc:
+        raise ValueError(exc.reason) from None
+
+
 class FrameMeta(BaseModel):
     """Everything about a frame except its pixels."""
 
@@ -50,9 +59,11 @@ class FrameMeta(BaseModel):
                           "velocity (3) m/s within ±150, steering (1) rad within ±20")
     calibration: dict[CameraName, CameraCalibration] | None = Field(
         None, description="per camera; a camera left out uses the model's rig")
-    top_k: int | None = Field(None, ge=1, le=3, description="experts per head (default: model's)")
-    experts: list[ExpertName] | None = Field(
-        None, min_length=1, description="experts allowed; must include interaction")
+    # (the routing rules are checked by prismad.config.check_routing; the schema states them)
+    top_k: Annotated[int, Field(json_schema_extra={"minimum": 1, "maximum": 3})] | None = Field(
+        None, description="experts per head (default: model's)")
+    experts: Annotated[list[ExpertName], Field(json_schema_extra={"minItems": 1})] | None = Field(
+        None, description="experts allowed; must include interaction")
     include: list[Extra] = Field(default_factory=list, description="extras to return")
     timeout_ms: int | None = Field(None, gt=0, le=limits.TIMEOUT_MS_MAX,
                                    description="deadline from arrival (capped at the server's)")
@@ -80,11 +91,18 @@ class FrameMeta(BaseModel):
             raise ValueError(problem)
         return v
 
+    @field_validator("top_k")
+    @classmethod
+    def _top_k(cls, v):
+        if v is not None:
+            _routing(top_k=v)
+        return v
+
     @field_validator("experts")
     @classmethod
     def _experts(cls, v):
-        if v is not None and "interaction" not in v:
-            raise ValueError("must include 'interaction' (the interaction expert is always active)")
+        if v is not None:
+            _routing(expert_mask=[name in v for name in EXPERT_NAMES])
         return v
 
     @model_validator(mode="after")

@@ -437,3 +437,10 @@ def test_frames_of_a_sequence_in_the_batch_are_not_waited_for(planner, xs_cfg):
     finally:
         engine.stop()
     assert res.queue_ms < 300 and rec.batch_sizes == [1, 1] and second.state_valid
+
+
+def test_engine_options_take_their_defaults_from_the_serving_config():
+    from serving.config import ServingConfig
+
+    assert EngineOptions() == EngineOptions.from_config(ServingConfig())
+    assert EngineOptions.from_config(ServingConfig(max_batch_size=3)).max_batch_size == 3

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from prismad.config import EGO_STATUS_DIM, ModelConfig
+from prismad.config import EGO_STATUS_DIM, ModelConfig, check_routing
 from prismad.model.layers import Attention, mlp
 
 INTERACTION, GEOMETRY, INTENT = 0, 1, 2
@@ -44,23 +44,15 @@ class Router(nn.Module):
 
 
 def check_routing_inputs(top_k: torch.Tensor, expert_mask: torch.Tensor) -> None:
-    """Raise ``ValueError`` for the rules of docs/ARCHITECTURE.md §1 (not traced into exports)."""
+    """Raise ``ValueError`` for the rules of docs/ARCHITECTURE.md §1: the shapes here, the
+    values by :func:`prismad.config.check_routing` (not traced into exports)."""
     if top_k.dim() != 1 or expert_mask.dim() != 2 or expert_mask.shape[1] != 3:
         raise ValueError("top_k must be [B] and expert_mask [B, 3]")
     if top_k.shape[0] != expert_mask.shape[0]:
         raise ValueError("top_k and expert_mask must have the same batch size")
     if top_k.device.type == "meta" or expert_mask.device.type == "meta":
         return  # shapes only: meta tensors have no values (the meta-device tests)
-    bad_k = (top_k < 1) | (top_k > 3)
-    if bool(bad_k.any()):
-        row = int(bad_k.nonzero()[0, 0])
-        raise ValueError(f"top_k must be 1, 2 or 3 (row {row}: {int(top_k[row])})")
-    if bool((~expert_mask.any(1)).any()):
-        row = int((~expert_mask.any(1)).nonzero()[0, 0])
-        raise ValueError(f"expert_mask allows no expert (row {row})")
-    if bool((~expert_mask[:, INTERACTION]).any()):
-        row = int((~expert_mask[:, INTERACTION]).nonzero()[0, 0])
-        raise ValueError(f"expert_mask must keep the interaction expert (row {row})")
+    check_routing(top_k.detach().cpu().numpy(), expert_mask.detach().cpu().numpy())
 
 
 def top_k_active(logits: torch.Tensor, top_k: torch.Tensor, expert_mask: torch.Tensor) -> torch.Tensor:
