@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from prismad.config import get_config
+from prismad.config import TRAIN_PRESETS, get_config, get_train_config
 from prismad.data.dataset import WorldDataset
 from prismad.model.prismad import PrismAD
 from prismad.sequences import collate, lane_schedule
@@ -91,8 +91,13 @@ def test_resume_gives_the_same_steps_as_an_uninterrupted_run(xs_train_set, tmp_p
 
 def test_stage_chain_and_stage3_freezes(xs_train_set, tmp_path):
     cfg = get_config("xs")
-    t1 = Trainer(cfg, xs_train_set, tmp_path, StageConfig(stage=1, epochs=1, lanes=2, max_steps=2), progress=False)
+    t1 = Trainer(cfg, xs_train_set, tmp_path, StageConfig(stage=1, epochs=1, lanes=2, max_steps=2), progress=False,
+                 train_config=get_train_config("xs"))
     t1.fit()
+    import json
+
+    assert json.loads((tmp_path / "stage1" / "meta.json").read_text())["train_config"] == {
+        "name": "xs", "lr": 1e-3, "epochs": [3, 1, 1], "lanes": 32}
     t2 = Trainer(cfg, xs_train_set, tmp_path, StageConfig(stage=2, epochs=1, lanes=2, max_steps=2),
                  init_from=tmp_path / "stage1", progress=False)
     for e in t2.model.experts:  # stage 2 starts from the base planner
@@ -107,6 +112,32 @@ def test_stage_chain_and_stage3_freezes(xs_train_set, tmp_path):
     assert changed and all(k.startswith("router.") for k in changed), sorted(changed)[:5]
     with pytest.raises(ValueError, match="previous stage"):
         Trainer(cfg, xs_train_set, tmp_path, StageConfig(stage=2), progress=False)
+
+
+def test_a_config_file_names_its_training_preset(tmp_path):
+    import argparse
+
+    from prismad.commands import train as train_cmd
+
+    tiny = TRAIN_PRESETS["tiny"]
+    assert (tiny.lr, tiny.epochs, tiny.lanes) == (1e-3, (3, 1, 1), 32)
+    # the paper-protocol and diffusion variants of tiny train on tiny's schedule, not the paper's
+    for name in ("tiny_no_ego_status.json", "tiny_diffusion.json"):
+        tc = get_train_config(ROOT / "configs" / name)
+        assert (tc.name, tc.lr, tc.epochs, tc.lanes) == ("tiny", tiny.lr, tiny.epochs, tiny.lanes), name
+    assert get_train_config("paper").lr == 1e-4
+    assert get_train_config(ROOT / "configs" / "paper_diffusion.json").lr == 1e-4
+    # a config saved from a preset (a checkpoint's config.json) keeps that preset's schedule
+    saved = tmp_path / "config.json"
+    saved.write_text(get_config("xs").to_json())
+    assert get_train_config(saved).name == "xs"
+    # `prismad train`: the preset unless a flag says otherwise
+    parser = argparse.ArgumentParser()
+    train_cmd.register(parser.add_subparsers())
+    base = ["train", "--config", str(ROOT / "configs" / "tiny_no_ego_status.json"), "--out", str(tmp_path)]
+    assert train_cmd.train_config(parser.parse_args(base)) == tiny
+    tc = train_cmd.train_config(parser.parse_args(base + ["--lr", "5e-4", "--epochs", "2", "--lanes", "4"]))
+    assert (tc.name, tc.lr, tc.epochs, tc.lanes) == ("tiny", 5e-4, (2, 2, 2), 4)
 
 
 def test_torchrun_two_processes(tmp_path):

@@ -8,11 +8,8 @@ from pathlib import Path
 
 import torch
 
-from prismad.config import get_config
+from prismad.config import get_config, get_train_config
 from prismad.devices import add_device_arguments
-
-# The tiny preset's schedule (the values the shipped checkpoint was trained with).
-TINY_DEFAULTS = {"lr": 1e-3, "epochs": (3, 1, 1), "lanes": 32}
 
 
 def compute_anchors(model, dataset) -> dict:
@@ -84,7 +81,7 @@ def check_same_perception(cfg, init_cfg, init) -> None:
                         "(only the plan decoder and use_ego_status may change on a trained perception)")
 
 
-def _head_trainer(args, cfg, train_set, out, sc, init):
+def _head_trainer(args, cfg, train_set, out, sc, init, tc):
     """A trainer over cached perception outputs, with validation on cached val perception."""
     from prismad.checkpoint import load_state_dict, read_config
     from prismad.errors import UserError
@@ -100,11 +97,33 @@ def _head_trainer(args, cfg, train_set, out, sc, init):
         # planner's weights that fit are continued
         check_same_perception(cfg, init_cfg, init)
     trainer = HeadTrainer(cfg, train_set, out, sc, init_from=init, batch_size=args.batch_size,
-                          device=getattr(args, "device_resolved", None), precision=args.precision)
+                          device=getattr(args, "device_resolved", None), precision=args.precision,
+                          train_config=tc)
     if args.val_scenes:
         val_set = open_split(args.data, "val", cfg, args.val_scenes)
         trainer.val_fn = head_val_callback(trainer.model, val_set)
     return trainer
+
+
+def train_config(args):
+    """The training preset ``--config`` names (:func:`prismad.config.get_train_config`) with the
+    explicit ``--lr`` / ``--epochs`` / ``--lanes`` over it."""
+    import dataclasses
+
+    from prismad.errors import UserError
+
+    try:
+        tc = get_train_config(args.config)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    changes = {}
+    if args.lr is not None:
+        changes["lr"] = args.lr
+    if args.epochs is not None:
+        changes["epochs"] = (args.epochs,) * 3
+    if args.lanes:
+        changes["lanes"] = args.lanes
+    return dataclasses.replace(tc, **changes)
 
 
 def _run(args) -> int:
@@ -127,19 +146,18 @@ def _run(args) -> int:
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     if args.freeze_perception and stages[0] == 1 and not args.init:
         raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
-    defaults = TINY_DEFAULTS if cfg.name in ("tiny", "xs") else {"lr": 1e-4, "epochs": (24, 24, 5)}
-    lr = args.lr if args.lr is not None else defaults["lr"]
-    lanes = args.lanes or defaults.get("lanes", 8)
+    tc = train_config(args)
+    lr, lanes = tc.lr, tc.lanes
     distributed = init_distributed(device)  # NCCL on CUDA, gloo on the CPU
     out = Path(args.out)
     train_set = open_split(args.data, "train", cfg, args.num_scenes)
     # (with --freeze-perception, validation runs on cached val perception instead: _head_trainer)
     val_fn = val_callback(args.data, cfg, args.val_scenes) if args.val_scenes and not args.freeze_perception else None
     init = Path(args.init) if args.init else None
-    report = {"config": cfg.name, "data": args.data, "lr": lr, "weight_decay": args.weight_decay,
-              "lanes": lanes, "seed": args.seed, "stages": []}
+    report = {"config": cfg.name, "train_config": tc.to_dict(), "data": args.data, "lr": lr,
+              "weight_decay": args.weight_decay, "lanes": lanes, "seed": args.seed, "stages": []}
     for stage in stages:
-        epochs = args.epochs if args.epochs is not None else defaults["epochs"][stage - 1]
+        epochs = tc.epochs[stage - 1]
         sc = StageConfig(stage=stage, epochs=epochs, lanes=lanes, lr=lr, weight_decay=args.weight_decay,
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
@@ -150,12 +168,12 @@ def _run(args) -> int:
         if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():
             raise UserError(f"stage {stage} needs a stage-{max(stage - 1, 1)} checkpoint: {init} not found")
         if args.freeze_perception:
-            trainer = _head_trainer(args, cfg, train_set, out, sc, init)
+            trainer = _head_trainer(args, cfg, train_set, out, sc, init, tc)
         else:
             # stage 1 from --init: the weights that fit this config (e.g. another config's
             # perception, without its ego-status layers), and that checkpoint's anchors
             trainer = Trainer(cfg, train_set, out, sc, init_from=init, val_fn=val_fn, device=device,
-                              precision=args.precision)
+                              precision=args.precision, train_config=tc)
         resumed = args.resume and trainer.try_resume()
         if stage == 1 and not resumed and init is None:
             report["anchors"] = compute_anchors(trainer.model, train_set)
@@ -190,9 +208,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--init", help="checkpoint to start a stage from (default: OUT/stage{N-1}; stage 1: "
                    "fresh, with k-means anchors, or the weights of --init that fit the config)")
-    p.add_argument("--epochs", type=int, help="epochs per stage (default: the config's schedule)")
-    p.add_argument("--lanes", type=int, help="batch size: scenes advanced in parallel (tiny: 32, else 8)")
-    p.add_argument("--lr", type=float, help="AdamW learning rate (paper 1e-4; tiny default 1e-3)")
+    p.add_argument("--epochs", type=int, help="epochs per stage (default: the config's training preset)")
+    p.add_argument("--lanes", type=int, help="batch size: scenes advanced in parallel (default: the config's training preset; tiny 32, paper 8)")
+    p.add_argument("--lr", type=float, help="AdamW learning rate (default: the config's training preset; paper 1e-4, tiny 1e-3)")
     p.add_argument("--weight-decay", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-top-k", type=int, default=2, choices=(1, 2, 3), help="stage-3 top-K")
