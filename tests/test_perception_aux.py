@@ -136,3 +136,58 @@ def test_dense_head_shapes():
     head = DenseAuxHead(cfg)
     heat, depth = head(torch.randn(2, cfg.num_cameras, cfg.neck.out_channels, 4, 8))
     assert heat.shape == (2, cfg.num_cameras, cfg.num_det_classes, 4, 8) and depth.shape == (2, cfg.num_cameras, 4, 8)
+
+
+def test_stage1_from_init_continues_the_saved_dense_head(tmp_path):
+    """A stage-1 run started from a stage-1 checkpoint (a longer perception schedule) takes
+    the dense head saved beside it, not a random one; without a train_state.pt it starts
+    fresh."""
+    from prismad.data.dataset import WorldDataset
+    from prismad.train.trainer import StageConfig, Trainer
+
+    cfg = get_config("xs")
+    data = WorldDataset("train", 1, cfg.image_height, cfg.image_width, keep_scenes=1)
+    sc = StageConfig(stage=1, epochs=1, lanes=1, max_steps=2, warmup_steps=1)
+    first = Trainer(cfg, data, tmp_path / "a", sc, progress=False)
+    first.fit()
+    saved = {k: v.clone() for k, v in first.dense_head.state_dict().items()}
+    fresh = {k: v.clone() for k, v in Trainer(cfg, data, tmp_path / "b", sc, progress=False).dense_head.state_dict().items()}
+    assert any(not torch.equal(saved[k], fresh[k]) for k in saved)  # training moved the head
+    cont = Trainer(cfg, data, tmp_path / "c", sc, init_from=tmp_path / "a" / "stage1", progress=False)
+    for k, v in cont.dense_head.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+    (tmp_path / "a" / "stage1" / "train_state.pt").unlink()
+    bare = Trainer(cfg, data, tmp_path / "d", sc, init_from=tmp_path / "a" / "stage1", progress=False)
+    assert any(not torch.equal(v, saved[k]) for k, v in bare.dense_head.state_dict().items())
+    assert cont.dense_warmup_until == 0 and bare.dense_warmup_until == sc.dense_warmup_steps
+
+
+def test_a_fresh_dense_head_warms_up_without_reaching_the_backbone():
+    """During the warm-up of a fresh dense head (detached features) its loss trains the head and
+    leaves every backbone gradient at zero; after it, the same loss reaches the backbone."""
+    from prismad.data.dataset import WorldDataset
+    from prismad.sequences import collate, model_inputs
+    from prismad.train.losses import weighted_total
+    from prismad.train.trainer import stage_losses
+
+    cfg = get_config("xs")
+    torch.manual_seed(0)
+    model = PrismAD(cfg, with_base_planner=True)
+    model.set_stage(1)
+    head = DenseAuxHead(cfg)
+    data = WorldDataset("train", 1, cfg.image_height, cfg.image_width, keep_scenes=1)
+    batch = collate([data[3]])
+    inputs = model_inputs(batch, 3)
+    grads = {}
+    for detached in (True, False):
+        model.zero_grad(set_to_none=True)
+        head.zero_grad(set_to_none=True)
+        out, _, aux = model(inputs, model.initial_state(1))
+        terms = stage_losses(model, out, aux, batch, 1, head, inputs, dense_detached=detached)
+        dense = {k: v for k, v in terms.items() if k.startswith("aux_")}
+        assert dense, sorted(terms)
+        weighted_total(dense).backward()
+        back = [p.grad for p in model.encoder.parameters()]
+        grads[detached] = sum(float(g.abs().sum()) for g in back if g is not None)
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters() if p.requires_grad)
+    assert grads[True] == 0.0 and grads[False] > 0.0

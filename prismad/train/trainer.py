@@ -65,6 +65,9 @@ class StageConfig:
     max_steps: int | None = None  # stop early (tests, smoke runs)
     freeze_perception: bool = False  # stages 1-2: train the planner(s) alone (HeadTrainer)
     perception_aux: bool = True  # stages 1-2 with perception: query denoising + dense image supervision
+    # a dense head that starts fresh on a trained perception (--init without its train state)
+    # learns this many steps on detached features before its gradient reaches the backbone
+    dense_warmup_steps: int = 300
 
 
 def _dist_info() -> tuple[int, int]:
@@ -95,10 +98,12 @@ def local_device(device=None) -> torch.device:
 
 
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
-                 inputs: dict | None = None, denoise: bool = False, generator=None) -> dict:
+                 inputs: dict | None = None, denoise: bool = False, generator=None,
+                 dense_detached: bool = False) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
-    image features from projected box centres (prismad/train/perception_aux.py)."""
+    image features from projected box centres (prismad/train/perception_aux.py), on detached
+    features with ``dense_detached`` (the head learns, the backbone gets none of its gradient)."""
     terms = {}
     det_labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
     if stage in (1, 2):
@@ -106,7 +111,8 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
-            terms.update(perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator))
+            terms.update(perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
+                                              dense_detached))
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels)
@@ -115,7 +121,8 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
     return terms
 
 
-def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator) -> dict:
+def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
+                         dense_detached: bool = False) -> dict:
     cfg = model.cfg
     feats, ego2img = aux["feats"], inputs["ego2img"]
     image_wh = (cfg.image_width, cfg.image_height)
@@ -128,7 +135,7 @@ def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, deno
         layers = model.map_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
         terms.update(line_denoising_loss(layers, gidx, pos, batch["gt_map_polylines"], batch["gt_map_labels"]))
     if dense_head is not None:
-        heat, depth = dense_head(feats[0])
+        heat, depth = dense_head(feats[0].detach() if dense_detached else feats[0])
         targets = dense_aux_targets(batch["gt_boxes"], det_labels, ego2img, heat.shape[-2:], image_wh,
                                     cfg.num_det_classes)
         terms.update(dense_aux_loss(heat, depth, *targets))
@@ -167,10 +174,11 @@ class Trainer:
 
     def __init__(self, model_cfg: ModelConfig, train_set, out_dir: str | Path, sc: StageConfig,
                  init_from: str | Path | None = None, val_fn=None, progress: bool = True,
-                 device=None, precision: str = "fp32"):
+                 device=None, precision: str = "fp32", train_config=None):
         from prismad.devices import autocast
 
         self.sc = sc
+        self.train_config = train_config  # the run's TrainConfig (prismad.config), for meta.json
         self.data = train_set
         self.out = Path(out_dir) / f"stage{sc.stage}"
         self.rank, self.world = _dist_info()
@@ -192,11 +200,16 @@ class Trainer:
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         # training-only perception supervision: its head is saved with the optimiser state
         self.dense_head = None
+        self.dense_warmup_until = 0  # steps of a fresh dense head on detached features
         # (on the device: the denoising queries are drawn there)
         gen_device = self.device if self.device.type != "meta" else "cpu"
         self.aux_gen = torch.Generator(device=gen_device).manual_seed(sc.seed + 1)
         if sc.stage in (1, 2) and sc.perception_aux and not sc.freeze_perception:
             self.dense_head = DenseAuxHead(model_cfg).to(self.device)
+            if init_from is not None:  # continuing a perception: its dense head continues too
+                if not _load_dense_head(self.dense_head, init_from):
+                    # none saved (a shipped checkpoint): the fresh head warms up first
+                    self.dense_warmup_until = sc.dense_warmup_steps
             self.params += list(self.dense_head.parameters())
         self.optimizer = torch.optim.AdamW(self.params, lr=sc.lr, weight_decay=sc.weight_decay)
         self.ddp = None
@@ -239,6 +252,8 @@ class Trainer:
             return
         meta = {"stage": self.sc.stage, "step": self.step, "epoch": self.epoch,
                 "stage_config": asdict(self.sc), "history": self.history[-50:]}
+        if self.train_config is not None:
+            meta["train_config"] = self.train_config.to_dict()
         save_checkpoint(self.model, self.out, meta=meta)
         state = {
             "optimizer": self.optimizer.state_dict(),
@@ -306,7 +321,8 @@ class Trainer:
         with autocast(dev, self.precision):
             out, new_state, aux = fwd(inputs, state)
             terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
-                                 denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen)
+                                 denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
+                                 dense_detached=self.step < self.dense_warmup_until)
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
@@ -361,6 +377,24 @@ class Trainer:
         self.save()
         return {"stage": sc.stage, "steps": self.step, "seconds": round(time.time() - t0, 1),
                 "final": {k: round(v, 5) for k, v in running.items()}}
+
+
+def _load_dense_head(head, init_from) -> bool:
+    """Load the training-only dense head saved beside ``init_from`` (its train_state.pt), when
+    it is there and fits; True when it was loaded. A random head's gradient would otherwise
+    disturb the trained backbone it continues (measured: a restart without it lost all of the
+    last epochs' gain in the first 600 steps), so without one the trainer warms the fresh head
+    up on detached features first (``StageConfig.dense_warmup_steps``)."""
+    path = Path(init_from)
+    state_file = (path if path.is_dir() else path.parent) / TRAIN_STATE
+    if not state_file.is_file():
+        return False
+    sd = torch.load(state_file, map_location="cpu", weights_only=False).get("dense_head")
+    own = head.state_dict()
+    if sd and all(k in sd and sd[k].shape == v.shape for k, v in own.items()):
+        head.load_state_dict(sd)
+        return True
+    return False
 
 
 def _load_partial(path, model) -> dict:
