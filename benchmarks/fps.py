@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import (FrameSource, Stream, exported_model, gemm_peak,
+from benchmarks.common import (FrameSource, Stream, exported_model, gemm_peak, timed_step,
                                latency_summary, machine_info, resolve_checkpoint)
 from prismad.devices import available_cpus
 
@@ -158,17 +158,7 @@ class _HeadStream:
     def step(self, record: bool = True, sync=None) -> float:
         inputs = dict(self.cache[self.step_no % len(self.cache)])
         inputs["top_k"] = np.full(self.batch, self.top_k, np.int64)
-        t0 = time.perf_counter()
-        out = self.runner.run(inputs)
-        if sync is not None:
-            sync()
-        dt = time.perf_counter() - t0
-        self.step_no += 1
-        if record:
-            self.times.append(dt)
-            self.executed.append(int(sum(self.runner.expert_rows)))
-            self.active.append(int(np.asarray(out["expert_active"]).sum()))
-        return dt
+        return timed_step(self, lambda: self.runner.run(inputs), self.runner, record, sync)
 
 
 def _interleave(streams: dict, iters: int, warmup: int, block: int, sync, log, label: str,
@@ -272,13 +262,18 @@ def variant_speedup(rows: list[dict]) -> list[dict]:
 
 def _bootstrap_efficiency(ms1, ms3, flop_saving: float, n: int = 2000, seed: int = 0):
     """5th and 95th percentiles of the efficiency over bootstrap resamples of both rows' calls
-    (median per resample, as the point estimate)."""
-    rng = np.random.default_rng(seed)
-    a, b = np.asarray(ms1, np.float64), np.asarray(ms3, np.float64)
-    m1 = np.median(a[rng.integers(0, len(a), (n, len(a)))], axis=1)
-    m3 = np.median(b[rng.integers(0, len(b), (n, len(b)))], axis=1)
-    eff = ((m3 - m1) / m3) / flop_saving
-    return float(np.percentile(eff, 5)), float(np.percentile(eff, 95))
+    (``scipy.stats.bootstrap``, percentile method, the rows resampled independently; median per
+    resample, as the point estimate)."""
+    from scipy.stats import bootstrap
+
+    def efficiency(a, b, axis=-1):
+        m1, m3 = np.median(a, axis=axis), np.median(b, axis=axis)
+        return ((m3 - m1) / m3) / flop_saving
+
+    ci = bootstrap((np.asarray(ms1, np.float64), np.asarray(ms3, np.float64)), efficiency,
+                   n_resamples=n, vectorized=True, confidence_level=0.90, method="percentile",
+                   random_state=np.random.default_rng(seed)).confidence_interval
+    return float(ci.low), float(ci.high)
 
 
 def sparse_efficiency(rows: list[dict]) -> list[dict]:

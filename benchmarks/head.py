@@ -131,50 +131,37 @@ def example_head_inputs(model, batch: int = 3) -> dict:
 
 
 def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
-    """The planning head to ONNX (dynamic batch; sparse or dense experts)."""
-    import warnings
-
+    """The planning head to ONNX (dynamic batch; sparse or dense experts), through the export
+    package's :func:`export.onnx_export.trace_onnx`; a graph is kept only if it runs and agrees
+    with PyTorch (:func:`_check_head_graph`), else the next exporter is tried."""
     import onnx
 
-    from export.onnx_export import GATED_EXPERTS, _exporting, label_expert_gates
+    from export.onnx_export import GATED_EXPERTS, label_expert_gates, trace_onnx
 
     example = example_head_inputs(model)
     args = tuple(torch.from_numpy(example[k]) for k in HEAD_INPUTS)
-    errors = []
     t0 = time.perf_counter()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    for kind in ("dynamo", "legacy"):
-        head = PlanningHead(model, execution).eval()
-        try:
-            with _exporting(model, cond_experts=kind == "dynamo"), torch.no_grad(), \
-                    warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                if kind == "dynamo":
-                    b = torch.export.Dim("B", min=1, max=1 << 16)
-                    program = torch.onnx.export(
-                        head, args, dynamo=True, dynamic_shapes=tuple({0: b} for _ in args),
-                        input_names=list(HEAD_INPUTS), output_names=list(HEAD_OUTPUTS),
-                        opset_version=opset, optimize=True, verbose=False)
-                    proto = program.model_proto
-                    gates = label_expert_gates(proto.graph)  # geometry and intent (sparse)
-                    if execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
-                        raise RuntimeError(f"If nodes for experts {sorted(gates)}, expected {list(GATED_EXPERTS)}")
-                    onnx.save(proto, str(tmp))
-                else:
-                    axes = {n: {0: "B"} for n in list(HEAD_INPUTS) + list(HEAD_OUTPUTS[:-1])}
-                    torch.onnx.export(head, args, str(tmp), dynamo=False,
-                                      input_names=list(HEAD_INPUTS),
-                                      output_names=list(HEAD_OUTPUTS), dynamic_axes=axes,
-                                      opset_version=opset, do_constant_folding=True)
-            check = _check_head_graph(tmp, model, execution)
-            tmp.replace(out)
-            return {"path": str(out), "exporter": kind, "export_s": round(time.perf_counter() - t0, 1),
-                    "fallback_errors": errors, **check}
-        except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
-            errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
-    raise RuntimeError("planning-head ONNX export failed: " + " | ".join(errors))
+    checked = {}
+
+    def check(proto, kind):
+        if kind == "dynamo":
+            gates = label_expert_gates(proto.graph)  # geometry and intent (sparse)
+            if execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
+                raise RuntimeError(f"If nodes for experts {sorted(gates)}, expected {list(GATED_EXPERTS)}")
+        onnx.save(proto, str(tmp))
+        checked.update(_check_head_graph(tmp, model, execution))
+
+    try:
+        _, kind, errors = trace_onnx(lambda kind: PlanningHead(model, execution).eval(), model, args,
+                                     HEAD_INPUTS, HEAD_OUTPUTS, opset, check=check)
+    except RuntimeError as exc:
+        raise RuntimeError(f"planning-head {exc}") from None
+    tmp.replace(out)
+    return {"path": str(out), "exporter": kind, "export_s": round(time.perf_counter() - t0, 1),
+            "fallback_errors": errors, **checked}
 
 
 def _check_head_graph(path: Path, model, execution: str) -> dict:

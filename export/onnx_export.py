@@ -65,65 +65,48 @@ from prismad.interface import (INTERFACE_VERSION, input_names, input_specs, inte
 
 EXTRA_OUTPUTS = ("expert_rows",)
 META_PREFIX = "prismad."
-# ModelProto field numbers (onnx.proto): metadata_props is excluded from the graph hash.
-_METADATA_FIELD = 14
 DEFAULT_OPSET = 20
 
 
-# -- hashing the file without the onnx package (ONNX Runtime hosts need only this module) ------
-def _varint(buf, pos: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if pos >= len(buf):
-            raise ValueError("truncated")
-        b = buf[pos]
-        pos += 1
-        result |= (b & 0x7F) << shift
-        if not b & 0x80:
-            return result, pos
-        shift += 7
-        if shift > 63:
-            raise ValueError("bad varint")
+# -- hashing and reading the file (the onnx package parses it) ----------------------------------
+def _parse_model(data: bytes | memoryview):
+    """The ModelProto of a serialised file (external data not loaded); ``ValueError`` when the
+    bytes are not one (a truncated or damaged file)."""
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    try:
+        return onnx.load_model_from_string(data if isinstance(data, bytes) else bytes(data))
+    except DecodeError as exc:
+        raise ValueError(f"not an ONNX ModelProto: {exc}") from None
 
 
-def _top_level_fields(buf):
-    """Yield (field number, start, end, payload start) of each top-level field of a protobuf."""
-    pos, n = 0, len(buf)
-    while pos < n:
-        start = pos
-        key, pos = _varint(buf, pos)
-        field, wire = key >> 3, key & 7
-        if wire == 0:
-            _, pos = _varint(buf, pos)
-            payload = pos
-        elif wire == 2:
-            length, pos = _varint(buf, pos)
-            payload = pos
-            pos += length
-        elif wire == 1:
-            payload, pos = pos, pos + 8
-        elif wire == 5:
-            payload, pos = pos, pos + 4
-        else:
-            raise ValueError(f"unsupported wire type {wire}")
-        if pos > n or field == 0:
-            raise ValueError("truncated")
-        yield field, start, pos, payload
+def _proto_digest(proto) -> str:
+    """sha256 of ``proto`` serialised without its ``metadata_props`` (``proto`` is left as it was)."""
+    saved = [(p.key, p.value) for p in proto.metadata_props]
+    del proto.metadata_props[:]
+    try:
+        return hashlib.sha256(proto.SerializeToString()).hexdigest()
+    finally:
+        for key, value in saved:
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+
+
+def read_model(data: bytes | memoryview) -> tuple[dict[str, str], str]:
+    """(``metadata_props`` as a dict, :func:`graph_digest`) of a serialised ModelProto, parsed
+    once; ``ValueError`` on a truncated or damaged file."""
+    proto = _parse_model(data)
+    return {p.key: p.value for p in proto.metadata_props}, _proto_digest(proto)
 
 
 def graph_digest(data: bytes | memoryview) -> str:
-    """sha256 over every top-level field of a serialised ModelProto except ``metadata_props``.
+    """sha256 of a serialised ModelProto without its ``metadata_props``.
 
     Covers the graph (every node and initializer), opsets, functions and IR version; the
-    metadata (which stores this digest) is left out. One pass over the bytes, no parsing of
-    the graph itself, no onnx package needed. Raises ``ValueError`` on a truncated file.
+    metadata (which stores this digest) is left out. Raises ``ValueError`` on a truncated file.
     """
-    buf = memoryview(data)
-    h = hashlib.sha256()
-    for field, start, end, _ in _top_level_fields(buf):
-        if field != _METADATA_FIELD:
-            h.update(buf[start:end])
-    return h.hexdigest()
+    return read_model(data)[1]
 
 
 _DIGEST_KEYS = ("graph_sha256", "metadata_sha256")
@@ -151,7 +134,7 @@ def seal(proto, meta: dict[str, str]) -> tuple[bytes, str]:
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = META_PREFIX + k, v
-    digest = graph_digest(proto.SerializeToString())
+    digest = _proto_digest(proto)
     for key, value in (("graph_sha256", digest),
                        ("metadata_sha256", metadata_digest(
                            {META_PREFIX + k: v for k, v in meta.items()}, digest))):
@@ -164,17 +147,8 @@ def seal(proto, meta: dict[str, str]) -> tuple[bytes, str]:
 
 
 def read_metadata(data: bytes | memoryview) -> dict[str, str]:
-    """``metadata_props`` of a serialised ModelProto, read straight from its bytes."""
-    buf = memoryview(data)
-    meta = {}
-    for field, _, end, payload in _top_level_fields(buf):
-        if field != _METADATA_FIELD:
-            continue
-        entry = {}
-        for f, _, e, p in _top_level_fields(buf[payload:end]):
-            entry[f] = bytes(buf[payload + p: payload + e]).decode("utf-8")
-        meta[entry.get(1, "")] = entry.get(2, "")
-    return meta
+    """``metadata_props`` of a serialised ModelProto."""
+    return read_model(data)[0]
 
 
 def state_dict_sha256(model) -> str:
@@ -190,7 +164,7 @@ def state_dict_sha256(model) -> str:
 def input_conventions(cfg: ModelConfig) -> dict:
     return {
         "images": f"RGB uint8 0..255 [B, {cfg.num_cameras}, {cfg.image_height}, {cfg.image_width}, 3], "
-                  "scaled to the input width and cropped from the top (prismad.data.preprocess); "
+                  "scaled to the input width and cropped from the top (prismad.preprocess); "
                   "normalised (ImageNet mean/std) inside the graph",
         "camera_order": list(CAMERA_NAMES),
         "commands": {str(i): c for i, c in enumerate(COMMANDS)},
@@ -250,8 +224,8 @@ def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
             ex[s.name] = torch.randint(0, 256, shape, dtype=torch.uint8, generator=g)
         elif s.dtype == "float32":
             ex[s.name] = torch.randn(shape, generator=g) * 0.1
-    from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import ego2img_from_calib
+    from prismad.camera import default_rig, native_hw
+    from prismad.preprocess import ego2img_from_calib
 
     ks, cam2ego = default_rig()
     rig = ego2img_from_calib(ks, cam2ego, native_hw(), (cfg.image_height, cfg.image_width))
@@ -284,49 +258,75 @@ def _exporting(model, cond_experts: bool = False):
         model.train(saved[2])
 
 
-def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):
-    """Trace with the dynamo exporter (or the legacy TorchScript one); return (ModelProto, name)."""
+def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset: int,
+               exporter: str = "auto", optimize: bool = True, check=None):
+    """Trace a module over ``model`` to ONNX: the dynamo exporter (``torch.cond`` experts: each
+    gated expert in an ``If``), falling back to the legacy TorchScript one under ``auto``.
+
+    ``make_module(kind)``: a fresh ``torch.nn.Module`` taking the flat tensors ``args``
+    (batch first); the batch is dynamic in every input and every output but the last
+    (``expert_rows``). ``check(proto, kind)`` may raise to reject a graph, and the next
+    exporter is tried. Returns ``(ModelProto, exporter, errors of the attempts that failed)``;
+    raises ``RuntimeError`` naming every failure when none succeeds. The export API of this
+    package for graphs other than the whole model (``benchmarks/head.py``).
+    """
+    import inspect
     import io
 
     import onnx
     import torch
 
-    cfg = model.cfg
-    args = example_args(cfg)
-    names_in, names_out = input_names(cfg), output_names(cfg) + list(EXTRA_OUTPUTS)
+    names_in, names_out = list(input_names), list(output_names)
     errors = []
     order = {"auto": ("dynamo", "legacy"), "dynamo": ("dynamo",), "legacy": ("legacy",)}[exporter]
     for kind in order:
-        wrapper = _export_module(model, execution)
+        module = make_module(kind)
         try:
             with _exporting(model, cond_experts=kind == "dynamo"), torch.no_grad(), \
                     warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 if kind == "dynamo":
                     batch = torch.export.Dim("B", min=1, max=1 << 16)
+                    shapes = tuple({0: batch} for _ in args)
+                    varargs = any(p.kind is p.VAR_POSITIONAL
+                                  for p in inspect.signature(module.forward).parameters.values())
                     program = torch.onnx.export(
-                        wrapper, args, dynamo=True, dynamic_shapes=(tuple({0: batch} for _ in args),),
+                        module, args, dynamo=True, dynamic_shapes=(shapes,) if varargs else shapes,
                         input_names=names_in, output_names=names_out, opset_version=opset,
                         optimize=optimize, verbose=False)
                     proto = program.model_proto
                 else:
-                    # TorchScript traces the fast aggregation's data-dependent sample count as a
-                    # constant: the legacy graph takes the reference aggregation (same values)
-                    from prismad.model.perception import DeformableAggregation
-
-                    for m in model.modules():
-                        if isinstance(m, DeformableAggregation):
-                            m.impl = "reference"
                     buf = io.BytesIO()
                     axes = {n: {0: "B"} for n in names_in + names_out[:-1]}
-                    torch.onnx.export(wrapper, args, buf, dynamo=False, input_names=names_in,
+                    torch.onnx.export(module, args, buf, dynamo=False, input_names=names_in,
                                       output_names=names_out, dynamic_axes=axes, opset_version=opset,
                                       do_constant_folding=True)
                     proto = onnx.load_from_string(buf.getvalue())
+            if check is not None:
+                check(proto, kind)
             return proto, kind, errors
         except Exception as exc:  # noqa: BLE001 - try the next exporter, report all failures
             errors.append(f"{kind}: {type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
     raise RuntimeError("ONNX export failed: " + " | ".join(errors))
+
+
+def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):
+    """The whole model traced (:func:`trace_onnx`); return (ModelProto, exporter, errors)."""
+    cfg = model.cfg
+
+    def module(kind):
+        if kind == "legacy":
+            # TorchScript traces the fast aggregation's data-dependent sample count as a
+            # constant: the legacy graph takes the reference aggregation (same values)
+            from prismad.model.perception import DeformableAggregation
+
+            for m in model.modules():
+                if isinstance(m, DeformableAggregation):
+                    m.impl = "reference"
+        return _export_module(model, execution)
+
+    return trace_onnx(module, model, example_args(cfg), input_names(cfg),
+                      output_names(cfg) + list(EXTRA_OUTPUTS), opset, exporter, optimize)
 
 
 def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = DEFAULT_OPSET,

@@ -1,6 +1,7 @@
 """``OrtPlanner``: the PyTorch planner's interface over an exported ONNX file (ONNX Runtime).
 
-It needs numpy, onnxruntime and the torch-free parts of ``prismad`` (config, interface) only.
+It needs numpy, onnxruntime, onnx (the file's metadata and hash are read through it) and the
+torch-free parts of ``prismad`` (config, interface) only.
 Swapping backends is one flag::
 
     planner = TorchPlanner.from_checkpoint(ckpt)          # backend "torch"
@@ -44,8 +45,7 @@ from prismad.devices import available_cpus
 from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_specs, empty_state,
                                output_specs, state_specs, validate_batch)
 
-from export.onnx_export import (EXTRA_OUTPUTS, META_PREFIX, graph_digest, metadata_digest,
-                                read_metadata)
+from export.onnx_export import EXTRA_OUTPUTS, META_PREFIX, metadata_digest, read_model
 
 log = logging.getLogger("prismad.onnx")
 
@@ -261,8 +261,7 @@ def verify_model_bytes(data: bytes, where: str = "model", config: ModelConfig | 
     (graph digest), another interface version, another config / execution / weights.
     """
     try:
-        raw = read_metadata(data)
-        digest = graph_digest(data)
+        raw, digest = read_model(data)
     except ValueError as exc:
         raise ValueError(f"{where}: not a readable ONNX file ({exc}; truncated?)") from None
     meta = {k[len(META_PREFIX):]: v for k, v in raw.items() if k.startswith(META_PREFIX)}

@@ -93,7 +93,7 @@ def test_checker_names_and_metadata(exported, xs_cfg, xs_checkpoint):
     assert meta["prismad.weights_sha256"] == weights_hash(xs_checkpoint)
     assert meta["prismad.execution"] == "sparse"
     assert exported["dense"]["execution"] == "dense"
-    # the byte-level readers (no onnx package needed at serving time) agree with onnx
+    # the readers the serving side uses agree with onnx
     data = open(info["path"], "rb").read()
     assert read_metadata(data) == meta
     assert graph_digest(data) == meta["prismad.graph_sha256"]
