@@ -323,7 +323,7 @@ def register(sub) -> None:
     q = bench.add_parser(
         "preprocess", help="JPEG decode + resize of a six-camera frame, per decoder",
         description="Decode six 1600x900 JPEGs and resize/crop them to the model input "
-                    "(prismad.data.preprocess), ms of wall time per frame, for each decoder "
+                    "(prismad.preprocess), ms of wall time per frame, for each decoder "
                     "available: cv2, PIL, simplejpeg (one thread), the server's path with "
                     "reduced-size JPEG decoding and without it (six images in parallel, and on "
                     "one thread); then the plan shift of the reduced-size decode against a full "

@@ -261,17 +261,48 @@ class Stream:
         inputs, fresh = self.source.batch(self.step_no, self.batch, self.top_k)
         if fresh or self.state is None:
             self.state = self.planner.initial_state(self.batch)
-        t0 = time.perf_counter()
-        out, self.state = self.planner.plan(inputs, self.state)
-        if sync is not None:
-            sync()
-        dt = time.perf_counter() - t0
-        self.step_no += 1
-        if record:
-            self.times.append(dt)
-            self.executed.append(int(sum(self.planner.expert_rows)))
-            self.active.append(int(np.asarray(out["expert_active"]).sum()))
-        return dt
+
+        def call():
+            out, self.state = self.planner.plan(inputs, self.state)
+            return out
+
+        return timed_step(self, call, self.planner, record, sync)
+
+
+def timed_step(stream, call, runner, record: bool, sync) -> float:
+    """One timed call of a benchmark stream (``call()`` -> outputs, then ``sync()``), recorded
+    in ``stream.times`` / ``executed`` (``runner.expert_rows`` summed) / ``active`` when
+    ``record``; returns its seconds."""
+    t0 = time.perf_counter()
+    out = call()
+    if sync is not None:
+        sync()
+    dt = time.perf_counter() - t0
+    stream.step_no += 1
+    if record:
+        stream.times.append(dt)
+        stream.executed.append(int(sum(runner.expert_rows)))
+        stream.active.append(int(np.asarray(out["expert_active"]).sum()))
+    return dt
+
+
+# -- servers ------------------------------------------------------------------------------------
+def wait_until_ready(proc, url: str, limit: float, exited) -> bool:
+    """Poll ``url``/readyz until it answers 200 (True) or ``limit`` seconds pass (False); when
+    the server process ``proc`` exits first, ``RuntimeError(exited())``."""
+    import httpx
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit:
+        if proc.poll() is not None:
+            raise RuntimeError(exited())
+        try:
+            if httpx.get(url + "/readyz", timeout=2, trust_env=False).status_code == 200:
+                return True
+        except Exception:  # noqa: BLE001 - not listening yet
+            pass
+        time.sleep(0.3)
+    return False
 
 
 # -- planners -----------------------------------------------------------------------------------

@@ -118,19 +118,13 @@ _NP = {"UINT8": np.uint8, "FP32": np.float32, "FP64": np.float64, "INT64": np.in
 def kserve_body(inputs: dict[str, tuple[np.ndarray, str]], parameters: dict | None = None,
                 binary: bool = True) -> tuple[bytes, dict]:
     """An Open Inference Protocol request: tensors as binary data (or JSON ``data``)."""
+    from serving.api_kserve import tensor_entry
+
     head, blobs = {"inputs": []}, []
     if parameters:
         head["parameters"] = parameters
     for name, (arr, datatype) in inputs.items():
-        arr = np.ascontiguousarray(np.asarray(arr, _NP[datatype]))
-        entry = {"name": name, "datatype": datatype, "shape": list(arr.shape)}
-        if binary:
-            raw = arr.tobytes()
-            entry["parameters"] = {"binary_data_size": len(raw)}
-            blobs.append(raw)
-        else:
-            entry["data"] = arr.reshape(-1).tolist()
-        head["inputs"].append(entry)
+        head["inputs"].append(tensor_entry(name, np.asarray(arr, _NP[datatype]), datatype, binary, blobs))
     text = json.dumps(head).encode()
     if not blobs:
         return text, {"content-type": "application/json"}
@@ -140,8 +134,8 @@ def kserve_body(inputs: dict[str, tuple[np.ndarray, str]], parameters: dict | No
 
 def model_rows(cfg, images: list[np.ndarray]) -> dict:
     """Model-ready inputs of one frame (default rig), for ``/v2``."""
-    from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+    from prismad.camera import default_rig, native_hw
+    from prismad.preprocess import adjust_intrinsics, preprocess_frame
 
     ks, ts = default_rig()
     ks = np.stack([adjust_intrinsics(k, native_hw(), im.shape[:2]) for k, im in zip(ks, images)])
@@ -155,7 +149,7 @@ def neuroncap_body(images: list[np.ndarray], timestamp, canbus=None, blobs=None)
     import torch
 
     from prismad.config import CAMERA_NAMES
-    from prismad.data.cameras import default_rig
+    from prismad.camera import default_rig
 
     ks, ts = default_rig()
     if blobs is None:
@@ -274,20 +268,12 @@ class FaultServer:
         self._wait(ready_s)
 
     def _wait(self, limit: float):
-        import httpx
+        from benchmarks.common import wait_until_ready
 
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < limit:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"prismad serve exited with {self.proc.returncode}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2, trust_env=False).status_code == 200:
-                    return
-            except Exception:  # noqa: BLE001 - not listening yet
-                pass
-            time.sleep(0.3)
-        self.stop()
-        raise RuntimeError("prismad serve was not ready in time")
+        if not wait_until_ready(self.proc, self.url, limit,
+                                lambda: f"prismad serve exited with {self.proc.returncode}"):
+            self.stop()
+            raise RuntimeError("prismad serve was not ready in time")
 
     def stop(self, timeout: float = 60) -> int:
         if self.proc.poll() is None:

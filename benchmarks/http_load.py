@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import latency_summary, machine_info
+from benchmarks.common import latency_summary, machine_info, wait_until_ready
 from prismad.devices import available_cpus
 
 BOUNDARY = "prismad-bench-7d1f0c"
@@ -329,21 +329,13 @@ class LocalServer:
         log(f"started {name} (pid {self.proc.pid}) at {self.url}")
 
     def _wait_ready(self, limit: float) -> None:
-        import httpx
+        def exited():
+            err = self.proc.stderr.read().decode(errors="replace").strip().splitlines()
+            return f"{self.name} exited: " + (err[-1] if err else "no message")
 
-        t0 = time.time()
-        while time.time() - t0 < limit:
-            if self.proc.poll() is not None:
-                err = self.proc.stderr.read().decode(errors="replace").strip().splitlines()
-                raise RuntimeError(f"{self.name} exited: " + (err[-1] if err else "no message"))
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2, trust_env=False).status_code == 200:
-                    return
-            except Exception:  # noqa: BLE001 - not listening yet
-                pass
-            time.sleep(0.3)
-        self.stop()
-        raise RuntimeError(f"{self.name} was not ready after {limit:.0f} s")
+        if not wait_until_ready(self.proc, self.url, limit, exited):
+            self.stop()
+            raise RuntimeError(f"{self.name} was not ready after {limit:.0f} s")
 
     def stop(self) -> None:
         if self.proc.poll() is None:

@@ -5,7 +5,7 @@ Same ONNX file, same wire format (``POST /v1/plan``, multipart: six JPEG/PNG par
 camera + a ``meta`` JSON part), same answer fields the load generator reads (``trajectory``,
 ``batch_size``), so the load generator and the frames are the same for both. What it does per
 request, as a naive server would: Starlette's form parsing, a full ``cv2.imdecode`` of every
-image, BGR -> RGB, THE preprocessing (:func:`prismad.data.preprocess.preprocess_frame`, the
+image, BGR -> RGB, THE preprocessing (:func:`prismad.preprocess.preprocess_frame`, the
 model's camera rig for the geometry), one ``InferenceSession.run`` at batch 1 with a fresh
 (empty) temporal state: stateless, no batching, no reduced decode, ``json`` answers. The
 session uses ONNX Runtime's default options except the intra-op thread count.
@@ -63,8 +63,8 @@ def naive_inputs(cfg, images: dict[str, bytes], meta: dict) -> dict[str, np.ndar
     import cv2
 
     from prismad.config import CAMERA_NAMES
-    from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import adjust_intrinsics, preprocess_frame
+    from prismad.camera import default_rig, native_hw
+    from prismad.preprocess import adjust_intrinsics, preprocess_frame
     from prismad.interface import input_defaults
 
     decoded = [cv2.cvtColor(cv2.imdecode(np.frombuffer(images[n], np.uint8), cv2.IMREAD_COLOR),

@@ -2,7 +2,7 @@
 
 The frame is one rendered frame of the synthetic world at the native 1600x900 size, JPEG
 encoded (OpenCV, quality ``quality``). For each decoder the project supports, one "frame" is
-six JPEG decodes plus THE preprocessing (:func:`prismad.data.preprocess.preprocess_frame`:
+six JPEG decodes plus THE preprocessing (:func:`prismad.preprocess.preprocess_frame`:
 scale to the input width, crop from the top, intrinsics adjusted):
 
 - ``cv2``: ``cv2.imdecode`` at full size, BGR -> RGB, ``preprocess_frame``;
@@ -61,8 +61,8 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False):
     import cv2
 
     from prismad.config import CAMERA_NAMES
-    from prismad.data.cameras import default_rig, native_hw
-    from prismad.data.preprocess import adjust_intrinsics, preprocess_frame, preprocess_into
+    from prismad.camera import default_rig, native_hw
+    from prismad.preprocess import adjust_intrinsics, preprocess_frame, preprocess_into
     from serving.frames import decode_frame
     from serving.schemas import FrameMeta
 

@@ -261,19 +261,12 @@ async def _sigterm(url: str, proc, corpus: Corpus, n: int, top_k, timeout_s: flo
 
 
 def _statuses(tally: Tally) -> tuple[dict, int]:
-    out: dict[str, int] = {}
-    for r in tally.records:
-        if r["status"] is not None:
-            out[str(r["status"])] = out.get(str(r["status"]), 0) + 1
+    out = collections.Counter(str(r["status"]) for r in tally.records if r["status"] is not None)
     return dict(sorted(out.items())), tally.sent - sum(out.values())
 
 
 def _errors(tally: Tally) -> dict:
-    out: dict[str, int] = {}
-    for r in tally.records:
-        if r["status"] is None:
-            out[r["error"]] = out.get(r["error"], 0) + 1
-    return out
+    return dict(collections.Counter(r["error"] for r in tally.records if r["status"] is None))
 
 
 def _latency(records: list[dict]) -> dict:

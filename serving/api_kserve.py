@@ -520,6 +520,21 @@ def frame_rows(req: ParsedRequest, cfg) -> list[dict[str, np.ndarray]]:
 
 
 # -- response ------------------------------------------------------------------------------
+def tensor_entry(name: str, arr: np.ndarray, datatype: str, binary: bool, blobs: list) -> dict:
+    """One Open Inference Protocol tensor's JSON entry: as binary data (its bytes appended to
+    ``blobs``, their size in the entry's parameters) or as JSON ``data``. Answers and the
+    benchmarks' requests (``benchmarks/faults.py kserve_body``) are written by it."""
+    arr = np.ascontiguousarray(arr)
+    entry = {"name": name, "datatype": datatype, "shape": list(arr.shape)}
+    if binary:
+        raw = arr.tobytes()
+        entry["parameters"] = {"binary_data_size": len(raw)}
+        blobs.append(raw)
+    else:
+        entry["data"] = arr.reshape(-1).tolist()
+    return entry
+
+
 def build_response(req: ParsedRequest, results: list[FrameResult], cfg) -> Response:
     specs = {s.name: s for s in output_specs(cfg)}
     wanted = req.outputs if req.outputs is not None else [
@@ -527,16 +542,8 @@ def build_response(req: ParsedRequest, results: list[FrameResult], cfg) -> Respo
     head_outputs, blobs = [], []
     for name, binary in wanted:
         spec = specs[name]
-        arr = np.ascontiguousarray(np.stack([r.outputs[name] for r in results])
-                                   .astype(spec.numpy_dtype, copy=False))
-        entry = {"name": name, "datatype": spec.kserve_datatype, "shape": list(arr.shape)}
-        if binary:
-            raw = arr.tobytes()
-            entry["parameters"] = {"binary_data_size": len(raw)}
-            blobs.append(raw)
-        else:
-            entry["data"] = arr.reshape(-1).tolist()
-        head_outputs.append(entry)
+        arr = np.stack([r.outputs[name] for r in results]).astype(spec.numpy_dtype, copy=False)
+        head_outputs.append(tensor_entry(name, arr, spec.kserve_datatype, binary, blobs))
     doc = {"model_name": MODEL_NAME, "model_version": MODEL_VERSION}
     if req.id is not None:
         doc["id"] = req.id
