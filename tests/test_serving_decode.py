@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from prismad.config import CAMERA_NAMES
-from prismad.data.cameras import native_hw
-from prismad.data.preprocess import preprocess_image, preprocess_into
+from prismad.camera import native_hw
+from prismad.preprocess import preprocess_image, preprocess_into
 from serving.frames import decode_frame, describe_decode, jpeg_reduction
 from serving.schemas import FrameMeta
 from tests.serving_helpers import camera_images, encode
@@ -46,6 +46,22 @@ def test_parallel_decode_equals_sequential(xs_cfg, fast):
         np.testing.assert_array_equal(par[k], seq[k], err_msg=k)
 
 
+def test_small_frames_decode_on_the_calling_thread_large_ones_on_the_pool(xs_cfg, monkeypatch):
+    import serving.frames as frames
+
+    small = {n: encode(im, "jpg") for n, im in zip(CAMERA_NAMES, camera_images(3, 96, 256))}
+    used = []
+    real = frames.image_pool
+    monkeypatch.setattr(frames, "image_pool", lambda *a, **k: used.append(1) or real(*a, **k))
+    want = decode_frame(xs_cfg, small, FrameMeta(command=0), parallel=False)
+    got = decode_frame(xs_cfg, small, FrameMeta(command=0))  # 6 x 256x96: under PARALLEL_MIN_BYTES
+    assert not used
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    decode_frame(xs_cfg, _native_jpegs(4), FrameMeta(command=0), fast=False)  # 6 x 1600x900: the pool
+    assert used
+
+
 def test_parallel_decode_names_the_first_bad_camera(xs_cfg):
     from serving.errors import BadRequest
 
@@ -57,7 +73,8 @@ def test_parallel_decode_names_the_first_bad_camera(xs_cfg):
 
 
 def test_reduction_rule_and_description(xs_cfg):
-    assert jpeg_reduction(1600, 256) == 4 and jpeg_reduction(1600, 704) == 2
+    assert jpeg_reduction(1600, 256) == 2 and jpeg_reduction(1600, 704) == 1
+    assert jpeg_reduction(1600, 200) == 4 and jpeg_reduction(1600, 100) == 8
     assert jpeg_reduction(1600, 1600) == 1 and jpeg_reduction(1600, None) == 1
     d = describe_decode(xs_cfg, True)
     assert d["fast_decode"] and d["jpeg_reduction"].startswith("1/")
@@ -65,13 +82,11 @@ def test_reduction_rule_and_description(xs_cfg):
 
 
 SHIPPED = "checkpoints/tiny/stage3"
-# The plan shift the served default decode (1/4 DCT scale for tiny, then area resize) may
-# cause against a full decode on these frames. Measured 2026-12-16 on the http benchmark's
-# frames: 1/4 + area: max 0.0138 m over 12 frames (0.0065 / 0.0138 / 0.0042 on the three
-# here); 1/2 + area: 0.0387 m; 1/4 + bilinear or bicubic: 0.29 / 0.31 m. No reduced scale
-# meets the 0.01 m on every frame, so the bound stated here is the measured one
-# rounded up, and /v1/model says which decode is on.
-PLAN_SHIFT_BOUND_M = 0.015
+# The plan shift the served default decode (1/2 DCT scale for tiny: at least 2x the input
+# width before the area resize) may cause against a full decode on these frames: the issue's
+# 0.01 m. Measured on 40 frames of the http benchmark with the shipped tiny model: 1/2 + area
+# max 0.0088 m (mean 0.0015), 1/4 + area max 0.0172 m (mean 0.0056).
+PLAN_SHIFT_BOUND_M = 0.01
 
 
 @pytest.mark.skipif(not __import__("pathlib").Path(SHIPPED).is_dir(),
