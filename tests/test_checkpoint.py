@@ -102,3 +102,31 @@ def test_cli_refuses_a_stage2_checkpoint_in_one_line(ckpts, tmp_path, capsys):
     assert rc == 2 and err.startswith("prismad eval: error:") and "\n" not in err
     assert "stage-2" in err and "--allow-untrained-router" in err
     assert not any(tmp_path.iterdir())  # refused before any data was generated
+
+
+SHIPPED = {  # checkpoint -> (planner kind, use_ego_status)
+    "checkpoints/tiny/stage3": ("anchor", True),
+    "checkpoints/tiny_no_ego_status/stage3": ("anchor", False),
+    "checkpoints/tiny_diffusion/stage3": ("diffusion", True),
+}
+
+
+@pytest.mark.parametrize("path", sorted(SHIPPED))
+def test_shipped_checkpoints_load_as_the_mixtures_they_say(path):
+    """Each shipped model is a stage-3 mixture of its config's planner kind, and plans the
+    same frame the same way twice (the diffusion noise is seeded per frame)."""
+    from pathlib import Path
+
+    from tests.conftest import make_inputs
+
+    if not Path(path).is_dir():
+        pytest.skip(f"{path} is not in this checkout")
+    model = load_model(path)
+    kind, ego = SHIPPED[path]
+    assert model.checkpoint_stage == 3 and model.stage == 3
+    assert model.cfg.planner.kind == kind and model.cfg.use_ego_status is ego
+    inputs = make_inputs(model.cfg, 2, seed=5)
+    with torch.no_grad():
+        a = model(inputs, model.initial_state(2))[0]["plan"]
+        b = model(inputs, model.initial_state(2))[0]["plan"]
+    assert torch.isfinite(a).all() and torch.equal(a, b)

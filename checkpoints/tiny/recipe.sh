@@ -11,9 +11,12 @@
 #      tokens' status encoder), three experts 30 epochs, router
 #      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
 #      paper-protocol model (configs/tiny_no_ego_status.json: no ego status anywhere), both
-#      at lr 1e-3 given explicitly (a config file is not named tiny, and would get the paper's 1e-4)
+#      at lr 1e-3 given explicitly (the configs' "training" preset is tiny's too; the flag keeps the recipe self-contained)
 #      from step 1's perception
-#   5. controls: a single planner with the mixture's planner budget (60 epochs), and a router
+#   5. the DiffusionDrive variant (configs/tiny_diffusion.json: truncated-diffusion planning
+#      decoders, six anchors): the same three head steps on step 1's perception (DIFFUSION=0
+#      skips it)
+#   6. controls: a single planner with the mixture's planner budget (60 epochs), and a router
 #      trained without the learned noise (the fusion ablation's "gating" row)
 set -euo pipefail
 RUNS=${1:-runs/see}
@@ -44,6 +47,7 @@ else
   heads tiny "$RUNS/planner"
   heads configs/tiny_no_ego_status.json "$RUNS/noego"
 fi
+if [[ "${DIFFUSION:-1}" == 1 ]]; then heads configs/tiny_diffusion.json "$RUNS/diffusion"; fi
 if [[ "${CONTROLS:-1}" == 0 ]]; then echo "recipe: controls skipped (CONTROLS=0)"; exit 0; fi
 step single60 $P train --config tiny --data "$DATA" --stage 1 --init "$RUNS/stage1" --freeze-perception \
   --epochs 60 --out "$RUNS/single60" --threads "$T" --resume
