@@ -151,6 +151,14 @@ class SequenceHold:
     def __init__(self, engine: "Engine | None", key, token: int | None = None):
         self.engine, self.key, self.token = engine, key, token
 
+    def attach(self, owner: str, sequence_id: str | None) -> None:
+        """The second step of a hold taken in two (:meth:`Engine.announce_frame`): the frame's
+        sequence, known once its body is parsed, takes its slot under the per-key cap
+        (:class:`TooManySequences` when the key has no room; the hold stays the caller's to
+        release). Thread-safe: a decode-pool job calls it."""
+        if self.engine is not None and sequence_id is not None and self.key is None:
+            self.engine._attach_hold(self, (owner, sequence_id))
+
     def release(self) -> None:
         engine, self.engine = self.engine, None
         if engine is not None:
@@ -452,15 +460,33 @@ class Engine:
         room; :meth:`submit` releases the hold, and so does ``hold.release()`` (idempotent).
         A frame without a sequence gets a hold too (no cap: only the announcement).
         """
-        key = None if sequence_id is None else (owner, sequence_id)
+        hold = self.announce_frame()
+        try:
+            hold.attach(owner, sequence_id)
+        except BaseException:
+            hold.release()
+            raise
+        return hold
+
+    def announce_frame(self) -> SequenceHold:
+        """The first step of a hold taken in two: the batcher sees a frame coming before its
+        body is parsed (a ``/v1`` frame is parsed and decoded in one decode-pool job, which
+        names the sequence with :meth:`SequenceHold.attach` between the two)."""
         with self._cond:
-            if key is not None:
-                if not self._known(key):
-                    self._check_cap(owner)
-                self._holds[key] = self._holds.get(key, 0) + 1
             token = next(self._decode_tokens)
-            self._decoding[token] = (key, self.clock())
-        return SequenceHold(self, key, token)
+            self._decoding[token] = (None, self.clock())
+        return SequenceHold(self, None, token)
+
+    def _attach_hold(self, hold: SequenceHold, key) -> None:
+        with self._cond:
+            if not self._known(key):
+                self._check_cap(key[0])
+            self._holds[key] = self._holds.get(key, 0) + 1
+            hold.key = key
+            entry = self._decoding.get(hold.token)
+            if entry is not None:  # from now on it counts only for its sequence's instance
+                self._decoding[hold.token] = (key, entry[1])
+                self._cond.notify_all()  # a batch of another instance need not wait for it
 
     def _release_hold(self, key, token: int | None = None) -> None:
         with self._cond:

@@ -19,12 +19,17 @@ from export.planners import load_planner
 from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
 from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
-from serving.frames import ByteBudget, DecodeLimits, assemble_frame, decode_frame, image_pool
+from serving.frames import (ByteBudget, DecodeLimits, assemble_frame, decode_frame, image_pool,
+                            parse_json_frame, parse_multipart, split_multipart_frame)
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
 from serving.state_store import open_store
 
 log = logging.getLogger("prismad.serving")
+
+
+def _timeout_s(meta: FrameMeta) -> float | None:
+    return None if meta.timeout_ms is None else meta.timeout_ms / 1e3
 
 
 def load_planners(config: ServingConfig) -> list:
@@ -215,24 +220,60 @@ class PlanService:
         ``req.hold.release()``).
         """
         engine = self.require_engine()
-        timeout_s = None if meta.timeout_ms is None else meta.timeout_ms / 1e3
-        self.check_deadline(arrival, timeout_s)
+        self.check_deadline(arrival, _timeout_s(meta))
         hold = engine.hold_sequence(owner, meta.sequence_id)
         try:
-            t0 = time.perf_counter()
-            inputs = await self.run_blocking(decode_frame, engine.cfg, parts, meta, prefix,
-                                             self.config.fast_decode, self.decode_limits)
-            seconds = time.perf_counter() - t0
-            self.metrics.decode_seconds.observe(seconds)
+            inputs, seconds = await self.run_blocking(self._decode, engine, parts, meta, prefix)
         except BaseException:
-            if hold is not None:
-                hold.release()
+            hold.release()
             raise
-        req = assemble_frame(engine.cfg, inputs, sequence_id=meta.sequence_id, owner=owner,
-                             sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
-                             timestamp_us=meta.timestamp_us, request_id=request_id,
-                             timeout_s=timeout_s, arrival=arrival, hold=hold)
-        return req, seconds * 1e3
+        return self._request(engine, inputs, meta, owner, request_id, arrival, hold), seconds * 1e3
+
+    async def prepare_body(self, body: bytes, content_type: str, owner: str,
+                           request_id: str = "", arrival: float | None = None
+                           ) -> tuple[FrameRequest, FrameMeta, float]:
+        """A ``/v1`` frame's body (multipart with the full ``Content-Type`` header, else JSON)
+        -> the engine's request, its meta and the decode time (ms), in ONE decode-pool job:
+        parse, validate the meta, check the deadline, name the sequence's hold, decode. The
+        hold is taken in two steps (:meth:`Engine.announce_frame` here, before the job waits
+        in the pool, so the batcher sees the frame coming; the sequence attached inside)."""
+        engine = self.require_engine()
+        hold = engine.announce_frame()
+        try:
+            inputs, meta, seconds = await self.run_blocking(
+                self._parse_and_decode, engine, body, content_type, owner, arrival, hold)
+        except BaseException:
+            hold.release()
+            raise
+        return self._request(engine, inputs, meta, owner, request_id, arrival, hold), meta, seconds * 1e3
+
+    def _parse_and_decode(self, engine, body, content_type, owner, arrival, hold):
+        """(decode pool) :meth:`prepare_body`'s job."""
+        if content_type.split(";", 1)[0].strip().lower() == "multipart/form-data":
+            images, meta = split_multipart_frame(parse_multipart(body, content_type))
+        else:
+            images, meta = parse_json_frame(body)
+        del body
+        self.check_deadline(arrival, _timeout_s(meta))
+        hold.attach(owner, meta.sequence_id)
+        inputs, seconds = self._decode(engine, images, meta, "")
+        return inputs, meta, seconds
+
+    def _decode(self, engine, parts, meta, prefix):
+        """(decode pool) the images -> model inputs, timed (``prismad_decode_seconds``)."""
+        t0 = time.perf_counter()
+        inputs = decode_frame(engine.cfg, parts, meta, prefix, self.config.fast_decode,
+                              self.decode_limits)
+        seconds = time.perf_counter() - t0
+        self.metrics.decode_seconds.observe(seconds)
+        return inputs, seconds
+
+    @staticmethod
+    def _request(engine, inputs, meta, owner, request_id, arrival, hold) -> FrameRequest:
+        return assemble_frame(engine.cfg, inputs, sequence_id=meta.sequence_id, owner=owner,
+                              sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
+                              timestamp_us=meta.timestamp_us, request_id=request_id,
+                              timeout_s=_timeout_s(meta), arrival=arrival, hold=hold)
 
     async def infer(self, req: FrameRequest, request=None) -> FrameResult:
         """Queue the frame and wait for its answer; with ``request``, a client that goes away

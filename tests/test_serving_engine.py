@@ -423,6 +423,37 @@ def test_a_frame_that_fails_to_decode_closes_the_window(planner, xs_cfg):
     assert rec.batch_sizes == [1] and res.queue_ms < 300
 
 
+def test_a_hold_in_two_steps_announces_first_and_caps_when_the_sequence_is_named(planner, xs_cfg):
+    """announce_frame: seen coming by every instance, no sequence yet; attach names the
+    sequence (its slot under the per-key cap, TooManySequences when the key is full, the hold
+    still the caller's to release); hold_sequence is the two steps at once."""
+    engine = make_engine(planner, max_sequences_per_key=1)
+    try:
+        first = engine.announce_frame()
+        assert engine._decoding[first.token][0] is None and not engine._holds
+        first.attach("k", "s1")
+        assert first.key == ("k", "s1") and engine._holds == {("k", "s1"): 1}
+        assert engine._decoding[first.token][0] == ("k", "s1")
+        first.attach("k", "s1")  # attached once only
+        assert engine._holds == {("k", "s1"): 1}
+        second = engine.announce_frame()
+        with pytest.raises(TooManySequences, match="sequence_id"):
+            second.attach("k", "s2")
+        assert second.key is None and second.token in engine._decoding
+        second.release()
+        assert second.token not in engine._decoding
+        with pytest.raises(TooManySequences):
+            engine.hold_sequence("k", "s3")
+        assert len(engine._decoding) == 1  # the refused hold_sequence left no announcement
+        same = engine.hold_sequence("k", "s1")  # a frame of a known sequence is not capped
+        assert engine._holds == {("k", "s1"): 2}
+        for hold in (first, same):
+            hold.release()
+        assert not engine._holds and not engine._decoding
+    finally:
+        engine.stop()
+
+
 def test_frames_of_a_sequence_in_the_batch_are_not_waited_for(planner, xs_cfg):
     rec = RecordingPlanner(planner)
     engine = make_engine(rec, max_batch_size=8, max_queue_delay_ms=0, max_decode_wait_ms=5000)

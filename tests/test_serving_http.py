@@ -144,6 +144,37 @@ def test_multipart_and_json_equal_the_planner(client, planner, xs_cfg):
     assert "agents" not in post_frame(client, images, {"command": 1}).json()
 
 
+def test_a_v1_frame_is_parsed_and_decoded_in_one_pool_job(client, monkeypatch):
+    """One decode-pool hop per /v1 frame (multipart and JSON), its sequence named inside the
+    job; a frame refused there (bad meta, the key's sequence cap) leaves no hold behind."""
+    service = client.app.state.service
+    engine = service.engine
+    jobs = []
+    real = service.run_blocking
+
+    async def counting(fn, *args, **kwargs):
+        jobs.append(getattr(fn, "__name__", repr(fn)))
+        return await real(fn, *args, **kwargs)
+
+    monkeypatch.setattr(service, "run_blocking", counting)
+    images = encoded_frame(2)
+    seq = {"command": 2, "sequence_id": "one-hop", "sequence_start": True, "timestamp_us": 0}
+    assert post_frame(client, images, seq).status_code == 200
+    assert jobs == ["_parse_and_decode"]
+    jobs.clear()
+    r = client.post("/v1/plan", json=json_frame(images, {**seq, "sequence_start": False,
+                                                         "timestamp_us": 500_000}))
+    assert r.status_code == 200, r.text
+    assert r.json()["sequence"]["state_valid"] and jobs == ["_parse_and_decode"]
+    r = post_frame(client, images, {"command": 7})
+    assert r.status_code == 422 and "command" in r.text
+    monkeypatch.setattr(engine.options, "max_sequences_per_key", 0)
+    r = post_frame(client, images, {**seq, "sequence_id": "over-the-cap"})
+    assert r.status_code == 429 and "sequence_id" in r.text
+    assert not engine._holds and not engine._decoding
+    assert client.delete("/v1/sequences/one-hop").status_code == 204
+
+
 def test_expert_mask_restricts_routing(client, planner, xs_cfg):
     images = encoded_frame(2)
     r = post_frame(client, images, {"command": 0, "experts": ["interaction", "intent"]})
