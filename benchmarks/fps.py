@@ -101,8 +101,14 @@ def model_flops(model, inputs: dict, state: dict, execution: str) -> tuple[int, 
     dev = next(model.parameters()).device
     t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
     t_st = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
-    total, parts = count_flops(lambda: model(t_in, t_st, execution=execution))
-    return total, parts, list(model.expert_rows)
+    aux = {}
+
+    def run():
+        out, state, aux["step"] = model(t_in, t_st, execution=execution)
+        return out, state
+
+    total, parts = count_flops(run)
+    return total, parts, list(aux["step"]["expert_rows"])
 
 
 # -- planners with autocast (CUDA) --------------------------------------------------------------

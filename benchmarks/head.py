@@ -50,13 +50,12 @@ class PlanningHead(nn.Module):
                                           det_slot, map_feature, map_embed, map_conf, ego_token,
                                           agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)))
         step = plan_step_from(m, flat, command, ego_status, top_k, expert_mask, self.execution)
-        fused, w_motion, w_plan = step["fused"], step["route_motion"], step["route_plan"]
-        executed = step["executed"]
+        fused, w_motion, w_plan, executed = step.fused, step.route_motion, step.route_plan, step.executed
         plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
         if m.exporting:  # graph tensors, counted inside each expert's sub-graph (its If)
-            rows = torch.stack(m.traced_expert_rows)
+            rows = torch.stack(step.expert_rows)
         else:
-            rows = torch.tensor(m.expert_rows, dtype=torch.long, device=command.device)
+            rows = torch.tensor(step.expert_rows, dtype=torch.long, device=command.device)
         return (plan, plan_prob, fused["motion"], fused["motion_prob"], w_motion, w_plan,
                 executed, rows)
 

@@ -201,10 +201,10 @@ def _export_module(model, execution: str):
         def forward(self, *args):
             inputs = dict(zip(in_names, args[: len(in_names)]))
             state = dict(zip(st_names, args[len(in_names):]))
-            out, new_state, _ = self.model(inputs, state, execution=execution)
+            out, new_state, aux = self.model(inputs, state, execution=execution)
             # rows each expert produced = rows it received, counted inside the graph (inside
             # the expert's If in sparse mode), so ONNX reports what each sub-graph processed
-            rows = torch.stack(self.model.traced_expert_rows)
+            rows = torch.stack(aux["expert_rows"])
             return tuple(out[k] for k in out_names) + tuple(new_state[k] for k in st_names) + (rows,)
 
     return PrismADGraph()

@@ -40,6 +40,7 @@ class TorchPlanner:
         self.model_id = model_id or f"prismad-{self.cfg.name}"
         self.expert_names = EXPERT_NAMES
         self.precision = precision
+        self._expert_rows = [0, 0, 0]  # of the last call (the forward's aux)
         self._autocast = lambda: autocast(self.device, precision)
         self.compiled = bool(compile)
         self._forward = torch.compile(self.model) if compile else self.model
@@ -60,7 +61,7 @@ class TorchPlanner:
     @property
     def expert_rows(self) -> list[int]:
         """Rows each expert processed in the last call (sparse execution's evidence)."""
-        return list(self.model.expert_rows)
+        return list(self._expert_rows)
 
     def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
         validate_batch(self.cfg, inputs, state)
@@ -68,7 +69,8 @@ class TorchPlanner:
         t_in = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in inputs.items()}
         t_state = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
         with torch.inference_mode(), self._autocast():
-            out, new_state, _ = self._forward(t_in, t_state, execution=self.execution)
+            out, new_state, aux = self._forward(t_in, t_state, execution=self.execution)
+        self._expert_rows = [int(r) for r in aux["expert_rows"]]
 
         def host(v):
             return (v.float() if v.is_floating_point() and v.dtype != torch.float32 else v).cpu().numpy()

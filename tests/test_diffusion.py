@@ -239,8 +239,8 @@ def test_training_noise_is_shared_by_the_experts_of_a_frame(dcfg):
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_sparse_equals_dense_for_diffusion_experts(dmodel, dcfg, k):
     inputs = make_inputs(dcfg, 6, seed=k, top_k=[k] * 6)
-    sparse, s_state, _ = run(dmodel, inputs, execution="sparse")
-    rows = list(dmodel.expert_rows)
+    sparse, s_state, s_aux = run(dmodel, inputs, execution="sparse")
+    rows = list(s_aux["expert_rows"])
     dense, d_state, aux = run(dmodel, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
     assert_outputs_close(s_state, d_state)
@@ -256,8 +256,8 @@ def test_sparse_equals_dense_mixed_k_and_masks(dmodel, dcfg):
     top_k = [1, 2, 3, 2, 3, 3, 2, 1]
     masks = [[1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 1, 0], [1, 0, 0], [1, 1, 0], [1, 0, 1]]
     inputs = make_inputs(dcfg, 8, seed=7, top_k=top_k, expert_mask=masks)
-    sparse, _, _ = run(dmodel, inputs)
-    rows = list(dmodel.expert_rows)
+    sparse, _, s_aux = run(dmodel, inputs)
+    rows = list(s_aux["expert_rows"])
     dense, _, _ = run(dmodel, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
     assert rows == sparse["expert_active"].sum(0).tolist() and rows[1] < 8 and rows[2] < 8
@@ -268,7 +268,7 @@ def _per_expert(model, flat, command, status):
     with torch.no_grad():
         step = plan_step_from(model, flat, command, status, torch.full((b,), 3),
                               torch.ones(b, 3, dtype=torch.bool), execution="dense")
-    return [{k: v for k, v in o.items() if k != "plan_cascade"} for o in step["per_expert"]]
+    return [{k: v for k, v in o.items() if k != "plan_cascade"} for o in step.per_expert]
 
 
 @pytest.mark.parametrize("what, changed", [
@@ -320,7 +320,7 @@ def test_stage2_gradients_stay_inside_each_diffusion_expert(dcfg):
     step = plan_step_from(model, flat, torch.tensor([0, 1, 2]), torch.randn(3, EGO_STATUS_DIM),
                           torch.tensor([1, 2, 3]), torch.ones(3, 3, dtype=torch.bool))
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    for e, out in enumerate(step["per_expert"]):
+    for e, out in enumerate(step.per_expert):
         loss = out["plan"].square().mean() + out["plan_score"].square().mean() + \
             sum(p.square().mean() for p, _ in out["plan_cascade"])
         grads = torch.autograd.grad(loss, [p for _, p in named], retain_graph=True, allow_unused=True)

@@ -113,8 +113,8 @@ def test_output_and_state_shapes_match_the_interface(xs_model, xs_cfg):
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_sparse_equals_dense_for_each_k(xs_model, xs_cfg, k):
     inputs = make_inputs(xs_cfg, 6, seed=k, top_k=[k] * 6)
-    sparse, s_state, _ = run(xs_model, inputs, execution="sparse")
-    rows = list(xs_model.expert_rows)
+    sparse, s_state, s_aux = run(xs_model, inputs, execution="sparse")
+    rows = list(s_aux["expert_rows"])
     dense, d_state, aux = run(xs_model, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
     assert_outputs_close(s_state, d_state)
@@ -122,7 +122,7 @@ def test_sparse_equals_dense_for_each_k(xs_model, xs_cfg, k):
     ref = independent_fusion(aux["router_logits"], aux["experts"], inputs["command"], inputs["top_k"],
                              inputs["expert_mask"])
     assert_outputs_close({k: sparse[k] for k in ref}, ref)
-    assert xs_model.expert_rows == [6, 6, 6]  # dense really ran everything
+    assert aux["expert_rows"] == [6, 6, 6]  # dense really ran everything
     executed = sparse["expert_active"].sum(0).tolist()
     assert rows == executed  # each expert got exactly the rows that activate it
     if k == 1:
@@ -135,8 +135,8 @@ def test_sparse_equals_dense_for_mixed_k_and_masks(xs_model, xs_cfg):
     top_k = [1, 2, 3, 2, 3, 3, 2, 1]
     masks = [[1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 1, 0], [1, 0, 0], [1, 1, 0], [1, 0, 1]]
     inputs = make_inputs(xs_cfg, 8, seed=7, top_k=top_k, expert_mask=masks)
-    sparse, _, _ = run(xs_model, inputs)
-    rows = list(xs_model.expert_rows)
+    sparse, _, s_aux = run(xs_model, inputs)
+    rows = list(s_aux["expert_rows"])
     dense, _, aux = run(xs_model, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
     ref = independent_fusion(aux["router_logits"], aux["experts"], inputs["command"], inputs["top_k"],
@@ -260,9 +260,9 @@ def test_fusion_of_hand_made_experts_for_both_executions(xs_cfg):
         flat["ego_token"][:, 0, 0] = torch.arange(4.0)  # the row tag the experts read
         with torch.no_grad():
             step = plan_step_from(model, flat, command, torch.zeros(4, EGO_STATUS_DIM), top_k, mask, execution)
-        fused = step["fused"]
-        assert torch.allclose(step["route_motion"], wm, atol=1e-6)
-        assert torch.allclose(step["route_plan"], wp, atol=1e-6)
+        fused = step.fused
+        assert torch.allclose(step.route_motion, wm, atol=1e-6)
+        assert torch.allclose(step.route_plan, wp, atol=1e-6)
         tag = torch.arange(4.0).view(4, 1, 1, 1)
         s_m = (wm * torch.tensor([1.0, 2.0, 3.0])).sum(1).view(4, 1, 1, 1)  # sum_e w_e (e + 1)
         s_p = (wp * torch.tensor([1.0, 2.0, 3.0])).sum(1).view(4, 1, 1, 1)
@@ -283,7 +283,7 @@ def test_fusion_of_hand_made_experts_for_both_executions(xs_cfg):
             assert torch.allclose(plan_modes[r, :, 0, 0], 10 * sp + torch.arange(6.0) + 100 * r, atol=1e-4)
         if execution == "sparse":  # each expert saw exactly the rows that activate it
             assert [ex.tags for ex in model.experts] == [[0, 1, 2, 3], [0, 1], [0, 1, 3]]
-            assert model.expert_rows == [4, 2, 3]
+            assert step.expert_rows == [4, 2, 3]
         else:
             assert [ex.tags for ex in model.experts] == [[0, 1, 2, 3]] * 3
 
@@ -350,7 +350,7 @@ def test_stage2_runs_every_expert_with_its_own_outputs(xs_cfg):
     model = PrismAD(xs_cfg).eval()
     model.set_stage(2)
     out, _, aux = run(model, make_inputs(xs_cfg, 2, top_k=[1, 1]))
-    assert model.expert_rows == [2, 2, 2]
+    assert aux["expert_rows"] == [2, 2, 2]
     assert aux["router_logits"] is None
     assert all(o is not None and o["plan"].shape[0] == 2 for o in aux["experts"])
     assert all(p.requires_grad for p in model.experts.parameters())
@@ -452,8 +452,8 @@ def test_stage1_base_planner_then_experts_start_from_it(xs_cfg):
             torch.ones(2, 3, dtype=torch.bool))
     with torch.no_grad():
         step = plan_step_from(model, flat, *args)
-    assert len(step["per_expert"]) == 1 and model.expert_rows == [0, 0, 0]
-    assert step["route_plan"].tolist() == [[1.0, 0.0, 0.0]] * 2
+    assert len(step.per_expert) == 1 and step.expert_rows == [0, 0, 0]
+    assert step.route_plan.tolist() == [[1.0, 0.0, 0.0]] * 2
     base = {k: v.clone() for k, v in model.base_planner.state_dict().items()}
     model.init_experts_from_base()
     assert model.base_planner is None
@@ -468,8 +468,8 @@ def test_stage1_base_planner_then_experts_start_from_it(xs_cfg):
     model.train()
     step = plan_step_from(model, flat, *args)
     # the copies read different groups
-    assert not torch.allclose(step["per_expert"][0]["plan"], step["per_expert"][1]["plan"])
-    loss = sum(o[k].square().mean() for o in step["per_expert"] for k in ("motion", "plan", "plan_score"))
+    assert not torch.allclose(step.per_expert[0]["plan"], step.per_expert[1]["plan"])
+    loss = sum(o[k].square().mean() for o in step.per_expert for k in ("motion", "plan", "plan_score"))
     opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
     loss.backward()
     opt.step()
@@ -486,7 +486,7 @@ def _isolation_step(model, flat, command, status):
     with torch.no_grad():
         step = plan_step_from(model, flat, command, status, torch.full((b,), 3), torch.ones(b, 3, dtype=torch.bool),
                               execution="dense")
-    return step["per_expert"], step["router_logits"]
+    return step.per_expert, step.router_logits
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -541,9 +541,9 @@ def test_stage2_gradients_stay_inside_each_expert(xs_cfg):
     flat = fake_perception(xs_cfg, 3, seed=13)
     step = plan_step_from(model, flat, torch.tensor([0, 1, 2]), torch.randn(3, EGO_STATUS_DIM),
                           torch.tensor([1, 2, 3]), torch.ones(3, 3, dtype=torch.bool))
-    assert model.expert_rows == [3, 3, 3]  # stage 2: every expert on every row
+    assert step.expert_rows == [3, 3, 3]  # stage 2: every expert on every row
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    for e, out in enumerate(step["per_expert"]):
+    for e, out in enumerate(step.per_expert):
         loss = sum(v.square().mean() for v in out.values())  # every output of expert e
         grads = torch.autograd.grad(loss, [p for _, p in named], retain_graph=True, allow_unused=True)
         touched = {n for (n, _), gr in zip(named, grads) if gr is not None and bool(gr.abs().sum() > 0)}

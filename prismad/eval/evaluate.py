@@ -40,7 +40,7 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
     rows_total = np.zeros(3, dtype=np.int64)
     instances: list[dict] = []
     for slots, _, _, out, aux in run_sequences(model, dataset, top_k, mask, lanes, execution, scenes, progress):
-        rows_total += np.array(model.expert_rows)
+        rows_total += np.array(aux["expert_rows"])
         if perception:
             instances.extend(_instances(aux, len(slots)))
         rec["index"].append(np.array([s.index for s in slots]))

@@ -6,6 +6,8 @@ state; it returns the docs/ARCHITECTURE.md §4 outputs, the new state and auxili
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -19,6 +21,26 @@ from prismad.model.perception import SparseHead, feature_table
 from prismad.model.router import INTERACTION, Router, check_routing_inputs, gate, top_k_active
 
 STAGES = (1, 2, 3)
+
+
+@dataclass
+class PlanStep:
+    """What the planning step (:meth:`PrismAD.plan_step`, steps 2-5 of ``forward``) returns.
+
+    ``expert_rows``: the rows each expert processed (sparse execution's evidence): Python ints,
+    or int64 graph scalars while exporting (counted from each expert's own output inside the
+    graph, so the exported file reports what its sub-graphs processed)."""
+
+    agents: dict  # the top-A agents: index, anchor, labels, scores, boxes, sincos
+    fused: dict  # FUSED_KEYS, weighted over each row's active experts
+    per_expert: list  # each expert's outputs (None: skipped; stage 1: the base planner's alone)
+    route_motion: torch.Tensor  # [B, 3] gate weights of the motion head
+    route_plan: torch.Tensor  # [B, 3] of the planning head
+    executed: torch.Tensor  # [B, 3] bool: the expert ran on the row
+    router_logits: torch.Tensor | None  # [B, 6] (stage 3; None before)
+    active_motion: torch.Tensor  # [B, 3] bool: top-K of the motion head
+    active_plan: torch.Tensor  # [B, 3] bool: of the planning head
+    expert_rows: list
 
 
 class PrismAD(nn.Module):
@@ -47,10 +69,6 @@ class PrismAD(nn.Module):
         # set with ``exporting`` by the dynamo exporter: geometry and intent inside torch.cond,
         # which becomes an ONNX ``If`` (the legacy TorchScript exporter cannot trace it)
         self.cond_experts = False
-        self.expert_rows = [0, 0, 0]  # rows each expert processed in the last forward
-        # while exporting: the same as graph tensors (int64 scalars), counted from each
-        # expert's own output, so the exported graph reports what its sub-graphs processed
-        self.traced_expert_rows: list[torch.Tensor] = []
 
     # -- training hooks ------------------------------------------------------------------
     def perception_modules(self) -> list[nn.Module]:
@@ -133,10 +151,8 @@ class PrismAD(nn.Module):
         ego_token = self.ego_encoder(feats, ego_motion_from(prev2cur, dt, valid))
 
         # 2.-5. Partition, shared queries, router, experts (also run alone on cached perception).
-        plan_step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask, execution)
-        agents, fused, per_expert = plan_step["agents"], plan_step["fused"], plan_step["per_expert"]
-        w_motion, w_plan, executed = plan_step["route_motion"], plan_step["route_plan"], plan_step["executed"]
-        logits, active_m, active_p = plan_step["router_logits"], plan_step["active_motion"], plan_step["active_plan"]
+        step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask, execution)
+        agents, fused = step.agents, step.fused
 
         # 6. Decode the fused outputs to the interface.
         plan, plan_modes, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
@@ -151,27 +167,28 @@ class PrismAD(nn.Module):
             "agent_motion": fused["motion"],
             "agent_motion_scores": fused["motion_prob"],
             **map_out,
-            "route_motion": w_motion,
-            "route_plan": w_plan,
-            "expert_active": executed,
+            "route_motion": step.route_motion,
+            "route_plan": step.route_plan,
+            "expert_active": step.executed,
         }
         new_state = self._new_state(det, map_, ego_token, st, ego2world)
         aux = {
             "det": det,
             "map": map_,
             "agent_index": agents["index"],
-            "experts": per_expert,
+            "experts": step.per_expert,
             "fused": fused,
-            "router_logits": logits,
-            "active_motion": active_m,
-            "active_plan": active_p,
+            "router_logits": step.router_logits,
+            "active_motion": step.active_motion,
+            "active_plan": step.active_plan,
+            "expert_rows": step.expert_rows,  # rows each expert processed (PlanStep)
             "ego_token": ego_token,
             "feats": feats,  # for training-only supervision (prismad/train/perception_aux.py)
         }
         return outputs, new_state, aux
 
     def plan_step(self, det: dict, map_: dict, ego_token, st: dict, command, ego_status, top_k, expert_mask,
-                  execution: str = "sparse") -> dict:
+                  execution: str = "sparse") -> PlanStep:
         """Steps 2-5 of ``forward`` on perception outputs: partition, the shared queries, the
         router (per stage) and the experts. Training with frozen perception runs this alone on
         cached perception outputs (``prismad/train/headtrain.py``)."""
@@ -203,13 +220,14 @@ class PrismAD(nn.Module):
 
         # 5. Experts: each runs only on the rows that activate it (sparse) or on all (dense).
         if self.stage == 1:
-            fused, per_expert = self._run_base_planner(expert_inputs, groups)
+            fused, per_expert, rows = self._run_base_planner(expert_inputs, groups)
         else:
-            fused, per_expert = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan, execution)
+            fused, per_expert, rows = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan,
+                                                        execution)
 
-        return {"agents": agents, "fused": fused, "per_expert": per_expert, "route_motion": w_motion,
-                "route_plan": w_plan, "executed": executed, "router_logits": logits,
-                "active_motion": active_m, "active_plan": active_p}
+        return PlanStep(agents=agents, fused=fused, per_expert=per_expert, route_motion=w_motion,
+                        route_plan=w_plan, executed=executed, router_logits=logits,
+                        active_motion=active_m, active_plan=active_p, expert_rows=rows)
 
     def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution):
         if self.exporting and self.cond_experts and execution == "sparse" and self.stage != 2:
@@ -217,8 +235,7 @@ class PrismAD(nn.Module):
         b = executed.shape[0]
         fused = None
         per_expert = []
-        rows_run = []
-        self.traced_expert_rows = []
+        rows_run = []  # ints; graph scalars while exporting
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
             x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
@@ -228,17 +245,19 @@ class PrismAD(nn.Module):
                 rows = None
                 out = expert(x)
                 contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
-                rows_run.append(b)
+                if not self.exporting:
+                    rows_run.append(b)
             else:
                 rows = executed[:, e].nonzero().squeeze(1)
-                rows_run.append(rows.numel() if not self.exporting else 0)
-                if not self.exporting and rows.numel() == 0:
-                    per_expert.append(None)
-                    continue
+                if not self.exporting:
+                    rows_run.append(int(rows.numel()))
+                    if rows.numel() == 0:
+                        per_expert.append(None)
+                        continue
                 out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
                 contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
             if self.exporting:
-                self.traced_expert_rows.append(_rows_of(out))
+                rows_run.append(_rows_of(out))
             per_expert.append(out)
             if fused is None and rows is None:  # the first expert on all rows: 0 + x is x
                 fused = contrib
@@ -247,9 +266,7 @@ class PrismAD(nn.Module):
                 fused = empty_fused(b, out)
             for k in FUSED_KEYS:
                 fused[k] = fused[k] + contrib[k] if rows is None else fused[k].index_add(0, rows, contrib[k])
-        if not self.exporting:
-            self.expert_rows = [int(r) for r in rows_run]
-        return fused, per_expert
+        return fused, per_expert, rows_run
 
     def _run_experts_cond(self, expert_inputs, groups, executed, w_motion, w_plan):
         """The sparse path for the ONNX export. The interaction expert is active on every row
@@ -261,7 +278,7 @@ class PrismAD(nn.Module):
         The experts add in the same order as in :meth:`_run_experts`, so the sums are the same."""
         n = len(FUSED_KEYS)
         any_row = executed.any(0)  # [3]: does some row activate the expert
-        self.traced_expert_rows = []
+        rows_run = []
         fused = None
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
@@ -270,7 +287,7 @@ class PrismAD(nn.Module):
                 out = expert(x)
                 contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
                 fused = tuple(contrib[k] for k in FUSED_KEYS)
-                self.traced_expert_rows.append(_rows_of(out))
+                rows_run.append(_rows_of(out))
                 continue
             keys = tuple(x)
 
@@ -289,8 +306,8 @@ class PrismAD(nn.Module):
 
             *fused, rows = torch.cond(any_row[e], run, skip,
                                       (executed, w_motion, w_plan, *fused, *(x[k] for k in keys)))
-            self.traced_expert_rows.append(rows)
-        return dict(zip(FUSED_KEYS, fused)), [None] * len(self.experts)
+            rows_run.append(rows)
+        return dict(zip(FUSED_KEYS, fused)), [None] * len(self.experts), rows_run
 
     def _run_base_planner(self, expert_inputs, groups):
         """Stage 1: one planner over every group (the ego token once, at the end)."""
@@ -299,8 +316,7 @@ class PrismAD(nn.Module):
         token_pos = torch.cat([geo[1][:, :-1], intent[1][:, :-1], inter[1]], 1)
         out = self.base_planner(dict(expert_inputs, tokens=tokens, token_pos=token_pos))
         ones = torch.ones(out["plan"].shape[0], device=out["plan"].device)
-        self.expert_rows = [0, 0, 0]
-        return expert_contribution(out, ones, ones), [out]
+        return expert_contribution(out, ones, ones), [out], [0, 0, 0]
 
     # -- pieces of forward -----------------------------------------------------------------
     def _select_agents(self, det: dict) -> dict:
@@ -414,7 +430,7 @@ def perception_record(aux: dict, state: dict) -> dict:
 
 
 def plan_step_from(model: PrismAD, flat: dict, command, ego_status, top_k, expert_mask,
-                   execution: str = "sparse") -> dict:
+                   execution: str = "sparse") -> PlanStep:
     """:meth:`PrismAD.plan_step` on flat perception tensors (``PERCEPTION_KEYS``)."""
     det = {"feature": flat["det_feature"], "embed": flat["det_embed"], "conf": flat["det_conf"],
            "anchor": flat["det_anchor"], "logits": flat["det_logits"], "slot": flat["det_slot"]}

@@ -108,9 +108,8 @@ def head_forward(model, frames: dict, top_k: int, execution: str = "sparse"):
 
 def head_terms(model, frames: dict, stage: int, top_k: int) -> dict:
     step = head_forward(model, frames, top_k)
-    agents = step["agents"]
-    return planner_terms(agents["index"], agents["anchor"][..., 0:2], frames["det_assign"],
-                         step["per_expert"], step["fused"], frames, stage)
+    return planner_terms(step.agents["index"], step.agents["anchor"][..., 0:2], frames["det_assign"],
+                         step.per_expert, step.fused, frames, stage)
 
 
 @torch.no_grad()
@@ -123,7 +122,7 @@ def head_plans(model, cache: dict, top_k: int = 3, batch_size: int = 256) -> np.
     for start in range(0, n, batch_size):
         frames = {k: v[start:start + batch_size].to(model.plan_anchors.device) for k, v in cache.items()}
         step = head_forward(model, frames, top_k)
-        plan, _, _ = select_command(step["fused"]["plan"], step["fused"]["plan_prob"], frames["command"])
+        plan, _, _ = select_command(step.fused["plan"], step.fused["plan_prob"], frames["command"])
         plans.append(plan.cpu().numpy())
     model.train(was_training)
     return np.concatenate(plans)
