@@ -62,3 +62,24 @@ def xs_model(xs_cfg):
         for p in model.router.logits.parameters():
             p.mul_(8.0)
     return model
+
+
+@pytest.fixture(scope="session")
+def xs_checkpoint(xs_model, tmp_path_factory):
+    """``xs_model`` saved once for every module that loads or exports it."""
+    from prismad.checkpoint import save_checkpoint
+
+    return save_checkpoint(xs_model, tmp_path_factory.mktemp("ckpt") / "xs")
+
+
+@pytest.fixture(scope="session")
+def xs_onnx_sparse(xs_checkpoint, tmp_path_factory):
+    """The sparse ONNX export of ``xs_checkpoint`` (its ``export_checkpoint`` info), exported
+    once per session: the export tests and the peer benchmark's tests read it, none writes it."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from export.onnx_export import export_checkpoint
+
+    return export_checkpoint(xs_checkpoint, tmp_path_factory.mktemp("onnx") / "xs_sparse.onnx",
+                             execution="sparse")
+

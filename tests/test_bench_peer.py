@@ -10,7 +10,6 @@ from fastapi.testclient import TestClient
 from benchmarks.http_load import (BOUNDARY, Corpus, direct_trajectories, served_trajectories,
                                   trajectory_diff)
 from benchmarks.peer import create_naive_app, naive_inputs
-from prismad.checkpoint import save_checkpoint
 from prismad.planner import TorchPlanner
 from serving.frames import decode_frame
 from serving.schemas import FrameMeta
@@ -25,16 +24,13 @@ def corpus():
 
 
 @pytest.fixture(scope="module")
-def ckpt(xs_model, tmp_path_factory):
-    return save_checkpoint(xs_model, tmp_path_factory.mktemp("peer_xs"))
+def ckpt(xs_checkpoint):
+    return xs_checkpoint
 
 
 @pytest.fixture(scope="module")
-def onnx_model(ckpt, tmp_path_factory):
-    from export.onnx_export import export_checkpoint
-
-    out = tmp_path_factory.mktemp("peer_onnx") / "xs.onnx"
-    return export_checkpoint(ckpt, out, execution="sparse")["path"]
+def onnx_model(xs_onnx_sparse):
+    return xs_onnx_sparse["path"]
 
 
 def test_naive_inputs_are_the_full_decode_of_the_server(corpus, xs_cfg):

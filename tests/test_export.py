@@ -17,7 +17,7 @@ import onnx  # noqa: E402
 
 from export.onnx_export import export_checkpoint, graph_digest, read_metadata  # noqa: E402
 from export.ort_planner import OrtPlanner  # noqa: E402
-from prismad.checkpoint import save_checkpoint, weights_hash  # noqa: E402
+from prismad.checkpoint import weights_hash  # noqa: E402
 from prismad.config import EXPERT_NAMES, ModelConfig, get_config  # noqa: E402
 from prismad.interface import INTERFACE_VERSION, Planner, input_names, output_names  # noqa: E402
 from prismad.planner import TorchPlanner  # noqa: E402
@@ -28,16 +28,10 @@ DEFAULT_TOL = 1e-4
 
 
 @pytest.fixture(scope="session")
-def xs_checkpoint(xs_model, tmp_path_factory):
-    return save_checkpoint(xs_model, tmp_path_factory.mktemp("ckpt") / "xs")
-
-
-@pytest.fixture(scope="session")
-def exported(xs_checkpoint, tmp_path_factory):
-    out = tmp_path_factory.mktemp("onnx")
-    sparse = export_checkpoint(xs_checkpoint, out / "xs_sparse.onnx", execution="sparse")
-    dense = export_checkpoint(xs_checkpoint, out / "xs_dense.onnx", execution="dense")
-    return {"sparse": sparse, "dense": dense}
+def exported(xs_checkpoint, xs_onnx_sparse, tmp_path_factory):
+    dense = export_checkpoint(xs_checkpoint, tmp_path_factory.mktemp("onnx") / "xs_dense.onnx",
+                              execution="dense")
+    return {"sparse": xs_onnx_sparse, "dense": dense}
 
 
 @pytest.fixture(scope="session")
