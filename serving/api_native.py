@@ -74,13 +74,15 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> Response
     ctype = _content_type(request)
     with service.admit():
         body = await read_body(request, int(service.config.max_frame_body_mb * 2**20))
+        def on_meta(meta):  # (in the pool job) the log line names the sequence from here on
+            if meta.sequence_id is not None:
+                log_field(request, "seq", meta.sequence_id)
+
         # parse, validate and decode in one decode-pool job (docs/ARCHITECTURE.md, the /v1 path)
         req, meta, decode_ms = await service.prepare_body(
             body, request.headers["content-type"] if ctype == "multipart/form-data" else ctype,
-            owner, request_id(request), arrival=arrival(request))
+            owner, request_id(request), arrival=arrival(request), on_meta=on_meta)
         del body
-        if meta.sequence_id is not None:
-            log_field(request, "seq", meta.sequence_id)
         result = await service.infer(req, request)
     log_field(request, "batch", result.batch_size)
     return _json(plan_document(result, engine, meta, request_id(request), decode_ms, t_start))

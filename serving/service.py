@@ -230,30 +230,34 @@ class PlanService:
         return self._request(engine, inputs, meta, owner, request_id, arrival, hold), seconds * 1e3
 
     async def prepare_body(self, body: bytes, content_type: str, owner: str,
-                           request_id: str = "", arrival: float | None = None
+                           request_id: str = "", arrival: float | None = None, on_meta=None
                            ) -> tuple[FrameRequest, FrameMeta, float]:
         """A ``/v1`` frame's body (multipart with the full ``Content-Type`` header, else JSON)
         -> the engine's request, its meta and the decode time (ms), in ONE decode-pool job:
         parse, validate the meta, check the deadline, name the sequence's hold, decode. The
         hold is taken in two steps (:meth:`Engine.announce_frame` here, before the job waits
-        in the pool, so the batcher sees the frame coming; the sequence attached inside)."""
+        in the pool, so the batcher sees the frame coming; the sequence attached inside).
+        ``on_meta(meta)`` is called in the job as soon as the meta is valid (the request's log
+        line names the sequence even when a later step refuses the frame)."""
         engine = self.require_engine()
         hold = engine.announce_frame()
         try:
             inputs, meta, seconds = await self.run_blocking(
-                self._parse_and_decode, engine, body, content_type, owner, arrival, hold)
+                self._parse_and_decode, engine, body, content_type, owner, arrival, hold, on_meta)
         except BaseException:
             hold.release()
             raise
         return self._request(engine, inputs, meta, owner, request_id, arrival, hold), meta, seconds * 1e3
 
-    def _parse_and_decode(self, engine, body, content_type, owner, arrival, hold):
+    def _parse_and_decode(self, engine, body, content_type, owner, arrival, hold, on_meta=None):
         """(decode pool) :meth:`prepare_body`'s job."""
         if content_type.split(";", 1)[0].strip().lower() == "multipart/form-data":
             images, meta = split_multipart_frame(parse_multipart(body, content_type))
         else:
             images, meta = parse_json_frame(body)
         del body
+        if on_meta is not None:
+            on_meta(meta)
         self.check_deadline(arrival, _timeout_s(meta))
         hold.attach(owner, meta.sequence_id)
         inputs, seconds = self._decode(engine, images, meta, "")

@@ -459,3 +459,15 @@ def test_one_log_line_per_request_with_its_id(client, caplog):
     lines = [rec.getMessage() for rec in caplog.records if rec.name == "prismad.serving.access"]
     assert len(lines) == 1
     assert "rid=req-42 POST /v1/plan 200" in lines[0] and "seq=log-seq" in lines[0]
+
+
+def test_a_frame_refused_after_its_meta_is_parsed_logs_its_sequence(client, caplog, monkeypatch):
+    import logging
+
+    monkeypatch.setattr(client.app.state.service.engine.options, "max_sequences_per_key", 0)
+    with caplog.at_level(logging.INFO, logger="prismad.serving.access"):
+        r = post_frame(client, encoded_frame(71), {"command": 2, "sequence_id": "refused-seq",
+                                                  "timestamp_us": 0, "sequence_start": True})
+    assert r.status_code == 429
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "prismad.serving.access"]
+    assert len(lines) == 1 and "429" in lines[0] and "seq=refused-seq" in lines[0]
