@@ -310,6 +310,36 @@ def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset
     raise RuntimeError("ONNX export failed: " + " | ".join(errors))
 
 
+# The last traced graph (serialised) and what it was traced from: the same model exported at
+# several precisions (``prismad bench precision``, the precision tests) is traced once.
+_LAST_TRACE: dict = {}
+
+
+def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, deformable: str):
+    """(a fresh ModelProto, exporter, errors) of ``model`` traced with the ``deformable``
+    aggregation; a repeat of the last trace (the same weights by content, config, fusion and
+    options) is loaded from its bytes instead of traced again."""
+    import onnx
+
+    from prismad.model.perception import DeformableAggregation, set_deformable_impl
+
+    key = (state_dict_sha256(model), model.cfg.to_json(), getattr(model, "fusion", ""), execution,
+           opset, exporter, optimize, deformable)
+    if _LAST_TRACE.get("key") != key:
+        modules = [m for m in model.modules() if isinstance(m, DeformableAggregation)]
+        impls = [m.impl for m in modules]
+        set_deformable_impl(model, deformable)
+        try:
+            proto, kind, errors = _to_onnx_proto(model, execution, opset, exporter, optimize)
+        finally:
+            for m, impl in zip(modules, impls):
+                m.impl = impl
+        _LAST_TRACE.clear()
+        _LAST_TRACE.update(key=key, data=proto.SerializeToString(), kind=kind, errors=errors)
+    return (onnx.load_model_from_string(_LAST_TRACE["data"]), _LAST_TRACE["kind"],
+            list(_LAST_TRACE["errors"]))
+
+
 def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):
     """The whole model traced (:func:`trace_onnx`); return (ModelProto, exporter, errors)."""
     cfg = model.cfg
@@ -360,15 +390,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if not 17 <= int(opset) <= 23:
         raise ValueError("opset must be between 17 and 23")
     cfg = model.cfg
-    from prismad.model.perception import DeformableAggregation, set_deformable_impl
-
-    impls = [m.impl for m in model.modules() if isinstance(m, DeformableAggregation)]
-    set_deformable_impl(model, deformable)
-    try:
-        proto, kind, fallback_errors = _to_onnx_proto(model, execution, int(opset), exporter, optimize)
-    finally:
-        for m, impl in zip((m for m in model.modules() if isinstance(m, DeformableAggregation)), impls):
-            m.impl = impl
+    proto, kind, fallback_errors = _traced(model, execution, int(opset), exporter, optimize, deformable)
     weights_sha256 = weights_sha256 or state_dict_sha256(model)
     _check_names(proto, cfg)
     _strip_trace_metadata(proto.graph)

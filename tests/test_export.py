@@ -464,3 +464,33 @@ def test_provider_list_falls_back_to_the_cpu(exported, caplog):
         assert "CUDAExecutionProvider" in caplog.text and "running on CPUExecutionProvider" in caplog.text
     assert planner.execution_provider in available
     assert planner.session_providers[-1] == "CPUExecutionProvider"
+
+
+def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
+    """export_onnx keeps the last trace: the same weights (by content), config and options are
+    loaded from its bytes (a fresh proto each time), anything else is traced again."""
+    import export.onnx_export as oe
+    from prismad.model.prismad import PrismAD
+
+    traces = []
+
+    def fake_trace(model, execution, opset, exporter, optimize):
+        traces.append(execution)
+        graph = onnx.helper.make_graph([], f"g{len(traces)}", [], [])
+        return onnx.helper.make_model(graph), "dynamo", []
+
+    monkeypatch.setattr(oe, "_LAST_TRACE", {})
+    monkeypatch.setattr(oe, "_to_onnx_proto", fake_trace)
+    torch.manual_seed(0)
+    model = PrismAD(xs_cfg).eval()
+    first, _, _ = oe._traced(model, "sparse", 20, "auto", True, "fast")
+    again, _, _ = oe._traced(model, "sparse", 20, "auto", True, "fast")
+    assert traces == ["sparse"] and again.graph.name == "g1" and again is not first
+    again.graph.name = "changed"  # a caller's edit does not reach the kept trace
+    assert oe._traced(model, "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"
+    oe._traced(model, "dense", 20, "auto", True, "fast")
+    oe._traced(model, "dense", 20, "auto", True, "reference")
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    oe._traced(model, "dense", 20, "auto", True, "reference")
+    assert traces == ["sparse", "dense", "dense", "dense"]
