@@ -21,7 +21,10 @@ import numpy as np
 PRECISIONS = ("fp32", "fp16", "int8")
 
 
-def _run_split(planner, dataset, lanes: int = 8, top_k: int = 3, log=print) -> dict:
+LANES = 8  # scenes advanced side by side (the dataset keeps that many scenes simulated)
+
+
+def _run_split(planner, dataset, lanes: int = LANES, top_k: int = 3, log=print) -> dict:
     """Every frame of ``dataset`` through ``planner`` on sequence lanes, the state carried."""
     from prismad.sequences import lane_schedule
 
@@ -89,7 +92,9 @@ def run_precision(checkpoint: str, precisions=PRECISIONS, split: str = "val", nu
         precisions = ("fp32",) + precisions
     machine = machine_info(threads)
     exports, acc, gates = {}, {}, {}
-    data = WorldDataset(split, num_scenes, cfg.image_height, cfg.image_width, keep_scenes=2)
+    # every lane's scene stays simulated while its frames are read (with fewer kept, scenes
+    # were simulated again for every step of the lanes: minutes per precision)
+    data = WorldDataset(split, num_scenes, cfg.image_height, cfg.image_width, keep_scenes=LANES)
     gt = ground_truth(data, np.arange(len(data)))
     for p in precisions:
         t0 = time.perf_counter()
