@@ -159,7 +159,7 @@ def precision_markdown(report: dict) -> str:
     lines += ["", "| Precision | " + " | ".join(f"FPS {c} (x fp32)" for c in speed_cols)
               + " | L2 avg (m) | L2 change | Col avg (%) | Col change | det mAP (change) | map mAP (change) "
               "| max plan diff vs fp32 (m) | If gates | expert rows top-1 |",
-              "|" + "---|" * (9 + len(speed_cols))]
+              "|" + "---|" * (10 + len(speed_cols))]
     for p in report["precisions"]:
         a, g = report["accuracy"][p], report["gates"][p]
         sp = " | ".join(f"{report['speed'][c][p]['fps']:.2f} ({report['speed'][c][p]['speedup']:.2f}x)"

@@ -193,3 +193,17 @@ def test_fps_onnx_model_smoke(ckpt, tmp_path):
     rows = {r["top_k"]: r for r in json.loads(out.read_text())["rows"]}
     assert rows[1]["experts_executed_per_frame"] == 1.0
     assert rows[3]["experts_executed_per_frame"] == 3.0
+
+
+def test_precision_table_has_as_many_separators_as_columns():
+    from benchmarks.precision import precision_markdown
+
+    acc = {"l2_avg": 0.27, "collision_avg": 0.28, "det_map": 0.04, "map_map": 0.28, "l2_change_pct": 1.0,
+           "collision_change": 0.0, "det_map_change": 0.0, "map_map_change": 0.0, "plan_max_abs_diff_vs_fp32": 0.1}
+    report = {"config": "tiny", "checkpoint": "ckpt", "frames": 40, "num_scenes": 1, "split": "val", "threads": 1,
+              "machine": {"date_utc": "d", "cpu": "c", "load": {}}, "precisions": ["fp32", "int8"],
+              "accuracy": {"fp32": acc, "int8": acc}, "gates": {p: {"if_gates": 2, "expert_rows_top1": [1, 0, 0]}
+                                                                for p in ("fp32", "int8")},
+              "speed": {c: {p: {"fps": 1.0, "speedup": 1.0} for p in ("fp32", "int8")} for c in ("tiny", "paper")}}
+    rows = [line for line in precision_markdown(report).splitlines() if line.startswith("|")]
+    assert len(rows) == 4 and len({row.count("|") for row in rows}) == 1, rows
