@@ -54,6 +54,7 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
+from collections import OrderedDict
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -310,22 +311,24 @@ def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset
     raise RuntimeError("ONNX export failed: " + " | ".join(errors))
 
 
-# The last traced graph (serialised) and what it was traced from: the same model exported at
-# several precisions (``prismad bench precision``, the precision tests) is traced once.
-_LAST_TRACE: dict = {}
+# The last two traced graphs (serialised) and what they were traced from: the same model exported
+# at several precisions (``prismad bench precision``, the precision tests), in both execution
+# modes, is traced once per mode.
+_TRACES: "OrderedDict[tuple, tuple]" = OrderedDict()
+_KEEP_TRACES = 2
 
 
 def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, deformable: str):
     """(a fresh ModelProto, exporter, errors) of ``model`` traced with the ``deformable``
-    aggregation; a repeat of the last trace (the same weights by content, config, fusion and
-    options) is loaded from its bytes instead of traced again."""
+    aggregation; a repeat of one of the last two traces (the same weights by content, config,
+    fusion and options) is loaded from its bytes instead of traced again."""
     import onnx
 
     from prismad.model.perception import DeformableAggregation, set_deformable_impl
 
     key = (state_dict_sha256(model), model.cfg.to_json(), getattr(model, "fusion", ""), execution,
            opset, exporter, optimize, deformable)
-    if _LAST_TRACE.get("key") != key:
+    if key not in _TRACES:
         modules = [m for m in model.modules() if isinstance(m, DeformableAggregation)]
         impls = [m.impl for m in modules]
         set_deformable_impl(model, deformable)
@@ -334,10 +337,12 @@ def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, de
         finally:
             for m, impl in zip(modules, impls):
                 m.impl = impl
-        _LAST_TRACE.clear()
-        _LAST_TRACE.update(key=key, data=proto.SerializeToString(), kind=kind, errors=errors)
-    return (onnx.load_model_from_string(_LAST_TRACE["data"]), _LAST_TRACE["kind"],
-            list(_LAST_TRACE["errors"]))
+        _TRACES[key] = (proto.SerializeToString(), kind, errors)
+        while len(_TRACES) > _KEEP_TRACES:
+            _TRACES.popitem(last=False)
+    _TRACES.move_to_end(key)
+    data, kind, errors = _TRACES[key]
+    return onnx.load_model_from_string(data), kind, list(errors)
 
 
 def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: bool):

@@ -467,8 +467,10 @@ def test_provider_list_falls_back_to_the_cpu(exported, caplog):
 
 
 def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
-    """export_onnx keeps the last trace: the same weights (by content), config and options are
-    loaded from its bytes (a fresh proto each time), anything else is traced again."""
+    """export_onnx keeps the last two traces: the same weights (by content), config and options
+    are loaded from their bytes (a fresh proto each time), anything else is traced again."""
+    from collections import OrderedDict
+
     import export.onnx_export as oe
     from prismad.model.prismad import PrismAD
 
@@ -479,7 +481,7 @@ def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
         graph = onnx.helper.make_graph([], f"g{len(traces)}", [], [])
         return onnx.helper.make_model(graph), "dynamo", []
 
-    monkeypatch.setattr(oe, "_LAST_TRACE", {})
+    monkeypatch.setattr(oe, "_TRACES", OrderedDict())
     monkeypatch.setattr(oe, "_to_onnx_proto", fake_trace)
     torch.manual_seed(0)
     model = PrismAD(xs_cfg).eval()
@@ -489,8 +491,11 @@ def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
     again.graph.name = "changed"  # a caller's edit does not reach the kept trace
     assert oe._traced(model, "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"
     oe._traced(model, "dense", 20, "auto", True, "fast")
-    oe._traced(model, "dense", 20, "auto", True, "reference")
+    assert oe._traced(model, "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"  # both kept
+    oe._traced(model, "dense", 20, "auto", True, "reference")  # a third: the oldest (dense) goes
+    oe._traced(model, "dense", 20, "auto", True, "fast")
+    assert traces == ["sparse", "dense", "dense", "dense"]
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
-    oe._traced(model, "dense", 20, "auto", True, "reference")
-    assert traces == ["sparse", "dense", "dense", "dense"]
+    oe._traced(model, "dense", 20, "auto", True, "fast")
+    assert traces == ["sparse", "dense", "dense", "dense", "dense"]
