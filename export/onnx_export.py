@@ -321,7 +321,8 @@ _KEEP_TRACES = 2
 def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, deformable: str):
     """(a fresh ModelProto, exporter, errors) of ``model`` traced with the ``deformable``
     aggregation; a repeat of one of the last two traces (the same weights by content, config,
-    fusion and options) is loaded from its bytes instead of traced again."""
+    fusion and options) is loaded from its bytes instead of traced again. Traces of the legacy
+    exporter (seconds) are not kept."""
     import onnx
 
     from prismad.model.perception import DeformableAggregation, set_deformable_impl
@@ -337,6 +338,8 @@ def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, de
         finally:
             for m, impl in zip(modules, impls):
                 m.impl = impl
+        if exporter == "legacy":  # quick to trace again: it does not push out a dynamo trace
+            return proto, kind, list(errors)
         _TRACES[key] = (proto.SerializeToString(), kind, errors)
         while len(_TRACES) > _KEEP_TRACES:
             _TRACES.popitem(last=False)

@@ -495,7 +495,11 @@ def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
     oe._traced(model, "dense", 20, "auto", True, "reference")  # a third: the oldest (dense) goes
     oe._traced(model, "dense", 20, "auto", True, "fast")
     assert traces == ["sparse", "dense", "dense", "dense"]
+    oe._traced(model, "sparse", 20, "legacy", True, "fast")  # not kept: pushes nothing out
+    oe._traced(model, "sparse", 20, "legacy", True, "fast")
+    oe._traced(model, "dense", 20, "auto", True, "fast")
+    assert traces == ["sparse", "dense", "dense", "dense", "sparse", "sparse"]
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
     oe._traced(model, "dense", 20, "auto", True, "fast")
-    assert traces == ["sparse", "dense", "dense", "dense", "dense"]
+    assert traces == ["sparse", "dense", "dense", "dense", "sparse", "sparse", "dense"]
