@@ -318,16 +318,17 @@ _TRACES: "OrderedDict[tuple, tuple]" = OrderedDict()
 _KEEP_TRACES = 2
 
 
-def _traced(model, execution: str, opset: int, exporter: str, optimize: bool, deformable: str):
-    """(a fresh ModelProto, exporter, errors) of ``model`` traced with the ``deformable``
-    aggregation; a repeat of one of the last two traces (the same weights by content, config,
+def _traced(model, content: str, execution: str, opset: int, exporter: str, optimize: bool,
+            deformable: str):
+    """(a fresh ModelProto, exporter, errors) of ``model`` (``content``: its
+    :func:`state_dict_sha256`) traced with the ``deformable`` aggregation; a repeat of one of the last two traces (the same weights by content, config,
     fusion and options) is loaded from its bytes instead of traced again. Traces of the legacy
     exporter (seconds) are not kept."""
     import onnx
 
     from prismad.model.perception import DeformableAggregation, set_deformable_impl
 
-    key = (state_dict_sha256(model), model.cfg.to_json(), getattr(model, "fusion", ""), execution,
+    key = (content, model.cfg.to_json(), getattr(model, "fusion", ""), execution,
            opset, exporter, optimize, deformable)
     if key not in _TRACES:
         modules = [m for m in model.modules() if isinstance(m, DeformableAggregation)]
@@ -398,8 +399,10 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if not 17 <= int(opset) <= 23:
         raise ValueError("opset must be between 17 and 23")
     cfg = model.cfg
-    proto, kind, fallback_errors = _traced(model, execution, int(opset), exporter, optimize, deformable)
-    weights_sha256 = weights_sha256 or state_dict_sha256(model)
+    content = state_dict_sha256(model)  # the trace cache's key, and the weights' id without a file
+    proto, kind, fallback_errors = _traced(model, content, execution, int(opset), exporter, optimize,
+                                           deformable)
+    weights_sha256 = weights_sha256 or content
     _check_names(proto, cfg)
     _strip_trace_metadata(proto.graph)
     gates = label_expert_gates(proto.graph)

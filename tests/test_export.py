@@ -485,21 +485,21 @@ def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
     monkeypatch.setattr(oe, "_to_onnx_proto", fake_trace)
     torch.manual_seed(0)
     model = PrismAD(xs_cfg).eval()
-    first, _, _ = oe._traced(model, "sparse", 20, "auto", True, "fast")
-    again, _, _ = oe._traced(model, "sparse", 20, "auto", True, "fast")
+    first, _, _ = oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "auto", True, "fast")
+    again, _, _ = oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "auto", True, "fast")
     assert traces == ["sparse"] and again.graph.name == "g1" and again is not first
     again.graph.name = "changed"  # a caller's edit does not reach the kept trace
-    assert oe._traced(model, "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"
-    oe._traced(model, "dense", 20, "auto", True, "fast")
-    assert oe._traced(model, "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"  # both kept
-    oe._traced(model, "dense", 20, "auto", True, "reference")  # a third: the oldest (dense) goes
-    oe._traced(model, "dense", 20, "auto", True, "fast")
+    assert oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"
+    oe._traced(model, oe.state_dict_sha256(model), "dense", 20, "auto", True, "fast")
+    assert oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "auto", True, "fast")[0].graph.name == "g1"  # both kept
+    oe._traced(model, oe.state_dict_sha256(model), "dense", 20, "auto", True, "reference")  # a third: the oldest (dense) goes
+    oe._traced(model, oe.state_dict_sha256(model), "dense", 20, "auto", True, "fast")
     assert traces == ["sparse", "dense", "dense", "dense"]
-    oe._traced(model, "sparse", 20, "legacy", True, "fast")  # not kept: pushes nothing out
-    oe._traced(model, "sparse", 20, "legacy", True, "fast")
-    oe._traced(model, "dense", 20, "auto", True, "fast")
+    oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "legacy", True, "fast")  # not kept: pushes nothing out
+    oe._traced(model, oe.state_dict_sha256(model), "sparse", 20, "legacy", True, "fast")
+    oe._traced(model, oe.state_dict_sha256(model), "dense", 20, "auto", True, "fast")
     assert traces == ["sparse", "dense", "dense", "dense", "sparse", "sparse"]
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
-    oe._traced(model, "dense", 20, "auto", True, "fast")
+    oe._traced(model, oe.state_dict_sha256(model), "dense", 20, "auto", True, "fast")
     assert traces == ["sparse", "dense", "dense", "dense", "sparse", "sparse", "dense"]
