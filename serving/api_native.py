@@ -71,7 +71,7 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> Response
     t_start = time.perf_counter()
     service = get_service(request)
     engine = service.require_engine()
-    ctype = _content_type(request)
+    _content_type(request)  # 415 before the body is read
     with service.admit():
         body = await read_body(request, int(service.config.max_frame_body_mb * 2**20))
         def on_meta(meta):  # (in the pool job) the log line names the sequence from here on
@@ -80,8 +80,8 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> Response
 
         # parse, validate and decode in one decode-pool job (docs/ARCHITECTURE.md, the /v1 path)
         req, meta, decode_ms = await service.prepare_body(
-            body, request.headers["content-type"] if ctype == "multipart/form-data" else ctype,
-            owner, request_id(request), arrival=arrival(request), on_meta=on_meta)
+            body, request.headers["content-type"], owner, request_id(request),
+            arrival=arrival(request), on_meta=on_meta)
         del body
         result = await service.infer(req, request)
     log_field(request, "batch", result.batch_size)

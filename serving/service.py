@@ -232,7 +232,8 @@ class PlanService:
     async def prepare_body(self, body: bytes, content_type: str, owner: str,
                            request_id: str = "", arrival: float | None = None, on_meta=None
                            ) -> tuple[FrameRequest, FrameMeta, float]:
-        """A ``/v1`` frame's body (multipart with the full ``Content-Type`` header, else JSON)
+        """A ``/v1`` frame's body (its ``Content-Type`` header, checked by the route: multipart
+        with its boundary, or JSON)
         -> the engine's request, its meta and the decode time (ms), in ONE decode-pool job:
         parse, validate the meta, check the deadline, name the sequence's hold, decode. The
         hold is taken in two steps (:meth:`Engine.announce_frame` here, before the job waits
