@@ -95,7 +95,7 @@ def run_scale(model: str | None = None, config: str = "tiny", backend: str = "au
                                     state_store=redis_url, ray_num_replicas=n,
                                     ray_replica_cpus=replica_cpus, ray_batching=mode,
                                     state_store_prefix=f"scale-{mode}-{n}:",
-                                    log_level="warning").validate()
+                                    log_level="warning")
                 t_dep = time.perf_counter()
                 serve.run(build(cfg), name=APP_NAME, route_prefix="/")
                 _wait_ready(url, n)

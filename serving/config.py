@@ -2,31 +2,40 @@
 
 Each option has a command-line flag (``--max-batch-size``) and an environment variable
 (``PRISMAD_MAX_BATCH_SIZE``); the flag wins over the environment, the environment over the
-default. :func:`options_table` renders the table for the README and ``--help``.
+default. :class:`ServingConfig` is a pydantic-settings model: it reads the ``PRISMAD_*``
+variables itself, parses and bounds every value, and :func:`from_env` turns its validation
+errors into one line naming the flag and the variable. :func:`options_table` renders the table
+for the README and ``--help``.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import os
-from dataclasses import dataclass, field
+from contextvars import ContextVar
+from typing import Any, Literal, Mapping, get_args, get_origin
+
+from pydantic import Field, ValidationError, model_validator
+from pydantic_settings import BaseSettings, InitSettingsSource, SettingsConfigDict
 
 from prismad.devices import available_cpus
 
 ENV_PREFIX = "PRISMAD_"
+# an explicit environment for from_env(environ=...) (tests, ``serve run``); None: os.environ
+_ENVIRON: ContextVar[Mapping[str, str] | None] = ContextVar("prismad_environ", default=None)
 
 
-def _opt(default, help: str, choices=None):
-    return field(default=default, metadata={"help": help, "choices": choices})
+def _opt(default, help: str, **bounds):
+    return Field(default, description=help, **bounds)
 
 
-@dataclass
-class ServingConfig:
+class ServingConfig(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid",
+                                      validate_default=False)
+
     # -- model -------------------------------------------------------------------------
     model: str = _opt("", "checkpoint directory (torch) or .onnx file (onnx)")
-    backend: str = _opt("auto", "onnx, torch, or auto (onnx for a .onnx file or a directory "
-                        "holding model.onnx, else torch)", ("auto", "onnx", "torch"))
+    backend: Literal["auto", "onnx", "torch"] = _opt(
+        "auto", "onnx, torch, or auto (onnx for a .onnx file or a directory holding model.onnx, "
+        "else torch)")
     device: str = _opt("auto", "torch backend: cpu, cuda or cuda:N (auto: cuda when available)")
     compile: bool = _opt(False, "torch backend: run the model through torch.compile (compiled "
                          "at the warm-up batch sizes)")
@@ -35,36 +44,36 @@ class ServingConfig:
                           "has it, else cpu; an unavailable one is logged and skipped; "
                           "/v1/model names the one that runs")
     instances: int = _opt(1, "model instances, each with its own batcher worker; sequences "
-                          "are pinned to an instance by id")
+                          "are pinned to an instance by id", ge=1)
     threads: int = _opt(0, "thread budget shared by the model instances and the decode pool "
-                        "(0: the machine's cores)")
+                        "(0: the machine's cores)", ge=0)
     decode_workers: int = _opt(0, "frames decoded at once (0: a quarter of the budget, 1..8); "
-                               "each frame's images decode in parallel on every core")
+                               "each frame's images decode in parallel on every core", ge=0)
     fast_decode: bool = _opt(True, "JPEG decoding at 1/2, 1/4 or 1/8 size when the image is "
                              "at least that much wider than the model input")
     # -- network -----------------------------------------------------------------------
     host: str = _opt("127.0.0.1", "bind address (loopback by default)")
-    port: int = _opt(8000, "TCP port")
+    port: int = _opt(8000, "TCP port", ge=1)
     api_key_file: str = _opt("", "file of API keys, one per line (`name:key` or `key`); "
                              "empty: no authentication")
     # -- dynamic batching --------------------------------------------------------------
-    max_batch_size: int = _opt(8, "most frames in one model call")
+    max_batch_size: int = _opt(8, "most frames in one model call", ge=1)
     max_queue_delay_ms: float = _opt(5.0, "longest wait for more frames after the first "
-                                     "frame of a batch was queued")
+                                     "frame of a batch was queued", ge=0)
     max_decode_wait_ms: float = _opt(100.0, "longest a batch stays open, from its first "
                                      "frame's queueing, for frames it sees being decoded "
                                      "(with none decoding and none queued a frame runs at "
-                                     "once)")
+                                     "once)", ge=0)
     max_queue_size: int = _opt(64, "frames waiting for a batch; beyond it requests get 503 "
-                               "with Retry-After")
+                               "with Retry-After", ge=1)
     request_timeout_s: float = _opt(30.0, "deadline of a frame from arrival (504 after it; "
-                                    "a frame may ask for less with timeout_ms)")
+                                    "a frame may ask for less with timeout_ms)", gt=0)
     # -- sequences ---------------------------------------------------------------------
     sequence_idle_timeout_s: float = _opt(60.0, "a sequence without frames for this long "
-                                          "is evicted")
+                                          "is evicted", gt=0)
     sequence_max_gap_s: float = _opt(5.0, "a frame further than this from its sequence's "
-                                     "previous frame restarts the sequence (state_reset)")
-    max_sequences_per_key: int = _opt(1024, "live sequences per API key (429 beyond)")
+                                     "previous frame restarts the sequence (state_reset)", gt=0)
+    max_sequences_per_key: int = _opt(1024, "live sequences per API key (429 beyond)", ge=1)
     state_store: str = _opt("memory", "where sequence state lives: memory (this process) or "
                             "redis://host:port/db, shared by every replica (state tensors, last "
                             "timestamp, owner, last answer, model version; idle sequences "
@@ -72,93 +81,83 @@ class ServingConfig:
     state_store_prefix: str = _opt("prismad:", "key prefix in the shared state store (one per "
                                    "deployment sharing a Redis)")
     # -- limits ------------------------------------------------------------------------
-    max_frame_body_mb: float = _opt(32.0, "body limit of POST /v1/plan (413 beyond)")
-    max_batch_body_mb: float = _opt(256.0, "body limit of POST /v1/plan/batch")
-    max_frames_per_request: int = _opt(64, "frames in one POST /v1/plan/batch")
+    max_frame_body_mb: float = _opt(32.0, "body limit of POST /v1/plan (413 beyond)", gt=0)
+    max_batch_body_mb: float = _opt(256.0, "body limit of POST /v1/plan/batch", gt=0)
+    max_frames_per_request: int = _opt(64, "frames in one POST /v1/plan/batch", ge=1)
     max_image_mb: float = _opt(48.0, "decoded size of one camera image, from its header "
-                               "before decoding (413 beyond)")
+                               "before decoding (413 beyond)", gt=0)
     max_frame_decoded_mb: float = _opt(160.0, "decoded size of one frame's images together "
-                                       "(413 beyond)")
+                                       "(413 beyond)", gt=0)
     max_decoded_mb_in_flight: float = _opt(512.0, "decoded image bytes in flight, server-wide "
-                                           "(503 with Retry-After beyond)")
+                                           "(503 with Retry-After beyond)", gt=0)
     max_requests_in_flight: int = _opt(0, "inference requests admitted at once, counted from "
                                        "the moment the body is read (decode, queue and "
                                        "inference included); beyond, 503 with Retry-After "
-                                       "(0: max-queue-size + max-batch-size x instances)")
+                                       "(0: max-queue-size + max-batch-size x instances)", ge=0)
     # -- connections -------------------------------------------------------------------
     header_timeout_s: float = _opt(10.0, "a connection must send a request's complete headers "
                                    "within this time (from its opening or its previous "
-                                   "response); closed with 408 otherwise (idle connections too)")
+                                   "response); closed with 408 otherwise (idle connections too)",
+                                   gt=0)
     body_timeout_s: float = _opt(60.0, "a request's body must arrive in full within this time "
-                                 "after its headers (408 and closed otherwise)")
+                                 "after its headers (408 and closed otherwise)", gt=0)
     keep_alive_timeout_s: float = _opt(5.0, "an idle keep-alive connection is closed after "
-                                       "this time")
+                                       "this time", gt=0)
     max_connections: int = _opt(1024, "concurrent connections and requests (uvicorn's "
-                                "limit_concurrency); beyond, 503")
+                                "limit_concurrency); beyond, 503", ge=1)
     # -- Ray Serve (prismad serve --ray; needs the 'ray' extra) --------------------------
     ray: bool = _opt(False, "serve on Ray Serve: replicas of this server (each with its own "
                      "engine) behind Ray's HTTP proxy on --host/--port; use a shared "
                      "--state-store redis://... with more than one replica")
     ray_address: str = _opt("", "Ray cluster to join (empty: start a local one)")
     ray_num_replicas: int = _opt(1, "fixed replica count (ignored when --ray-max-replicas is "
-                                 "set)")
-    ray_min_replicas: int = _opt(1, "autoscaling: fewest replicas")
+                                 "set)", ge=1)
+    ray_min_replicas: int = _opt(1, "autoscaling: fewest replicas", ge=1)
     ray_max_replicas: int = _opt(0, "autoscaling: most replicas (0: no autoscaling, "
-                                 "--ray-num-replicas fixed)")
+                                 "--ray-num-replicas fixed)", ge=0)
     ray_target_ongoing_requests: float = _opt(8.0, "autoscaling: requests in flight per "
-                                              "replica the autoscaler aims for")
+                                              "replica the autoscaler aims for", gt=0)
     ray_max_ongoing_requests: int = _opt(64, "requests one replica takes at once (the proxy "
-                                         "queues the rest)")
-    ray_replica_cpus: float = _opt(1.0, "CPUs Ray reserves per replica")
-    ray_batching: str = _opt("engine", "engine: the engine's dynamic batcher in each replica; "
-                             "serve: Ray Serve's @serve.batch gathers the frames and the engine "
-                             "runs them at once", ("engine", "serve"))
+                                         "queues the rest)", ge=1)
+    ray_replica_cpus: float = _opt(1.0, "CPUs Ray reserves per replica", ge=0)
+    ray_batching: Literal["engine", "serve"] = _opt(
+        "engine", "engine: the engine's dynamic batcher in each replica; serve: Ray Serve's "
+        "@serve.batch gathers the frames and the engine runs them at once")
     # -- operations --------------------------------------------------------------------
     warmup: bool = _opt(True, "run the model at batch 1 and max-batch-size before /readyz "
                         "turns ready")
-    graceful_shutdown_s: float = _opt(30.0, "on SIGTERM, time in-flight requests get to finish")
+    graceful_shutdown_s: float = _opt(30.0, "on SIGTERM, time in-flight requests get to "
+                                      "finish", gt=0)
     viewer: bool = _opt(True, "GET /viewer, the live viewer page, and POST /v1/demo/frames, "
                         "its synthetic scenes (behind the API keys like /v1)")
-    log_level: str = _opt("info", "debug, info, warning or error",
-                          ("debug", "info", "warning", "error"))
+    log_level: Literal["debug", "info", "warning", "error"] = _opt(
+        "info", "debug, info, warning or error")
 
-    def validate(self) -> "ServingConfig":
-        positive = ["instances", "port", "max_batch_size", "max_queue_size",
-                    "max_sequences_per_key", "max_frames_per_request", "max_connections"]
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["max_queue_delay_ms", "max_decode_wait_ms", "threads", "decode_workers",
-                     "max_requests_in_flight"]:
-            if getattr(self, name) < 0:
-                raise ValueError(f"{flag(name)} must not be negative")
-        for name in ["request_timeout_s", "sequence_idle_timeout_s", "sequence_max_gap_s",
-                     "max_frame_body_mb", "max_batch_body_mb", "max_image_mb",
-                     "max_frame_decoded_mb", "max_decoded_mb_in_flight", "header_timeout_s",
-                     "body_timeout_s", "keep_alive_timeout_s", "graceful_shutdown_s"]:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{flag(name)} must be positive")
+    @model_validator(mode="after")
+    def _consistent(self) -> "ServingConfig":
         store = self.state_store.strip()
         if store != "memory" and not store.startswith(("redis://", "rediss://", "unix://")):
             raise ValueError(f"{flag('state_store')} must be 'memory' or a redis:// URL, "
                              f"got {self.state_store!r}")
-        for name in ["ray_num_replicas", "ray_min_replicas", "ray_max_ongoing_requests"]:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{flag(name)} must be at least 1, got {getattr(self, name)}")
         if self.ray_max_replicas and self.ray_max_replicas < self.ray_min_replicas:
             raise ValueError(f"{flag('ray_max_replicas')} must be 0 or at least "
                              f"{flag('ray_min_replicas')}")
-        if not (self.ray_target_ongoing_requests > 0 and self.ray_replica_cpus >= 0):
-            raise ValueError(f"{flag('ray_target_ongoing_requests')} must be positive and "
-                             f"{flag('ray_replica_cpus')} not negative")
         if self.max_frame_decoded_mb > self.max_decoded_mb_in_flight:
             raise ValueError(f"{flag('max_frame_decoded_mb')} must not exceed "
                              f"{flag('max_decoded_mb_in_flight')} (a frame could never decode)")
-        for f in dataclasses.fields(self):
-            choices = f.metadata.get("choices")
-            if choices and getattr(self, f.name) not in choices:
-                raise ValueError(f"{flag(f.name)} must be one of {', '.join(choices)}")
         return self
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings,
+                                   dotenv_settings, file_secret_settings):
+        """Keyword arguments over the environment over the defaults (no .env or secrets
+        files); the environment is :func:`from_env`'s mapping when it was given one."""
+        environ = _ENVIRON.get()
+        if environ is not None:
+            env_settings = InitSettingsSource(settings_cls, {
+                name: environ[env_name(name)] for name in settings_cls.model_fields
+                if env_name(name) in environ})
+        return init_settings, env_settings
 
     # -- derived -----------------------------------------------------------------------
     def resolved_backend(self) -> str:
@@ -191,53 +190,61 @@ def env_name(name: str) -> str:
     return ENV_PREFIX + name.upper()
 
 
-def _parse(f: dataclasses.Field, text: str):
-    kind = type(f.default)
-    if kind is bool:
-        low = text.strip().lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"{env_name(f.name)}: expected true/false, got {text!r}")
+def _one_line(exc: ValidationError) -> str:
+    """The first error of ``exc`` as '--flag (PRISMAD_FLAG): what, got value'."""
+    err = exc.errors(include_url=False)[0]
+    msg = err["msg"].removeprefix("Value error, ")
+    if not err["loc"]:  # a cross-field rule: its message names the flags
+        return msg
+    name = str(err["loc"][0])
+    if err["type"] == "extra_forbidden":
+        return f"{name}: not a prismad serve option"
+    return f"{flag(name)} ({env_name(name)}): {msg[0].lower()}{msg[1:]}, got {err['input']!r}"
+
+
+def from_env(environ: Mapping[str, str] | None = None, **overrides) -> ServingConfig:
+    """Defaults, then ``PRISMAD_*`` variables (of ``environ``, else the process's), then
+    ``overrides`` (not None). Errors: ValueError, one line naming the flag and variable."""
+    token = _ENVIRON.set(environ)
     try:
-        return kind(text)
-    except ValueError:
-        raise ValueError(f"{env_name(f.name)}: expected {kind.__name__}, got {text!r}") from None
+        return ServingConfig(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        raise ValueError(_one_line(exc)) from None
+    finally:
+        _ENVIRON.reset(token)
 
 
-def from_env(environ=None, **overrides) -> ServingConfig:
-    """Defaults, then ``PRISMAD_*`` variables, then ``overrides`` (not None)."""
-    environ = os.environ if environ is None else environ
-    values = {}
-    for f in dataclasses.fields(ServingConfig):
-        if env_name(f.name) in environ:
-            values[f.name] = _parse(f, environ[env_name(f.name)])
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    return ServingConfig(**values).validate()
+def _argparse_type(annotation) -> Any:
+    return annotation if annotation in (int, float) else str
+
+
+def _choices(annotation) -> tuple | None:
+    return get_args(annotation) if get_origin(annotation) is Literal else None
 
 
 def add_arguments(parser) -> None:
     """One flag per option; defaults come from the environment at parse time (None here)."""
-    for f in dataclasses.fields(ServingConfig):
-        help_text = f"{f.metadata['help']} [env {env_name(f.name)}, default {f.default!r}]"
+    import argparse
+
+    for name, f in ServingConfig.model_fields.items():
+        help_text = f"{f.description} [env {env_name(name)}, default {f.default!r}]"
         if isinstance(f.default, bool):
-            parser.add_argument(flag(f.name), dest=f.name, default=None,
+            parser.add_argument(flag(name), dest=name, default=None,
                                 action=argparse.BooleanOptionalAction, help=help_text)
         else:
-            parser.add_argument(flag(f.name), dest=f.name, default=None, type=type(f.default),
-                                choices=f.metadata.get("choices"), help=help_text)
+            parser.add_argument(flag(name), dest=name, default=None,
+                                type=_argparse_type(f.annotation),
+                                choices=_choices(f.annotation), help=help_text)
 
 
 def from_args(args, environ=None) -> ServingConfig:
-    names = [f.name for f in dataclasses.fields(ServingConfig)]
-    return from_env(environ, **{n: getattr(args, n, None) for n in names})
+    return from_env(environ, **{n: getattr(args, n, None) for n in ServingConfig.model_fields})
 
 
 def options_table() -> str:
     """Markdown table of every option (README)."""
     rows = ["| flag | environment | default | meaning |", "|---|---|---|---|"]
-    for f in dataclasses.fields(ServingConfig):
-        rows.append(f"| `{flag(f.name)}` | `{env_name(f.name)}` | `{f.default!r}` | "
-                    f"{f.metadata['help']} |")
+    for name, f in ServingConfig.model_fields.items():
+        rows.append(f"| `{flag(name)}` | `{env_name(name)}` | `{f.default!r}` | "
+                    f"{f.description} |")
     return "\n".join(rows)

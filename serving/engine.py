@@ -184,7 +184,7 @@ class _NullMetrics:
 
 def _serving_default(name: str):
     """The default of ``prismad serve``'s option ``name`` (serving.config: one source)."""
-    return ServingConfig.__dataclass_fields__[name].default
+    return ServingConfig.model_fields[name].default
 
 
 @dataclass

@@ -50,7 +50,7 @@ def planner_server(planner, threads: int = 0):
 
     cfg = ServingConfig(model="<in-process>", threads=threads, max_batch_size=1,
                         max_queue_delay_ms=0.0, warmup=True, log_level="warning",
-                        request_timeout_s=300.0, max_frame_body_mb=256.0).validate()
+                        request_timeout_s=300.0, max_frame_body_mb=256.0)
     app = create_app(cfg, planners=[planner])
     with loopback_server(app, name="prismad-closed-loop-server") as url:
         yield url

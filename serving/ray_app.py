@@ -28,7 +28,6 @@ pods, or use Ray's metrics, for the fleet).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import signal
@@ -134,15 +133,15 @@ class PrismADReplica:
         import serving.ray_app as this
         from serving.service import PlanService
 
-        cfg = ServingConfig(**config).validate()
+        cfg = ServingConfig(**config)
         if not cfg.threads:  # the replica's CPUs, not the whole machine's
-            cfg = dataclasses.replace(cfg, threads=max(1, round(cfg.ray_replica_cpus) or 1))
+            cfg = cfg.model_copy(update=dict(threads=max(1, round(cfg.ray_replica_cpus) or 1)))
         logging.basicConfig(level=cfg.log_level.upper(),
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         service_cls = PlanService
         if cfg.ray_batching == "serve":
             service_cls = _serve_batch_service(PlanService, cfg)
-            cfg = dataclasses.replace(cfg, max_queue_delay_ms=0.0)  # Serve did the waiting
+            cfg = cfg.model_copy(update=dict(max_queue_delay_ms=0.0))  # Serve did the waiting
         service = service_cls(cfg)
         service.start(background=False)
         if not service.ready:
@@ -180,24 +179,22 @@ def build(cfg: ServingConfig):
     for name in ("model", "api_key_file"):
         value = getattr(cfg, name)
         if value and os.path.exists(value):
-            cfg = dataclasses.replace(cfg, **{name: os.path.abspath(value)})
+            cfg = cfg.model_copy(update={name: os.path.abspath(value)})
     if (cfg.ray_num_replicas > 1 or cfg.ray_max_replicas > 1) and cfg.state_store == "memory":
         log.warning("more than one replica with --state-store memory: a sequence's frames "
                     "that reach another replica restart it (state_reset); use redis://")
-    return PrismADReplica.options(**deployment_options(cfg)).bind(dataclasses.asdict(cfg))
+    return PrismADReplica.options(**deployment_options(cfg)).bind(cfg.model_dump())
 
 
 def config_from_args(args: dict | None, environ=None) -> ServingConfig:
     """``serve run`` arguments (strings, ``ServingConfig`` names or flags) over the env."""
-    fields = {f.name: f for f in dataclasses.fields(ServingConfig)}
     values = {}
     for key, text in (args or {}).items():
         name = key.lstrip("-").replace("-", "_")
-        if name not in fields:
+        if name not in ServingConfig.model_fields:
             raise ValueError(f"{key}: not a prismad serve option "
-                             f"({', '.join(sorted(fields))})")
-        values[name] = (serving_config._parse(fields[name], str(text))
-                        if isinstance(text, str) else text)
+                             f"({', '.join(sorted(ServingConfig.model_fields))})")
+        values[name] = text  # strings are parsed by the config's own types
     return serving_config.from_env(environ, **values)
 
 

@@ -155,7 +155,7 @@ def main(argv=None) -> int:
     p.add_argument("--window", default="1520x680", help="browser window WxH")
     args = p.parse_args(argv)
     window = tuple(int(v) for v in args.window.split("x"))
-    cfg = ServingConfig(model=args.checkpoint, backend="torch", threads=1, warmup=False).validate()
+    cfg = ServingConfig(model=args.checkpoint, backend="torch", threads=1, warmup=False)
     app = create_app(cfg)
     with loopback_server(app) as url:
         assert app.state.service.wait_ready(120), app.state.service.error

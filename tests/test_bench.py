@@ -103,7 +103,7 @@ def test_http_smoke(ckpt):
     from serving.config import ServingConfig
 
     cfg = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4, max_queue_delay_ms=5,
-                        threads=2, warmup=True).validate()
+                        threads=2, warmup=True)
     app = create_app(cfg)
     with live_server(app) as url:
         assert app.state.service.wait_ready(60)

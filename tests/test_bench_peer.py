@@ -48,7 +48,7 @@ def test_served_trajectories_equal_the_planner_called_directly(ckpt, corpus, fas
     from serving.config import ServingConfig
 
     cfg = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4, threads=2,
-                        fast_decode=fast_decode, warmup=False).validate()
+                        fast_decode=fast_decode, warmup=False)
     app = create_app(cfg)
     with live_server(app) as url:
         assert app.state.service.wait_ready(60)

@@ -125,7 +125,7 @@ def test_kserve_container_parts_are_valid_core_v1(version):
 
 
 def test_environment_names_are_server_options():
-    known = {serving_config.env_name(n) for n in serving_config.ServingConfig.__dataclass_fields__}
+    known = {serving_config.env_name(n) for n in serving_config.ServingConfig.model_fields}
     for doc in (by_kind("Deployment") + by_kind("ServingRuntime") + by_kind("InferenceService")):
         for c in containers_of(doc):
             for name, value in env_of(c).items():
@@ -133,7 +133,7 @@ def test_environment_names_are_server_options():
                     assert name in known, f"{doc['kind']}: {name} is not a prismad serve option"
                     field = name[len("PRISMAD_"):].lower()
                     serving_config.from_env({name: value})  # parses and validates
-                    assert field in serving_config.ServingConfig.__dataclass_fields__
+                    assert field in serving_config.ServingConfig.model_fields
 
 
 def test_probes_ports_store_and_selectors_agree_with_the_app():

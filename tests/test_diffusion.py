@@ -467,7 +467,7 @@ def test_same_frame_same_plan_over_http(exported, dcfg, backend):
 
     model = exported["ckpt"] if backend == "torch" else exported["path"]
     cfg = ServingConfig(model=str(model), backend=backend, max_batch_size=4, max_queue_delay_ms=5,
-                        threads=1, warmup=True).validate()
+                        threads=1, warmup=True)
     app = create_app(cfg)
     images = encoded_frame(3)
     meta = {"command": "left", "top_k": 2, "include": ["plan_modes"]}

@@ -51,7 +51,7 @@ def fault_config(ckpt, **kw) -> ServingConfig:
                 threads=2, warmup=True, header_timeout_s=1.0, body_timeout_s=1.5,
                 keep_alive_timeout_s=1.0, max_batch_body_mb=64, request_timeout_s=10)
     base.update(kw)
-    return ServingConfig(**base).validate()
+    return ServingConfig(**base)
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ def make_config(ckpt, **kw) -> ServingConfig:
     base = dict(model=str(ckpt), backend="torch", max_batch_size=8, max_queue_delay_ms=5,
                 threads=2, warmup=True)
     base.update(kw)
-    return ServingConfig(**base).validate()
+    return ServingConfig(**base)
 
 
 @pytest.fixture(scope="module")

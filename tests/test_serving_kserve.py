@@ -37,7 +37,7 @@ def planner(ckpt):
 @pytest.fixture(scope="module")
 def server(ckpt):
     config = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4,
-                           max_queue_delay_ms=5, threads=2, warmup=True).validate()
+                           max_queue_delay_ms=5, threads=2, warmup=True)
     app = create_app(config)
     with live_server(app) as url:
         assert app.state.service.wait_ready(60)
@@ -268,7 +268,7 @@ def test_api_keys_give_error_bodies(ckpt, tmp_path):
     keys = tmp_path / "keys"
     keys.write_text("alice:key-a\n")
     config = ServingConfig(model=str(ckpt), backend="torch", threads=2, warmup=False,
-                           api_key_file=str(keys)).validate()
+                           api_key_file=str(keys))
     app = create_app(config)
     with TestClient(app) as c:
         assert app.state.service.wait_ready(60)

@@ -40,7 +40,7 @@ def planner(ckpt):
 @pytest.fixture(scope="module")
 def server(ckpt):
     config = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4,
-                           max_queue_delay_ms=2, threads=4, warmup=True).validate()
+                           max_queue_delay_ms=2, threads=4, warmup=True)
     app = create_app(config)
     with live_server(app) as url:
         assert app.state.service.wait_ready(60)

@@ -48,7 +48,7 @@ def ray_url(ckpt, redis_server):  # noqa: F811 - the fixture above
         cfg = ServingConfig(model=str(ckpt), backend="torch", threads=1, warmup=False,
                             state_store=redis_server.url, ray_num_replicas=2,
                             ray_replica_cpus=1, max_queue_delay_ms=5, request_timeout_s=4,
-                            log_level="warning").validate()
+                            log_level="warning")
         serve.run(build(cfg), name=APP_NAME, route_prefix="/")
         url = f"http://127.0.0.1:{port}"
         t_end = time.monotonic() + 120

@@ -333,7 +333,7 @@ def test_two_http_services_share_redis(xs_model, xs_cfg, redis_server, tmp_path)
     ckpt = save_checkpoint(xs_model, tmp_path / "ckpt")
     cfg = ServingConfig(model=str(ckpt), backend="torch", threads=1, warmup=False,
                         state_store=redis_server.url,
-                        state_store_prefix=f"h{uuid.uuid4().hex[:6]}:").validate()
+                        state_store_prefix=f"h{uuid.uuid4().hex[:6]}:")
     planner = TorchPlanner.from_checkpoint(ckpt)
     images = [encoded_frame(200 + i) for i in range(4)]
     with TestClient(create_app(cfg)) as c1, TestClient(create_app(cfg)) as c2:

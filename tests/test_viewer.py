@@ -33,7 +33,7 @@ def make_config(ckpt, **kw) -> ServingConfig:
     base = dict(model=str(ckpt), backend="torch", max_batch_size=4, max_queue_delay_ms=2,
                 threads=1, warmup=False)
     base.update(kw)
-    return ServingConfig(**base).validate()
+    return ServingConfig(**base)
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ def browser():
 def server(xs_model, tmp_path_factory):
     ckpt = save_checkpoint(xs_model, tmp_path_factory.mktemp("xs_ckpt_browser"))
     cfg = ServingConfig(model=str(ckpt), backend="torch", threads=1, max_batch_size=2,
-                        max_queue_delay_ms=1, warmup=False).validate()
+                        max_queue_delay_ms=1, warmup=False)
     app = create_app(cfg)
     with live_server(app) as url:
         assert app.state.service.wait_ready(60)
