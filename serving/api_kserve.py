@@ -574,41 +574,52 @@ async def _infer(request: Request, model: str, version: str | None, owner: str) 
         return await _admitted_infer(request, service, owner)
 
 
+def _request_job(service, engine, body: bytes, encoding: str, header_length: str | None,
+                 limit: int, owner: str, rid: str, t_arrival: float | None, hold):
+    """(decode pool) an inference request's body -> (its parsed form, one engine request per
+    batch row), in one job: decompress, parse the tensors, check the deadline, name the
+    sequence's hold, split the rows (``prismad_decode_seconds``: per row, the rows' share of
+    the split, the tensors already being pixels), assemble each row's request."""
+    if encoding:
+        body = _decompress(body, encoding, limit)
+    parsed = parse_infer(body, header_length, engine.cfg)
+    del body
+    service.check_deadline(t_arrival, parsed.timeout_s, "parsing the tensors")
+    hold.attach(owner, parsed.sequence_id)
+    t0 = time.perf_counter()
+    rows = frame_rows(parsed, engine.cfg)
+    most = service.config.max_frames_per_request
+    if len(rows) > most:
+        raise BadRequest(f"images: batch of {len(rows)} frames is over the limit of {most}")
+    per_row = (time.perf_counter() - t0) / len(rows)
+    for _ in rows:
+        service.metrics.decode_seconds.observe(per_row)
+    return parsed, [assemble_frame(
+        engine.cfg, row, sequence_id=parsed.sequence_id, owner=owner,
+        sequence_start=parsed.sequence_start, sequence_end=parsed.sequence_end,
+        timestamp_us=parsed.timestamps[i], timeout_s=parsed.timeout_s,
+        request_id=rid if len(rows) == 1 else f"{rid}/{i}", arrival=t_arrival,
+        hold=hold if i == 0 else None) for i, row in enumerate(rows)]
+
+
 async def _admitted_infer(request: Request, service, owner: str) -> Response:
     engine = service.require_engine()
     limit = int(service.config.max_batch_body_mb * 2**20)
     body = await read_body(request, limit)
-    encoding = request.headers.get("content-encoding", "")
-    if encoding:
-        body = await service.run_blocking(_decompress, body, encoding, limit)
-    parsed = await service.run_blocking(parse_infer, body,
-                                        request.headers.get("inference-header-content-length"),
-                                        engine.cfg)
-    del body
-    t_arrival = arrival(request)
-    service.check_deadline(t_arrival, parsed.timeout_s, "parsing the tensors")
-    hold = engine.hold_sequence(owner, parsed.sequence_id)
-    try:
-        rows = await service.run_blocking(frame_rows, parsed, engine.cfg)
-    except BaseException:
-        if hold is not None:
-            hold.release()
-        raise
-    most = service.config.max_frames_per_request
-    if len(rows) > most:
-        if hold is not None:
-            hold.release()
-        raise BadRequest(f"images: batch of {len(rows)} frames is over the limit of {most}")
     rid = request_id(request)
-    log_field(request, "frames", len(rows))
+    hold = engine.announce_frame()  # the batcher sees the rows coming; attached in the job
+    try:
+        parsed, reqs = await service.run_blocking(
+            _request_job, service, engine, body, request.headers.get("content-encoding", ""),
+            request.headers.get("inference-header-content-length"), limit, owner, rid,
+            arrival(request), hold)
+    except BaseException:
+        hold.release()
+        raise
+    del body
+    log_field(request, "frames", len(reqs))
     if parsed.sequence_id is not None:
         log_field(request, "seq", parsed.sequence_id)
-    reqs = [assemble_frame(engine.cfg, row, sequence_id=parsed.sequence_id, owner=owner,
-                           sequence_start=parsed.sequence_start, sequence_end=parsed.sequence_end,
-                           timestamp_us=parsed.timestamps[i], timeout_s=parsed.timeout_s,
-                           request_id=rid if len(rows) == 1 else f"{rid}/{i}",
-                           arrival=t_arrival, hold=hold if i == 0 else None)
-            for i, row in enumerate(rows)]
     if len(reqs) == 1:
         results = [await service.infer(reqs[0], request)]
     else:  # every row enters the engine before any is awaited: they batch together

@@ -78,7 +78,8 @@ async def plan(request: Request, owner: str = Depends(authenticate)) -> Response
             if meta.sequence_id is not None:
                 log_field(request, "seq", meta.sequence_id)
 
-        # parse, validate and decode in one decode-pool job (docs/ARCHITECTURE.md, the /v1 path)
+        # parse, validate, decode and assemble in one decode-pool job, then the engine
+        # (docs/ARCHITECTURE.md, "One /v1 frame, function by function")
         req, meta, decode_ms = await service.prepare_body(
             body, request.headers["content-type"], owner, request_id(request),
             arrival=arrival(request), on_meta=on_meta)
@@ -111,13 +112,14 @@ async def _plan_batch(request: Request, service, owner: str) -> Response:
         parts = await service.run_blocking(parse_multipart, body,
                                            request.headers["content-type"])
         raw = group_batch_parts(parts)
-        split = lambda i, f: split_multipart_frame(f, f"{i}.")  # noqa: E731
+        split = lambda i, f: (*split_multipart_frame(f, f"{i}."), f"{i}.")  # noqa: E731
     else:
         doc = await service.run_blocking(loads_json, body)
         if not isinstance(doc, dict) or not isinstance(doc.get("frames"), list):
             raise BadRequest("frames: expected {\"frames\": [frame, ...]}")
         raw = doc["frames"]
-        split = lambda i, f: parse_json_frame(f, f"frames[{i}].")  # noqa: E731
+        split = lambda i, f: (*parse_json_frame(f, f"frames[{i}]."),  # noqa: E731
+                              f"frames[{i}].images.")
     limit = service.config.max_frames_per_request
     if not raw or len(raw) > limit:
         raise BadRequest(f"frames: expected 1 to {limit} frames, got {len(raw)}")
@@ -128,9 +130,9 @@ async def _plan_batch(request: Request, service, owner: str) -> Response:
 
     async def prepare(i: int, frame):
         try:
-            images, meta = split(i, frame)
+            images, meta, prefix = split(i, frame)
             req, decode_ms = await service.prepare(images, meta, owner, f"{rid}/{i}",
-                                                   prefix=f"frames[{i}].", arrival=t_arrival)
+                                                   prefix=prefix, arrival=t_arrival)
             return meta, req, decode_ms
         except ServingError as exc:
             return exc

@@ -27,7 +27,6 @@ frame). Every trajectory answered is in the ego frame of the frame: x forward, y
 
 from __future__ import annotations
 
-import asyncio
 import io
 import math
 import threading
@@ -47,7 +46,7 @@ from serving.deps import arrival, authenticate, get_service, log_field, read_bod
 from serving.errors import BadRequest, InvalidFrame, ServingError
 from serving.frames import (DEFAULT_LIMITS, DecodeLimits, assemble_frame, build_inputs,
                             check_camera_names, check_image_shape, check_json, decode_base64,
-                            describe_validation)
+                            describe_validation, image_pool)
 from serving.schemas import Entry, FrameMeta, Matrix4
 
 router = APIRouter(tags=["neuroncap"])
@@ -262,7 +261,7 @@ def parse_input(body: bytes) -> NeuroncapInput:
 
 
 def frame_meta(data: NeuroncapInput, sequence_id: str, start: bool) -> FrameMeta:
-    """The frame's metadata in the /v1 schema (``_decode`` has checked the camera names)."""
+    """The frame's metadata in the /v1 schema (``_frame_job`` has checked the camera names)."""
     cal = data.calibration
     unpaired = sorted(set(cal.camera2image) ^ set(cal.camera2ego))
     if unpaired:
@@ -285,41 +284,31 @@ def frame_meta(data: NeuroncapInput, sequence_id: str, start: bool) -> FrameMeta
 
 
 # -- routes --------------------------------------------------------------------------------
-async def _decode(request: Request, service, engine, owner: str):
-    """Body -> checked tensors -> model inputs; the sequence's slot is held from before the
-    tensors are read (released by the engine when it queues the frame, or here on error)."""
-    # six raw 1600x900 tensors are ~35 MB of JSON: over the single-frame limit of /v1
-    body = await read_body(request, int(service.config.max_batch_body_mb * 2**20))
-    t0 = time.perf_counter()
-    data = await service.run_blocking(parse_input, body)
-    del body
+def _frame_job(service, engine, parcel: list, owner: str, sequence_id: str, fresh: bool,
+               request_id: str, t_arrival: float | None, hold):
+    """(decode pool) a NeuroNCAP body -> the engine's request, in one job (the same one hop as
+    a ``/v1`` frame): parse, camera names, deadline, metadata, then the six tensors read and
+    converted in parallel on the image pool, then THE preprocessing (``build_inputs``).
+    ``parcel`` holds the only reference to the body, dropped as soon as it is parsed (35 MB)."""
+    data = parse_input(parcel.pop())
     check_camera_names(data.images, "images.")
-    service.check_deadline(arrival(request), None)
-    sequence_id, fresh = _runs(request).get(owner)
+    service.check_deadline(t_arrival, None)
     meta = frame_meta(data, sequence_id, fresh)
-    hold = engine.hold_sequence(owner, sequence_id)
-    limits_ = service.decode_limits
-
-    def read(name: str):
-        field = f"images.{name}"
-        return read_image_tensor(decode_base64(data.images[name], field), field, limits_)
-
-    try:
-        tensors = await asyncio.gather(*(service.run_blocking(read, n) for n in CAMERA_NAMES))
-        data.images = {}  # the base64 text is no longer needed
-        with limits_.reserve(sum(conversion_bytes(t) for t in tensors), "images",
-                             frame_bytes=sum(int(t.numel()) for t in tensors)):
-            images = await asyncio.gather(*(
-                service.run_blocking(tensor_to_image, t, f"images.{n}")
-                for t, n in zip(tensors, CAMERA_NAMES)))
-            del tensors
-            inputs = await service.run_blocking(build_inputs, engine.cfg, list(images), meta)
-    except BaseException:
-        if hold is not None:
-            hold.release()
-        raise
+    t0 = time.perf_counter()
+    limits_, pool = service.decode_limits, image_pool()
+    fields = [f"images.{name}" for name in CAMERA_NAMES]
+    tensors = list(pool.map(lambda name, field: read_image_tensor(
+        decode_base64(data.images[name], field), field, limits_), CAMERA_NAMES, fields))
+    data.images = {}  # the base64 text is no longer needed
+    with limits_.reserve(sum(conversion_bytes(t) for t in tensors), "images",
+                         frame_bytes=sum(int(t.numel()) for t in tensors)):
+        images = list(pool.map(tensor_to_image, tensors, fields))
+        del tensors
+        inputs = build_inputs(engine.cfg, images, meta)
     service.metrics.decode_seconds.observe(time.perf_counter() - t0)
-    return data, inputs, sequence_id, fresh, hold
+    return assemble_frame(engine.cfg, inputs, sequence_id=sequence_id, owner=owner,
+                          sequence_start=fresh, timestamp_us=data.timestamp,
+                          request_id=request_id, arrival=t_arrival, hold=hold)
 
 
 def _inline_schema(model) -> dict:
@@ -376,11 +365,18 @@ async def infer(request: Request, owner: str = Depends(authenticate)) -> Neuronc
     engine = service.require_engine()
     _torch()  # fail before reading 35 MB when torch is absent
     with service.admit():
-        data, inputs, sequence_id, fresh, hold = await _decode(request, service, engine, owner)
+        # six raw 1600x900 tensors are ~35 MB of JSON: over the single-frame limit of /v1
+        parcel = [await read_body(request, int(service.config.max_batch_body_mb * 2**20))]
+        sequence_id, fresh = _runs(request).get(owner)
         log_field(request, "seq", sequence_id)
-        req = assemble_frame(engine.cfg, inputs, sequence_id=sequence_id, owner=owner,
-                             sequence_start=fresh, timestamp_us=data.timestamp,
-                             request_id=request_id(request), arrival=arrival(request), hold=hold)
+        hold = engine.hold_sequence(owner, sequence_id)  # released by the engine or below
+        try:
+            req = await service.run_blocking(_frame_job, service, engine, parcel, owner,
+                                             sequence_id, fresh, request_id(request),
+                                             arrival(request), hold)
+        except BaseException:
+            hold.release()
+            raise
         result = await service.infer(req, request)
     runs = _runs(request)
     runs.advanced(owner, sequence_id)

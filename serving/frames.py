@@ -601,7 +601,6 @@ def parse_json_frame(data, prefix: str = "") -> tuple[dict[str, bytes], FrameMet
         if any(e["type"] == "json_invalid" for e in exc.errors()):
             raise BadRequest("body: not valid JSON") from None
         raise InvalidFrame(describe_validation(exc, prefix)) from None
-    check_camera_names(frame.images, f"{prefix}images.")
     parts = {name: decode_base64(text, f"{prefix}images.{name}")
              for name, text in frame.images.items()}
     return parts, FrameMeta.model_validate(frame.model_dump(exclude={"images"}))
@@ -662,9 +661,16 @@ def split_multipart_frame(parts: dict[str, bytes], prefix: str = "") -> tuple[di
     if "meta" not in parts:
         raise BadRequest(f"{prefix}meta: missing part (the frame's JSON metadata)")
     meta = parse_meta(parts["meta"], f"{prefix}meta.")
-    images = {k: v for k, v in parts.items() if k != "meta"}
-    check_camera_names(images, prefix)
-    return images, meta
+    return {k: v for k, v in parts.items() if k != "meta"}, meta
+
+
+def parse_frame_body(body: bytes, content_type: str) -> tuple[dict[str, bytes], FrameMeta, str]:
+    """A ``/v1/plan`` body (multipart with its boundary, or JSON) -> (encoded image per camera
+    name, the validated meta, the field prefix of the images in error messages). The camera
+    names are checked by :func:`decode_frame`, the one check every protocol's frames pass."""
+    if content_type.split(";", 1)[0].strip().lower() == "multipart/form-data":
+        return (*split_multipart_frame(parse_multipart(body, content_type)), "")
+    return (*parse_json_frame(body), "images.")
 
 
 def group_batch_parts(parts: dict[str, bytes]) -> list[dict[str, bytes]]:

@@ -17,7 +17,8 @@ class Metrics:
                                          "HTTP request latency by route", ["route"],
                                          buckets=_LATENCY, registry=r)
         self.decode_seconds = Histogram("prismad_decode_seconds",
-                                        "decode + preprocessing time per frame",
+                                        "a frame's images from their wire encoding to "
+                                        "model-size pixels and projections",
                                         buckets=_LATENCY, registry=r)
         self.queue_seconds = Histogram("prismad_queue_time_seconds",
                                        "time a frame waited for its batch", buckets=_LATENCY,

@@ -20,7 +20,7 @@ from serving.config import ServingConfig
 from serving.engine import Engine, EngineOptions, FrameRequest, FrameResult
 from serving.errors import DeadlineExceeded, Overloaded, Unauthorized
 from serving.frames import (ByteBudget, DecodeLimits, assemble_frame, decode_frame, image_pool,
-                            parse_json_frame, parse_multipart, split_multipart_frame)
+                            parse_frame_body)
 from serving.metrics import Metrics
 from serving.schemas import FrameMeta
 from serving.state_store import open_store
@@ -213,7 +213,8 @@ class PlanService:
     async def prepare(self, parts: dict[str, bytes], meta: FrameMeta, owner: str,
                       request_id: str = "", prefix: str = "",
                       arrival: float | None = None) -> tuple[FrameRequest, float]:
-        """Decoded, preprocessed frame -> the engine's request, and the decode time (ms).
+        """A parsed frame (encoded image per camera, its meta) -> the engine's request and the
+        decode time (ms), decoded and assembled in one decode-pool job (``/v1/plan/batch``).
 
         Before decoding: the deadline from arrival is checked and the frame's sequence takes
         its slot under the per-key cap (released when the engine queues the frame, or by
@@ -223,62 +224,60 @@ class PlanService:
         self.check_deadline(arrival, _timeout_s(meta))
         hold = engine.hold_sequence(owner, meta.sequence_id)
         try:
-            inputs, seconds = await self.run_blocking(self._decode, engine, parts, meta, prefix)
+            return await self.run_blocking(self._assemble, engine, parts, meta, prefix, owner,
+                                           request_id, arrival, hold)
         except BaseException:
             hold.release()
             raise
-        return self._request(engine, inputs, meta, owner, request_id, arrival, hold), seconds * 1e3
 
     async def prepare_body(self, body: bytes, content_type: str, owner: str,
                            request_id: str = "", arrival: float | None = None, on_meta=None
                            ) -> tuple[FrameRequest, FrameMeta, float]:
-        """A ``/v1`` frame's body (its ``Content-Type`` header, checked by the route: multipart
-        with its boundary, or JSON)
+        """A ``/v1/plan`` body (its ``Content-Type`` header as sent, checked by the route)
         -> the engine's request, its meta and the decode time (ms), in ONE decode-pool job:
-        parse, validate the meta, check the deadline, name the sequence's hold, decode. The
-        hold is taken in two steps (:meth:`Engine.announce_frame` here, before the job waits
-        in the pool, so the batcher sees the frame coming; the sequence attached inside).
-        ``on_meta(meta)`` is called in the job as soon as the meta is valid (the request's log
-        line names the sequence even when a later step refuses the frame)."""
+        parse, validate the meta, check the deadline, name the sequence's hold, decode,
+        assemble. The hold is taken in two steps (:meth:`Engine.announce_frame` here, before
+        the job waits in the pool, so the batcher sees the frame coming; its sequence attached
+        inside the job). ``on_meta(meta)`` is called in the job as soon as the meta is valid
+        (the request's log line names the sequence even when a later step refuses the frame).
+        The caller drops the body before :meth:`infer` (it is not kept while the frame waits).
+        """
         engine = self.require_engine()
         hold = engine.announce_frame()
         try:
-            inputs, meta, seconds = await self.run_blocking(
-                self._parse_and_decode, engine, body, content_type, owner, arrival, hold, on_meta)
+            return await self.run_blocking(self._frame_job, engine, body, content_type, owner,
+                                           request_id, arrival, hold, on_meta)
         except BaseException:
             hold.release()
             raise
-        return self._request(engine, inputs, meta, owner, request_id, arrival, hold), meta, seconds * 1e3
 
-    def _parse_and_decode(self, engine, body, content_type, owner, arrival, hold, on_meta=None):
+    def _frame_job(self, engine, body, content_type, owner, request_id, arrival, hold, on_meta):
         """(decode pool) :meth:`prepare_body`'s job."""
-        if content_type.split(";", 1)[0].strip().lower() == "multipart/form-data":
-            images, meta = split_multipart_frame(parse_multipart(body, content_type))
-        else:
-            images, meta = parse_json_frame(body)
+        images, meta, prefix = parse_frame_body(body, content_type)
         del body
         if on_meta is not None:
             on_meta(meta)
         self.check_deadline(arrival, _timeout_s(meta))
         hold.attach(owner, meta.sequence_id)
-        inputs, seconds = self._decode(engine, images, meta, "")
-        return inputs, meta, seconds
+        req, decode_ms = self._assemble(engine, images, meta, prefix, owner, request_id,
+                                        arrival, hold)
+        return req, meta, decode_ms
 
-    def _decode(self, engine, parts, meta, prefix):
-        """(decode pool) the images -> model inputs, timed (``prismad_decode_seconds``)."""
+    def _assemble(self, engine, images, meta, prefix, owner, request_id, arrival, hold
+                  ) -> tuple[FrameRequest, float]:
+        """(decode pool) encoded images + meta -> the engine's request and the decode time
+        (ms); ``prismad_decode_seconds`` observes it: the images from their wire encoding to
+        model-size pixels and projections, for every protocol."""
         t0 = time.perf_counter()
-        inputs = decode_frame(engine.cfg, parts, meta, prefix, self.config.fast_decode,
+        inputs = decode_frame(engine.cfg, images, meta, prefix, self.config.fast_decode,
                               self.decode_limits)
         seconds = time.perf_counter() - t0
         self.metrics.decode_seconds.observe(seconds)
-        return inputs, seconds
-
-    @staticmethod
-    def _request(engine, inputs, meta, owner, request_id, arrival, hold) -> FrameRequest:
-        return assemble_frame(engine.cfg, inputs, sequence_id=meta.sequence_id, owner=owner,
-                              sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
-                              timestamp_us=meta.timestamp_us, request_id=request_id,
-                              timeout_s=_timeout_s(meta), arrival=arrival, hold=hold)
+        req = assemble_frame(engine.cfg, inputs, sequence_id=meta.sequence_id, owner=owner,
+                             sequence_start=meta.sequence_start, sequence_end=meta.sequence_end,
+                             timestamp_us=meta.timestamp_us, request_id=request_id,
+                             timeout_s=_timeout_s(meta), arrival=arrival, hold=hold)
+        return req, seconds * 1e3
 
     async def infer(self, req: FrameRequest, request=None) -> FrameResult:
         """Queue the frame and wait for its answer; with ``request``, a client that goes away

@@ -160,12 +160,12 @@ def test_a_v1_frame_is_parsed_and_decoded_in_one_pool_job(client, monkeypatch):
     images = encoded_frame(2)
     seq = {"command": 2, "sequence_id": "one-hop", "sequence_start": True, "timestamp_us": 0}
     assert post_frame(client, images, seq).status_code == 200
-    assert jobs == ["_parse_and_decode"]
+    assert jobs == ["_frame_job"]
     jobs.clear()
     r = client.post("/v1/plan", json=json_frame(images, {**seq, "sequence_start": False,
                                                          "timestamp_us": 500_000}))
     assert r.status_code == 200, r.text
-    assert r.json()["sequence"]["state_valid"] and jobs == ["_parse_and_decode"]
+    assert r.json()["sequence"]["state_valid"] and jobs == ["_frame_job"]
     r = post_frame(client, images, {"command": 7})
     assert r.status_code == 422 and "command" in r.text
     monkeypatch.setattr(engine.options, "max_sequences_per_key", 0)

@@ -277,3 +277,25 @@ def test_api_keys_give_error_bodies(ckpt, tmp_path):
         assert r.status_code == 401 and set(r.json()) == {"error"}
         r = c.get("/v2/models/prismad", headers={"Authorization": "Bearer key-a"})
         assert r.status_code == 200 and r.json()["name"] == "prismad"
+
+
+def test_a_request_is_parsed_and_split_in_one_pool_job(server, triton, xs_cfg, monkeypatch):
+    """One decode-pool job turns a /v2 body into its rows' requests (a second encodes the
+    answer); a request refused inside the job (a sequence over the key's cap) leaves no hold."""
+    service = server[0].state.service
+    engine = service.engine
+    jobs = []
+    real = service.run_blocking
+
+    async def counting(fn, *args, **kwargs):
+        jobs.append(getattr(fn, "__name__", repr(fn)))
+        return await real(fn, *args, **kwargs)
+
+    monkeypatch.setattr(service, "run_blocking", counting)
+    triton.infer("prismad", make_request(rows_of(xs_cfg, 2, seed=4), binary=True))
+    assert jobs == ["_request_job", "build_response"]
+    monkeypatch.setattr(engine.options, "max_sequences_per_key", 0)
+    with pytest.raises(InferenceServerException, match="sequence"):
+        triton.infer("prismad", make_request(rows_of(xs_cfg, 1, seed=5), binary=True),
+                     sequence_id=77, sequence_start=True, parameters={"timestamp_us": 0})
+    assert not engine._holds and not engine._decoding

@@ -221,3 +221,30 @@ def test_without_torch_a_clear_error_and_no_import(server, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now fails
     r = http.post("/infer", json={"images": {}})
     assert r.status_code == 501 and "PyTorch" in r.json()["detail"]
+
+
+def test_a_frame_is_parsed_and_decoded_in_one_pool_job(server, monkeypatch):
+    """One decode-pool hop per NeuroNCAP frame (parse, tensors, preprocessing in one job, the
+    six tensors in parallel on the image pool); a frame refused inside the job leaves no hold
+    behind."""
+    app, http = server
+    service = app.state.service
+    jobs = []
+    real = service.run_blocking
+
+    async def counting(fn, *args, **kwargs):
+        jobs.append(getattr(fn, "__name__", repr(fn)))
+        return await real(fn, *args, **kwargs)
+
+    monkeypatch.setattr(service, "run_blocking", counting)
+    assert http.post("/reset").json() is True
+    r = http.post("/infer", json=small_payload())
+    assert r.status_code == 200, r.text
+    assert jobs == ["_frame_job"]
+    body = small_payload()
+    body["calibration"]["camera2ego"].pop("CAM_BACK")
+    r = http.post("/infer", json=body)
+    assert r.status_code == 422 and "CAM_BACK" in r.json()["detail"]
+    assert jobs == ["_frame_job"] * 2
+    engine = service.engine
+    assert not engine._holds and not engine._decoding
