@@ -33,7 +33,7 @@ HEAD_OUTPUTS = ("plan", "plan_mode_scores", "agent_motion", "agent_motion_scores
 class PlanningHead(nn.Module):
     """Steps 2-6 of ``PrismAD.forward`` (without the map decoding and the new state)."""
 
-    def __init__(self, model, execution: str = "sparse"):
+    def __init__(self, model, execution: str = "sparse", trace: str | None = None):
         super().__init__()
         if execution not in ("sparse", "dense"):
             raise ValueError("execution must be 'sparse' or 'dense'")
@@ -41,6 +41,7 @@ class PlanningHead(nn.Module):
             raise ValueError("the planning head needs the stage-3 model (router on)")
         self.model = model
         self.execution = execution
+        self.trace = trace  # None: eager; the exporter's kind while traced (PrismAD.forward)
 
     def forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
@@ -49,10 +50,11 @@ class PlanningHead(nn.Module):
         flat = dict(zip(PERCEPTION_KEYS, (det_feature, det_embed, det_conf, det_anchor, det_logits,
                                           det_slot, map_feature, map_embed, map_conf, ego_token,
                                           agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)))
-        step = plan_step_from(m, flat, command, ego_status, top_k, expert_mask, self.execution)
+        step = plan_step_from(m, flat, command, ego_status, top_k, expert_mask, self.execution,
+                              self.trace)
         fused, w_motion, w_plan, executed = step.fused, step.route_motion, step.route_plan, step.executed
         plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
-        if m.exporting:  # graph tensors, counted inside each expert's sub-graph (its If)
+        if self.trace is not None:  # graph tensors, counted inside each expert's sub-graph (its If)
             rows = torch.stack(step.expert_rows)
         else:
             rows = torch.tensor(step.expert_rows, dtype=torch.long, device=command.device)
@@ -154,7 +156,7 @@ def export_head(model, execution: str, out: Path, opset: int = 20) -> dict:
         checked.update(_check_head_graph(tmp, model, execution))
 
     try:
-        _, kind, errors = trace_onnx(lambda kind: PlanningHead(model, execution).eval(), model, args,
+        _, kind, errors = trace_onnx(lambda kind: PlanningHead(model, execution, kind).eval(), model, args,
                                      HEAD_INPUTS, HEAD_OUTPUTS, opset, check=check)
     except RuntimeError as exc:
         raise RuntimeError(f"planning-head {exc}") from None

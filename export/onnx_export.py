@@ -184,7 +184,7 @@ def input_conventions(cfg: ModelConfig) -> dict:
 
 
 # -- the exported module -------------------------------------------------------------------------
-def _export_module(model, execution: str):
+def _export_module(model, execution: str, trace: str):
     import torch
 
     cfg = model.cfg
@@ -202,7 +202,7 @@ def _export_module(model, execution: str):
         def forward(self, *args):
             inputs = dict(zip(in_names, args[: len(in_names)]))
             state = dict(zip(st_names, args[len(in_names):]))
-            out, new_state, aux = self.model(inputs, state, execution=execution)
+            out, new_state, aux = self.model(inputs, state, execution=execution, trace=trace)
             # rows each expert produced = rows it received, counted inside the graph (inside
             # the expert's If in sparse mode), so ONNX reports what each sub-graph processed
             rows = torch.stack(aux["expert_rows"])
@@ -246,17 +246,14 @@ def example_args(cfg: ModelConfig, batch: int = 3, valid: bool = True):
 
 
 @contextmanager
-def _exporting(model, cond_experts: bool = False):
-    """Trace-friendly model for the duration of an export; ``cond_experts`` (the dynamo
-    exporter, sparse mode): geometry and intent each inside ``torch.cond``, an ONNX ``If``."""
-    saved = model.exporting, model.cond_experts, model.training
-    model.exporting, model.cond_experts = True, cond_experts
+def _eval_mode(model):
+    """The model in eval mode for the duration of an export (its training mode restored)."""
+    training = model.training
     model.eval()
     try:
         yield
     finally:
-        model.exporting, model.cond_experts = saved[:2]
-        model.train(saved[2])
+        model.train(training)
 
 
 def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset: int,
@@ -283,7 +280,7 @@ def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset
     for kind in order:
         module = make_module(kind)
         try:
-            with _exporting(model, cond_experts=kind == "dynamo"), torch.no_grad(), \
+            with _eval_mode(model), torch.no_grad(), \
                     warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 if kind == "dynamo":
@@ -362,7 +359,7 @@ def _to_onnx_proto(model, execution: str, opset: int, exporter: str, optimize: b
             for m in model.modules():
                 if isinstance(m, DeformableAggregation):
                     m.impl = "reference"
-        return _export_module(model, execution)
+        return _export_module(model, execution, kind)
 
     return trace_onnx(module, model, example_args(cfg), input_names(cfg),
                       output_names(cfg) + list(EXTRA_OUTPUTS), opset, exporter, optimize)

@@ -21,6 +21,8 @@ from prismad.model.perception import SparseHead, feature_table
 from prismad.model.router import INTERACTION, Router, check_routing_inputs, gate, top_k_active
 
 STAGES = (1, 2, 3)
+# how forward runs: eagerly (None), or traced by the ONNX exporter (export/onnx_export.py)
+TRACES = (None, "dynamo", "legacy")
 
 
 @dataclass
@@ -28,7 +30,7 @@ class PlanStep:
     """What the planning step (:meth:`PrismAD.plan_step`, steps 2-5 of ``forward``) returns.
 
     ``expert_rows``: the rows each expert processed (sparse execution's evidence): Python ints,
-    or int64 graph scalars while exporting (counted from each expert's own output inside the
+    or int64 graph scalars while traced (counted from each expert's own output inside the
     graph, so the exported file reports what its sub-graphs processed)."""
 
     agents: dict  # the top-A agents: index, anchor, labels, scores, boxes, sincos
@@ -65,10 +67,6 @@ class PrismAD(nn.Module):
             self.register_buffer("plan_noise", default_plan_noise(cfg))
         self.stage = 3
         self.fusion = "router"  # or "uniform": equal weights over the top-K (ablation)
-        self.exporting = False  # set by the ONNX exporter: no Python-side value checks or skips
-        # set with ``exporting`` by the dynamo exporter: geometry and intent inside torch.cond,
-        # which becomes an ONNX ``If`` (the legacy TorchScript exporter cannot trace it)
-        self.cond_experts = False
 
     # -- training hooks ------------------------------------------------------------------
     def perception_modules(self) -> list[nn.Module]:
@@ -117,17 +115,25 @@ class PrismAD(nn.Module):
         self.base_planner = None
 
     # -- forward -------------------------------------------------------------------------
-    def forward(self, inputs: dict, state: dict, execution: str = "sparse") -> tuple[dict, dict, dict]:
+    def forward(self, inputs: dict, state: dict, execution: str = "sparse",
+                trace: str | None = None) -> tuple[dict, dict, dict]:
+        """One frame for every row: (outputs, new state, aux). ``execution``: ``sparse`` (each
+        expert on the rows that select it) or ``dense`` (every expert on every row). ``trace``:
+        None when run eagerly; ``"dynamo"`` or ``"legacy"`` while the ONNX exporter traces it
+        (no Python-side value checks or skips; ``"dynamo"``: the gated experts each inside
+        ``torch.cond``, an ONNX ``If``, which the legacy TorchScript exporter cannot trace)."""
         if execution not in ("sparse", "dense"):
             raise ValueError("execution must be 'sparse' or 'dense'")
+        if trace not in TRACES:
+            raise ValueError(f"trace must be one of {TRACES}")
         cfg = self.cfg
         top_k, expert_mask = inputs["top_k"], inputs["expert_mask"]
-        if not self.exporting:
+        if trace is None:
             check_routing_inputs(top_k, expert_mask)
         valid = state["valid"]
         st = sanitize_state(state, valid)
         ego2world = inputs["ego2world"]
-        if self.exporting:  # ONNX has no solve: the same product by an elementwise 4x4 inverse
+        if trace is not None:  # ONNX has no solve: the same product by an elementwise 4x4 inverse
             prev2cur = inverse_4x4(ego2world) @ st["ego2world"]
         else:
             prev2cur = torch.linalg.solve(ego2world, st["ego2world"])  # inv(cur) @ prev
@@ -151,7 +157,8 @@ class PrismAD(nn.Module):
         ego_token = self.ego_encoder(feats, ego_motion_from(prev2cur, dt, valid))
 
         # 2.-5. Partition, shared queries, router, experts (also run alone on cached perception).
-        step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask, execution)
+        step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask,
+                              execution, trace)
         agents, fused = step.agents, step.fused
 
         # 6. Decode the fused outputs to the interface.
@@ -188,7 +195,7 @@ class PrismAD(nn.Module):
         return outputs, new_state, aux
 
     def plan_step(self, det: dict, map_: dict, ego_token, st: dict, command, ego_status, top_k, expert_mask,
-                  execution: str = "sparse") -> PlanStep:
+                  execution: str = "sparse", trace: str | None = None) -> PlanStep:
         """Steps 2-5 of ``forward`` on perception outputs: partition, the shared queries, the
         router (per stage) and the experts. Training with frozen perception runs this alone on
         cached perception outputs (``prismad/train/headtrain.py``)."""
@@ -223,19 +230,19 @@ class PrismAD(nn.Module):
             fused, per_expert, rows = self._run_base_planner(expert_inputs, groups)
         else:
             fused, per_expert, rows = self._run_experts(expert_inputs, groups, executed, w_motion, w_plan,
-                                                        execution)
+                                                        execution, trace)
 
         return PlanStep(agents=agents, fused=fused, per_expert=per_expert, route_motion=w_motion,
                         route_plan=w_plan, executed=executed, router_logits=logits,
                         active_motion=active_m, active_plan=active_p, expert_rows=rows)
 
-    def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution):
-        if self.exporting and self.cond_experts and execution == "sparse" and self.stage != 2:
+    def _run_experts(self, expert_inputs, groups, executed, w_motion, w_plan, execution, trace):
+        if trace == "dynamo" and execution == "sparse" and self.stage != 2:
             return self._run_experts_cond(expert_inputs, groups, executed, w_motion, w_plan)
         b = executed.shape[0]
         fused = None
         per_expert = []
-        rows_run = []  # ints; graph scalars while exporting
+        rows_run = []  # ints; graph scalars while traced
         for e, expert in enumerate(self.experts):
             tokens, token_pos = groups[EXPERT_NAMES[e]]
             x = dict(expert_inputs, tokens=tokens, token_pos=token_pos)
@@ -245,18 +252,18 @@ class PrismAD(nn.Module):
                 rows = None
                 out = expert(x)
                 contrib = expert_contribution(out, w_motion[:, e], w_plan[:, e])
-                if not self.exporting:
+                if trace is None:
                     rows_run.append(b)
             else:
                 rows = executed[:, e].nonzero().squeeze(1)
-                if not self.exporting:
+                if trace is None:
                     rows_run.append(int(rows.numel()))
                     if rows.numel() == 0:
                         per_expert.append(None)
                         continue
                 out = expert({k: (v.index_select(0, rows) if k != "plan_anchor" else v) for k, v in x.items()})
                 contrib = expert_contribution(out, w_motion[rows, e], w_plan[rows, e])
-            if self.exporting:
+            if trace is not None:
                 rows_run.append(_rows_of(out))
             per_expert.append(out)
             if fused is None and rows is None:  # the first expert on all rows: 0 + x is x
@@ -430,14 +437,14 @@ def perception_record(aux: dict, state: dict) -> dict:
 
 
 def plan_step_from(model: PrismAD, flat: dict, command, ego_status, top_k, expert_mask,
-                   execution: str = "sparse") -> PlanStep:
+                   execution: str = "sparse", trace: str | None = None) -> PlanStep:
     """:meth:`PrismAD.plan_step` on flat perception tensors (``PERCEPTION_KEYS``)."""
     det = {"feature": flat["det_feature"], "embed": flat["det_embed"], "conf": flat["det_conf"],
            "anchor": flat["det_anchor"], "logits": flat["det_logits"], "slot": flat["det_slot"]}
     map_ = {"feature": flat["map_feature"], "embed": flat["map_embed"], "conf": flat["map_conf"]}
     st = {k: flat[k] for k in ("agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask")}
     return model.plan_step(det, map_, flat["ego_token"], st, command, ego_status, top_k, expert_mask,
-                           execution)
+                           execution, trace)
 
 
 def sanitize_state(state: dict, valid: torch.Tensor) -> dict:
