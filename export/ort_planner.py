@@ -42,7 +42,7 @@ import numpy as np
 
 from prismad.config import EXPERT_NAMES, ModelConfig, get_config
 from prismad.devices import available_cpus
-from prismad.interface import (INTERFACE_VERSION, all_input_specs, all_output_specs, empty_state,
+from prismad.interface import (INTERFACE_VERSION, PlannerBase, all_input_specs, all_output_specs,
                                output_specs, state_specs, validate_batch)
 
 from export.onnx_export import EXTRA_OUTPUTS, META_PREFIX, metadata_digest, read_model
@@ -131,7 +131,7 @@ def session_options(threads: int, spin_wait: bool | None = None):
     return so
 
 
-class OrtPlanner:
+class OrtPlanner(PlannerBase):
     """The ONNX Runtime backend of the ``prismad.interface.Planner`` protocol (numpy only)."""
 
     backend = "onnx"
@@ -154,7 +154,6 @@ class OrtPlanner:
         self.weights_sha256 = meta["weights_sha256"]
         self.model_id = model_id or meta.get("model_id") or f"prismad-{self.cfg.name}-{self.weights_sha256[:12]}"
         self.expert_names = EXPERT_NAMES
-        self._expert_rows = [0, 0, 0]
 
         self.threads = int(threads) if threads else available_cpus()
         if self.threads < 1:
@@ -208,14 +207,6 @@ class OrtPlanner:
         self._output_names = [o.name for o in self.session.get_outputs()]
 
     # -- the planner interface (as prismad.planner.TorchPlanner) ------------------------------
-    def initial_state(self, batch: int) -> dict[str, np.ndarray]:
-        return empty_state(self.cfg, batch)
-
-    @property
-    def expert_rows(self) -> list[int]:
-        """Rows each expert's sub-graph received in the last call (from the graph itself)."""
-        return list(self._expert_rows)
-
     def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
         validate_batch(self.cfg, inputs, state)
         feeds = {k: np.ascontiguousarray(inputs[k]) for k in self._input_names}

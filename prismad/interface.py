@@ -166,8 +166,28 @@ class Planner(Protocol):
 
     def initial_state(self, batch: int) -> dict[str, np.ndarray]: ...
 
+    @property
+    def expert_rows(self) -> list[int]: ...
+
     def plan(self, inputs: dict[str, np.ndarray],
              state: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]: ...
+
+
+class PlannerBase:
+    """What the two backends share of :class:`Planner`: the fresh state and the rows each
+    expert processed in the last call (set by ``plan`` as ``_expert_rows``)."""
+
+    cfg: ModelConfig
+    _expert_rows: list[int] = [0, 0, 0]
+
+    def initial_state(self, batch: int) -> dict[str, np.ndarray]:
+        return empty_state(self.cfg, batch)
+
+    @property
+    def expert_rows(self) -> list[int]:
+        """Rows each expert processed in the last call (sparse execution's evidence; the ONNX
+        backend reads them from the graph's own ``expert_rows`` output)."""
+        return list(self._expert_rows)
 
 
 def empty_state(cfg: ModelConfig, batch: int, backend: str = "numpy"):

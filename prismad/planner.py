@@ -14,10 +14,10 @@ import numpy as np
 import torch
 
 from prismad.config import EXPERT_NAMES, ModelConfig
-from prismad.interface import empty_state, validate_batch
+from prismad.interface import PlannerBase, validate_batch
 
 
-class TorchPlanner:
+class TorchPlanner(PlannerBase):
     """The PyTorch backend of the ``prismad.interface.Planner`` protocol."""
 
     backend = "torch"
@@ -40,7 +40,6 @@ class TorchPlanner:
         self.model_id = model_id or f"prismad-{self.cfg.name}"
         self.expert_names = EXPERT_NAMES
         self.precision = precision
-        self._expert_rows = [0, 0, 0]  # of the last call (the forward's aux)
         self._autocast = lambda: autocast(self.device, precision)
         self.compiled = bool(compile)
         self._forward = torch.compile(self.model) if compile else self.model
@@ -54,14 +53,6 @@ class TorchPlanner:
         model = load_model(path)
         kwargs.setdefault("model_id", f"prismad-{model.cfg.name}-{weights_hash(path)[:12]}")
         return cls(model, **kwargs)
-
-    def initial_state(self, batch: int) -> dict[str, np.ndarray]:
-        return empty_state(self.cfg, batch)
-
-    @property
-    def expert_rows(self) -> list[int]:
-        """Rows each expert processed in the last call (sparse execution's evidence)."""
-        return list(self._expert_rows)
 
     def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
         validate_batch(self.cfg, inputs, state)
