@@ -20,17 +20,23 @@ def _write(path, text: str) -> None:
         p.write_text(text)
 
 
+def _emit(args, report: dict, text: str) -> None:
+    """A benchmark's Markdown on stdout, its report to --json and the Markdown to --markdown."""
+    from prismad.errors import write_json
+
+    print(text)
+    write_json(args.json, report)
+    _write(args.markdown, text if text.endswith("\n") else text + "\n")
+
+
 def _fps(args) -> int:
     from benchmarks.common import parse_choice_list, parse_int_list
     from benchmarks.fps import EXECUTIONS, fps_markdown, fps_plot, parse_backends, rederive, run_fps
-    from prismad.errors import write_json
 
     if args.from_json:  # re-render a saved report (figures recomputed from its raw calls)
         report = rederive(json.loads(Path(args.from_json).read_text()))
         text = fps_markdown(report)
-        print(text)
-        write_json(args.json, report)
-        _write(args.markdown, text + "\n")
+        _emit(args, report, text)
         if args.plot:
             fps_plot(report, args.plot)
         return 0
@@ -47,9 +53,7 @@ def _fps(args) -> int:
         frames=args.frames, scenes=args.scenes, workdir=args.workdir, note=args.note,
         max_seconds=args.max_seconds, log=_log)
     text = fps_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text + "\n")
+    _emit(args, report, text)
     if args.plot:
         fps_plot(report, args.plot)
     return 0
@@ -58,7 +62,6 @@ def _fps(args) -> int:
 def _http(args) -> int:
     from benchmarks.common import parse_int_list
     from benchmarks.http_load import http_markdown, run_http
-    from prismad.errors import write_json
 
     report = run_http(
         url=args.url, serve=args.serve, model=args.model, backend=args.backend,
@@ -73,16 +76,13 @@ def _http(args) -> int:
         with_full_decode=args.with_full_decode, stateless=args.stateless,
         check_frames=args.check_frames, serve_args=shlex.split(args.serve_args or ""), log=_log)
     text = http_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text)
+    _emit(args, report, text)
     return 0
 
 
 def _preprocess(args) -> int:
     from benchmarks.preprocess import DECODERS, preprocess_markdown, run_preprocess
     from benchmarks.common import parse_choice_list
-    from prismad.errors import write_json
     from prismad.config import get_config
 
     configs = [c.strip() for c in args.config.split(",") if c.strip()]
@@ -94,9 +94,7 @@ def _preprocess(args) -> int:
                             shift_checkpoint=args.shift_checkpoint if args.shift_frames else None,
                             shift_frames=args.shift_frames, log=_log)
     text = preprocess_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text)
+    _emit(args, report, text)
     return 0
 
 
@@ -113,22 +111,18 @@ def _served_model(args) -> tuple[str, str]:
 
 def _faults(args) -> int:
     from benchmarks.faults import faults_markdown, run_faults
-    from prismad.errors import write_json
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     model, source = _served_model(args)
     report = run_faults(model, args.backend, cases or None, log=_log)
     report["weights"] = source
     text = faults_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text + "\n")
+    _emit(args, report, text)
     return 0
 
 
 def _soak(args) -> int:
     from benchmarks.soak import run_soak, soak_markdown
-    from prismad.errors import write_json
 
     model, source = _served_model(args)
     report = run_soak(
@@ -143,15 +137,12 @@ def _soak(args) -> int:
         log=_log)
     report["weights"] = source
     text = soak_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text + "\n")
+    _emit(args, report, text)
     return 0
 
 
 def _precision(args) -> int:
     from benchmarks.precision import precision_markdown, run_precision
-    from prismad.errors import write_json
 
     precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
     bad = [p for p in precisions if p not in ("fp32", "fp16", "int8")]
@@ -162,9 +153,7 @@ def _precision(args) -> int:
                            speed_config=args.speed_config, workdir=args.workdir,
                            calibration_frames=args.calibration_frames, note=args.note, log=_log)
     text = precision_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text)
+    _emit(args, report, text)
     return 0
 
 
@@ -183,7 +172,6 @@ def _gemm(args) -> int:
 def _state(args) -> int:
     from benchmarks.common import parse_choice_list
     from benchmarks.state_store import run_state, state_markdown
-    from prismad.errors import write_json
 
     report = run_state(configs=tuple(parse_choice_list(args.configs, "--configs",
                                                        ("xs", "tiny", "paper"))),
@@ -191,16 +179,13 @@ def _state(args) -> int:
                        engine_frames=args.engine_frames, threads=args.threads,
                        redis_url=args.redis_url, note=args.note, log=_log)
     text = state_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text + "\n")
+    _emit(args, report, text)
     return 0
 
 
 def _scale(args) -> int:
     from benchmarks.common import parse_choice_list, parse_int_list
     from benchmarks.ray_scale import run_scale, scale_markdown
-    from prismad.errors import write_json
 
     report = run_scale(model=args.model, config=args.config, backend=args.backend,
                        replicas=tuple(parse_int_list(args.replicas, "--replicas", 1, 64)),
@@ -210,10 +195,19 @@ def _scale(args) -> int:
                        height=args.height, width=args.width, replica_cpus=args.replica_cpus,
                        threads=args.threads, redis_url=args.redis_url, note=args.note, log=_log)
     text = scale_markdown(report)
-    print(text)
-    write_json(args.json, report)
-    _write(args.markdown, text + "\n")
+    _emit(args, report, text)
     return 0
+
+
+def _report_options(p, func, note: bool = True, markdown: bool = True) -> None:
+    """The report flags every benchmark takes (--note, --json, --markdown), and its runner."""
+    if note:
+        p.add_argument("--note", default=None, help="free text stored in the report (e.g. "
+                       "what else ran on the machine)")
+    p.add_argument("--json", metavar="PATH", help="write the report as JSON")
+    if markdown:
+        p.add_argument("--markdown", metavar="PATH", help="write the report's Markdown table")
+    p.set_defaults(func=func)
 
 
 def register(sub) -> None:
@@ -263,13 +257,10 @@ def register(sub) -> None:
     f.add_argument("--max-seconds", type=float, default=None,
                    help="stop the timed rounds of one batch size after this long")
     f.add_argument("--workdir", default="runs/bench", help="exports, caches, random checkpoints")
-    f.add_argument("--note", default=None, help="free text stored in the report (e.g. load)")
     f.add_argument("--from-json", metavar="PATH", help="measure nothing: re-render a saved "
                    "report (Markdown, plot, JSON) from its raw calls")
-    f.add_argument("--json", metavar="PATH", help="write the report as JSON")
-    f.add_argument("--markdown", metavar="PATH", help="write the Markdown tables")
     f.add_argument("--plot", metavar="PATH", help="write a PNG plot of FPS vs top-K")
-    f.set_defaults(func=_fps)
+    _report_options(f, _fps)
 
     h = bench.add_parser(
         "http", help="the HTTP service under load, against the planner called directly",
@@ -315,10 +306,7 @@ def register(sub) -> None:
                    "\"--decode-workers 2 --max-decode-wait-ms 50\"")
     h.add_argument("--check-frames", type=int, default=4, help="frames whose served "
                    "trajectories are compared with the planner called directly (0: none)")
-    h.add_argument("--note", default=None)
-    h.add_argument("--json", metavar="PATH")
-    h.add_argument("--markdown", metavar="PATH")
-    h.set_defaults(func=_http)
+    _report_options(h, _http)
 
     q = bench.add_parser(
         "preprocess", help="JPEG decode + resize of a six-camera frame, per decoder",
@@ -341,9 +329,7 @@ def register(sub) -> None:
                    "against a full decode (auto: checkpoints/tiny/stage3 when present)")
     q.add_argument("--shift-frames", type=int, default=12, help="frames of the http benchmark "
                    "the plan shift is measured on (0: no plan shift)")
-    q.add_argument("--json", metavar="PATH")
-    q.add_argument("--markdown", metavar="PATH")
-    q.set_defaults(func=_preprocess)
+    _report_options(q, _preprocess, note=False)
 
     x = bench.add_parser(
         "faults", help="poison inputs, memory bombs and bad connections against a loopback "
@@ -360,9 +346,7 @@ def register(sub) -> None:
     x.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     x.add_argument("--cases", default="", help="comma list of substrings of case names "
                    "(default: all)")
-    x.add_argument("--json", metavar="PATH", help="write the report here")
-    x.add_argument("--markdown", metavar="PATH", help="write the table here")
-    x.set_defaults(func=_faults)
+    _report_options(x, _faults, note=False)
 
     so = bench.add_parser(
         "soak", help="a long open-loop run at a fraction of capacity: nothing lost, memory "
@@ -410,10 +394,7 @@ def register(sub) -> None:
     so.add_argument("--max-queue-delay-ms", type=float, default=5.0, help="of the server")
     so.add_argument("--timeout-s", type=float, default=60.0, help="per request (no answer "
                     "within it: lost)")
-    so.add_argument("--note", default=None, help="free text stored in the report (e.g. load)")
-    so.add_argument("--json", metavar="PATH", help="write the report here")
-    so.add_argument("--markdown", metavar="PATH", help="write the table here")
-    so.set_defaults(func=_soak)
+    _report_options(so, _soak)
 
     st = bench.add_parser(
         "state", help="bytes per sequence and store work per frame, memory vs Redis",
@@ -429,10 +410,7 @@ def register(sub) -> None:
     st.add_argument("--threads", type=int, default=1)
     st.add_argument("--redis-url", default=None, help="a running Redis (loopback) instead of "
                     "a redis-server started for the run")
-    st.add_argument("--note", default=None)
-    st.add_argument("--json", metavar="PATH")
-    st.add_argument("--markdown", metavar="PATH")
-    st.set_defaults(func=_state)
+    _report_options(st, _state)
 
     sc = bench.add_parser(
         "scale", help="Ray Serve throughput at one concurrency per replica count and batcher",
@@ -454,10 +432,7 @@ def register(sub) -> None:
                     "replica")
     sc.add_argument("--threads", type=int, default=1, help="--threads of each replica")
     sc.add_argument("--redis-url", default=None)
-    sc.add_argument("--note", default=None)
-    sc.add_argument("--json", metavar="PATH")
-    sc.add_argument("--markdown", metavar="PATH")
-    sc.set_defaults(func=_scale)
+    _report_options(sc, _scale)
 
     r = bench.add_parser(
         "precision", help="the ONNX export at fp32 / fp16 / int8: speed and accuracy change",
@@ -476,10 +451,7 @@ def register(sub) -> None:
                    "weights (e.g. paper)")
     r.add_argument("--calibration-frames", type=int, default=8)
     r.add_argument("--workdir", default="runs/bench")
-    r.add_argument("--note", default=None)
-    r.add_argument("--json", metavar="PATH")
-    r.add_argument("--markdown", metavar="PATH")
-    r.set_defaults(func=_precision)
+    _report_options(r, _precision)
 
     g = bench.add_parser("gemm", help="the machine's fp32 GEMM peak (torch.mm)",
                          description="Best GFLOP/s of square torch.mm over a few sizes: the peak "
@@ -488,5 +460,4 @@ def register(sub) -> None:
     g.add_argument("--device", default="cpu")
     g.add_argument("--dtype", default="float32", choices=("float32", "float16", "bfloat16"))
     g.add_argument("--sizes", default="1024,2048")
-    g.add_argument("--json", metavar="PATH")
-    g.set_defaults(func=_gemm)
+    _report_options(g, _gemm, note=False, markdown=False)
