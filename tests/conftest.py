@@ -73,6 +73,15 @@ def xs_checkpoint(xs_model, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def xs_planner(xs_checkpoint):
+    """The PyTorch planner of ``xs_checkpoint`` (the reference the served answers are checked
+    against; nothing changes it)."""
+    from prismad.planner import TorchPlanner
+
+    return TorchPlanner.from_checkpoint(xs_checkpoint)
+
+
+@pytest.fixture(scope="session")
 def xs_onnx_sparse(xs_checkpoint, tmp_path_factory):
     """The sparse ONNX export of ``xs_checkpoint`` (its ``export_checkpoint`` info), exported
     once per session: the export tests and the peer benchmark's tests read it, none writes it."""
@@ -83,3 +92,21 @@ def xs_onnx_sparse(xs_checkpoint, tmp_path_factory):
     return export_checkpoint(xs_checkpoint, tmp_path_factory.mktemp("onnx") / "xs_sparse.onnx",
                              execution="sparse")
 
+
+
+@pytest.fixture()
+def pool_jobs(monkeypatch):
+    """``watch(service)`` -> the list of names of the jobs ``service`` runs in its decode pool
+    from then on (the one-hop tests of every protocol)."""
+    def watch(service) -> list[str]:
+        jobs: list[str] = []
+        real = service.run_blocking
+
+        async def counting(fn, *args, **kwargs):
+            jobs.append(getattr(fn, "__name__", repr(fn)))
+            return await real(fn, *args, **kwargs)
+
+        monkeypatch.setattr(service, "run_blocking", counting)
+        return jobs
+
+    return watch

@@ -144,19 +144,12 @@ def test_multipart_and_json_equal_the_planner(client, planner, xs_cfg):
     assert "agents" not in post_frame(client, images, {"command": 1}).json()
 
 
-def test_a_v1_frame_is_parsed_and_decoded_in_one_pool_job(client, monkeypatch):
+def test_a_v1_frame_is_parsed_and_decoded_in_one_pool_job(client, monkeypatch, pool_jobs):
     """One decode-pool hop per /v1 frame (multipart and JSON), its sequence named inside the
     job; a frame refused there (bad meta, the key's sequence cap) leaves no hold behind."""
     service = client.app.state.service
     engine = service.engine
-    jobs = []
-    real = service.run_blocking
-
-    async def counting(fn, *args, **kwargs):
-        jobs.append(getattr(fn, "__name__", repr(fn)))
-        return await real(fn, *args, **kwargs)
-
-    monkeypatch.setattr(service, "run_blocking", counting)
+    jobs = pool_jobs(service)
     images = encoded_frame(2)
     seq = {"command": 2, "sequence_id": "one-hop", "sequence_start": True, "timestamp_us": 0}
     assert post_frame(client, images, seq).status_code == 200

@@ -8,10 +8,8 @@ import httpx
 import numpy as np
 import pytest
 
-from prismad.checkpoint import save_checkpoint
 from prismad.config import get_config
 from prismad.interface import input_specs, output_specs
-from prismad.planner import TorchPlanner
 from serving.app import create_app
 from serving.config import ServingConfig
 from tests.conftest import make_inputs
@@ -25,18 +23,8 @@ RTOL = 1e-4  # batched vs batch-1 runs differ in float rounding
 
 
 @pytest.fixture(scope="module")
-def ckpt(xs_model, tmp_path_factory):
-    return save_checkpoint(xs_model, tmp_path_factory.mktemp("xs_ckpt_kserve"))
-
-
-@pytest.fixture(scope="module")
-def planner(ckpt):
-    return TorchPlanner.from_checkpoint(ckpt)
-
-
-@pytest.fixture(scope="module")
-def server(ckpt):
-    config = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4,
+def server(xs_checkpoint):
+    config = ServingConfig(model=str(xs_checkpoint), backend="torch", max_batch_size=4,
                            max_queue_delay_ms=5, threads=2, warmup=True)
     app = create_app(config)
     with live_server(app) as url:
@@ -119,13 +107,13 @@ def test_model_metadata(triton, xs_cfg):
     assert e.value.status() == "404"
 
 
-def test_infer_binary_batch_equals_the_planner(server, triton, planner, xs_cfg):
+def test_infer_binary_batch_equals_the_planner(server, triton, xs_planner, xs_cfg):
     engine = server[0].state.service.engine
     rows = rows_of(xs_cfg, 3, seed=1)
     calls = sum(engine.calls)
     result = triton.infer("prismad", make_request(rows, binary=True))  # all outputs, binary
     assert sum(engine.calls) - calls < 3  # the rows were batched in the engine
-    ref = plan_direct(planner, rows, fresh_each=True)
+    ref = plan_direct(xs_planner, rows, fresh_each=True)
     plan = result.as_numpy("plan")
     assert plan.shape == (3, 6, 2) and plan.dtype == np.float32
     for name in ("plan", "plan_mode_scores", "route_plan", "agent_motion"):
@@ -139,7 +127,7 @@ def test_infer_binary_batch_equals_the_planner(server, triton, planner, xs_cfg):
     assert names == {s.name for s in output_specs(xs_cfg)}
 
 
-def test_infer_json_requested_outputs_and_defaults(triton, planner, xs_cfg):
+def test_infer_json_requested_outputs_and_defaults(triton, xs_planner, xs_cfg):
     rows = rows_of(xs_cfg, 1, seed=2, full=False)
     outputs = [httpclient.InferRequestedOutput("plan", binary_data=False),
                httpclient.InferRequestedOutput("expert_active", binary_data=False),
@@ -151,18 +139,18 @@ def test_infer_json_requested_outputs_and_defaults(triton, planner, xs_cfg):
     assert resp["id"] == "req-7" and resp["model_name"] == "prismad"
     assert [o["name"] for o in resp["outputs"]] == ["plan", "expert_active", "route_plan"]
     assert "data" in resp["outputs"][0] and "data" not in resp["outputs"][2]
-    ref = plan_direct(planner, rows)[0]
+    ref = plan_direct(xs_planner, rows)[0]
     np.testing.assert_allclose(result.as_numpy("plan"), ref["plan"], atol=ATOL, rtol=RTOL)
     np.testing.assert_allclose(result.as_numpy("route_plan"), ref["route_plan"], atol=ATOL, rtol=RTOL)
     np.testing.assert_array_equal(result.as_numpy("expert_active"), ref["expert_active"])
 
 
-def test_sequence_with_start_and_end(server, triton, planner, xs_cfg):
+def test_sequence_with_start_and_end(server, triton, xs_planner, xs_cfg):
     app = server[0]
     rows = rows_of(xs_cfg, 3, seed=3)
     ts = [1_000_000, 1_500_000, 2_000_000]
-    ref = plan_direct(planner, rows, ts)
-    fresh = plan_direct(planner, rows, fresh_each=True)
+    ref = plan_direct(xs_planner, rows, ts)
+    fresh = plan_direct(xs_planner, rows, fresh_each=True)
     got = []
     for i in range(3):
         params = {"timestamp_us": ts[i]} if i != 1 else None  # frame 1: the timestamp_us input
@@ -248,7 +236,7 @@ def test_overload_is_503(server, xs_cfg, monkeypatch):
         client.close()
 
 
-def test_json_inputs_of_every_kind_and_integer_casts(triton, planner, xs_cfg):
+def test_json_inputs_of_every_kind_and_integer_casts(triton, xs_planner, xs_cfg):
     rows = rows_of(xs_cfg, 2, seed=7)
     inputs = make_request(rows, binary=False)
     # command as INT32 (integer inputs accept any integer datatype)
@@ -257,17 +245,17 @@ def test_json_inputs_of_every_kind_and_integer_casts(triton, planner, xs_cfg):
                                   binary_data=False)
     result = triton.infer("prismad", inputs,
                           outputs=[httpclient.InferRequestedOutput("plan", binary_data=False)])
-    ref = plan_direct(planner, rows, fresh_each=True)
+    ref = plan_direct(xs_planner, rows, fresh_each=True)
     np.testing.assert_allclose(result.as_numpy("plan"),
                                np.concatenate([o["plan"] for o in ref]), atol=ATOL, rtol=RTOL)
 
 
-def test_api_keys_give_error_bodies(ckpt, tmp_path):
+def test_api_keys_give_error_bodies(xs_checkpoint, tmp_path):
     from fastapi.testclient import TestClient
 
     keys = tmp_path / "keys"
     keys.write_text("alice:key-a\n")
-    config = ServingConfig(model=str(ckpt), backend="torch", threads=2, warmup=False,
+    config = ServingConfig(model=str(xs_checkpoint), backend="torch", threads=2, warmup=False,
                            api_key_file=str(keys))
     app = create_app(config)
     with TestClient(app) as c:
@@ -279,19 +267,13 @@ def test_api_keys_give_error_bodies(ckpt, tmp_path):
         assert r.status_code == 200 and r.json()["name"] == "prismad"
 
 
-def test_a_request_is_parsed_and_split_in_one_pool_job(server, triton, xs_cfg, monkeypatch):
+def test_a_request_is_parsed_and_split_in_one_pool_job(server, triton, xs_cfg, monkeypatch,
+                                                       pool_jobs):
     """One decode-pool job turns a /v2 body into its rows' requests (a second encodes the
     answer); a request refused inside the job (a sequence over the key's cap) leaves no hold."""
     service = server[0].state.service
     engine = service.engine
-    jobs = []
-    real = service.run_blocking
-
-    async def counting(fn, *args, **kwargs):
-        jobs.append(getattr(fn, "__name__", repr(fn)))
-        return await real(fn, *args, **kwargs)
-
-    monkeypatch.setattr(service, "run_blocking", counting)
+    jobs = pool_jobs(service)
     triton.infer("prismad", make_request(rows_of(xs_cfg, 2, seed=4), binary=True))
     assert jobs == ["_request_job", "build_response"]
     monkeypatch.setattr(engine.options, "max_sequences_per_key", 0)

@@ -14,11 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from prismad.checkpoint import save_checkpoint
 from prismad.config import CAMERA_NAMES, DET_CLASSES
 from prismad.camera import default_rig
 from prismad.preprocess import preprocess_frame
-from prismad.planner import TorchPlanner
 from serving.app import create_app
 from serving.config import ServingConfig
 from tests.serving_helpers import live_server, plan_direct
@@ -28,18 +26,8 @@ H, W = 900, 1600
 
 
 @pytest.fixture(scope="module")
-def ckpt(xs_model, tmp_path_factory):
-    return save_checkpoint(xs_model, tmp_path_factory.mktemp("xs_ckpt_ncap"))
-
-
-@pytest.fixture(scope="module")
-def planner(ckpt):
-    return TorchPlanner.from_checkpoint(ckpt)
-
-
-@pytest.fixture(scope="module")
-def server(ckpt):
-    config = ServingConfig(model=str(ckpt), backend="torch", max_batch_size=4,
+def server(xs_checkpoint):
+    config = ServingConfig(model=str(xs_checkpoint), backend="torch", max_batch_size=4,
                            max_queue_delay_ms=2, threads=4, warmup=True)
     app = create_app(config)
     with live_server(app) as url:
@@ -114,7 +102,7 @@ def reference_row(cfg, images, body) -> dict:
             "top_k": np.int64(cfg.default_top_k), "expert_mask": np.ones(3, bool)}
 
 
-def test_runs_with_reset_equal_the_planner(server, planner, xs_cfg):
+def test_runs_with_reset_equal_the_planner(server, xs_planner, xs_cfg):
     app, http = server
     assert http.get("/alive").json() is True
     runs = {"a": ([0, 500_000, 1_000_000], [2, 1, 2]), "b": ([0, 500_000], [0, 2])}
@@ -129,7 +117,7 @@ def test_runs_with_reset_equal_the_planner(server, planner, xs_cfg):
             assert r.status_code == 200, r.text
             answers.append(r.json())
         rows = [reference_row(xs_cfg, f, b) for f, b in zip(frames, bodies)]
-        ref = plan_direct(planner, rows, stamps)  # the run is one sequence, from a fresh state
+        ref = plan_direct(xs_planner, rows, stamps)  # the run is one sequence, from a fresh state
         for ans, o in zip(answers, ref):
             traj = np.asarray(ans["trajectory"])
             assert traj.shape == (6, 2)
@@ -147,7 +135,7 @@ def test_runs_with_reset_equal_the_planner(server, planner, xs_cfg):
             assert len(aux["object_scores"]) == len(aux["object_ids"]) == a
     # the second run started afresh (its timestamps went back to 0 without a 409) and the
     # history mattered within a run: frame 1 differs from the same frame without a state
-    fresh = plan_direct(planner, rows, fresh_each=True)
+    fresh = plan_direct(xs_planner, rows, fresh_each=True)
     assert not np.allclose(np.asarray(answers[1]["aux_outputs"]["object_scores"]),
                            fresh[1]["agent_scores"][0], atol=1e-6)
 
@@ -223,20 +211,13 @@ def test_without_torch_a_clear_error_and_no_import(server, monkeypatch):
     assert r.status_code == 501 and "PyTorch" in r.json()["detail"]
 
 
-def test_a_frame_is_parsed_and_decoded_in_one_pool_job(server, monkeypatch):
+def test_a_frame_is_parsed_and_decoded_in_one_pool_job(server, pool_jobs):
     """One decode-pool hop per NeuroNCAP frame (parse, tensors, preprocessing in one job, the
     six tensors in parallel on the image pool); a frame refused inside the job leaves no hold
     behind."""
     app, http = server
     service = app.state.service
-    jobs = []
-    real = service.run_blocking
-
-    async def counting(fn, *args, **kwargs):
-        jobs.append(getattr(fn, "__name__", repr(fn)))
-        return await real(fn, *args, **kwargs)
-
-    monkeypatch.setattr(service, "run_blocking", counting)
+    jobs = pool_jobs(service)
     assert http.post("/reset").json() is True
     r = http.post("/infer", json=small_payload())
     assert r.status_code == 200, r.text
