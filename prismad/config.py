@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,15 @@ EGO_STATUS_DIM = 10
 # The ego vehicle's bicycle model (steering = atan(WHEELBASE * yaw rate / speed)): the synthetic
 # world, the nuScenes converter, the closed-loop controller and the NeuroNCAP adapter share it.
 WHEELBASE = 2.588  # metres
+# below this speed a yaw rate says nothing about the steering (a car turning on the spot)
+MIN_STEER_SPEED = 1.0  # m/s
+
+
+def steering_from_yaw_rate(yaw_rate: float, speed: float) -> float:
+    """The bicycle model's road-wheel angle (rad) for a yaw rate (rad/s) at a forward speed
+    (m/s); 0 below ``MIN_STEER_SPEED``. The ego status of sources without a steering signal
+    (nuScenes poses, NeuroNCAP's CAN bus) comes from here."""
+    return math.atan(WHEELBASE * yaw_rate / speed) if abs(speed) >= MIN_STEER_SPEED else 0.0
 BOX_DIM = 11  # x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy, vz
 
 

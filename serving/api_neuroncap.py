@@ -21,14 +21,14 @@ the ONNX backend alone still serves ``/v1`` and ``/v2``.
 ``canbus`` (16 values: position 0:3, quaternion 3:7, acceleration 7:10, rotation rate 10:13,
 ego-frame velocity 13:16) gives the model's ego status: acceleration, rotation rate, velocity
 and a steering angle from the bicycle model of the training data, ``atan(wheelbase * yaw_rate
-/ v_x)`` (0 below 0.5 m/s). ``lidar2ego`` is accepted and unused (the model works in the ego
-frame). Every trajectory answered is in the ego frame of the frame: x forward, y left.
+/ v_x)`` (0 below 1 m/s, as for nuScenes: ``prismad.config.steering_from_yaw_rate``).
+``lidar2ego`` is accepted and unused (the model works in the ego frame). Every trajectory
+answered is in the ego frame of the frame: x forward, y left.
 """
 
 from __future__ import annotations
 
 import io
-import math
 import threading
 import time
 import uuid
@@ -40,7 +40,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationError, field_validator
 
-from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM, WHEELBASE
+from prismad.config import CAMERA_NAMES, DET_CLASSES, EGO_STATUS_DIM, steering_from_yaw_rate
 from serving import limits
 from serving.deps import arrival, authenticate, get_service, log_field, read_body, request_id
 from serving.errors import BadRequest, InvalidFrame, ServingError
@@ -243,9 +243,7 @@ def ego_status_from_canbus(canbus) -> list[float]:
     """(10,) accel (3), rotation rate (3), velocity (3), steering (1) from NeuroNCAP's canbus."""
     c = [float(v) for v in canbus[:CANBUS_LEN]]
     accel, rate, vel = c[7:10], c[10:13], c[13:16]
-    vx = vel[0]
-    steer = math.atan(WHEELBASE * rate[2] / vx) if abs(vx) >= 0.5 else 0.0
-    status = accel + rate + vel + [steer]
+    status = accel + rate + vel + [steering_from_yaw_rate(rate[2], vel[0])]
     assert len(status) == EGO_STATUS_DIM
     return status
 

@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prismad.config import CAMERA_NAMES, DET_CLASSES, MAP_CLASSES, WHEELBASE
+from prismad.config import CAMERA_NAMES, DET_CLASSES, MAP_CLASSES, steering_from_yaw_rate
 from prismad.data.dataset import CACHE_VERSION, MMAX, NMAX, frame_inputs, frame_targets
 from prismad.data.groundtruth import (DET_RANGE, MAP_POINTS, MAP_RANGE_X, MAP_RANGE_Y, clip_polyline,
                                       command_from_future, resample, wrap)
@@ -373,8 +373,7 @@ class NuScenesConverter:
             v0 = (prev[0][:3, 3] - pprev[0][:3, 3]) / dt0
             acc = prev[0][:3, :3].T @ (v1 - v0) / ((dt0 + dt1) / 2)  # centred at the previous sweep
         speed = float(vel[0])
-        steer = math.atan(WHEELBASE * rot[2] / speed) if abs(speed) >= 1.0 else 0.0
-        return np.array([*acc, *rot, *vel, steer], np.float32)
+        return np.array([*acc, *rot, *vel, steering_from_yaw_rate(rot[2], speed)], np.float32)
 
     # -- one frame ---------------------------------------------------------------------
 
