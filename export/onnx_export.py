@@ -308,19 +308,20 @@ def trace_onnx(make_module, model, args: tuple, input_names, output_names, opset
     raise RuntimeError("ONNX export failed: " + " | ".join(errors))
 
 
-# The last two traced graphs (serialised) and what they were traced from: the same model exported
+# The last traced graphs (serialised) and what they were traced from: the same model exported
 # at several precisions (``prismad bench precision``, the precision tests), in both execution
-# modes, is traced once per mode.
+# modes, is traced once per mode. Kept while they take at most _KEEP_TRACE_BYTES together (the
+# newest is always kept): a few small models' traces, one of the paper model (~0.5 GB).
 _TRACES: "OrderedDict[tuple, tuple]" = OrderedDict()
-_KEEP_TRACES = 2
+_KEEP_TRACE_BYTES = 256 * 2**20
 
 
 def _traced(model, content: str, execution: str, opset: int, exporter: str, optimize: bool,
             deformable: str):
     """(a fresh ModelProto, exporter, errors) of ``model`` (``content``: its
-    :func:`state_dict_sha256`) traced with the ``deformable`` aggregation; a repeat of one of the last two traces (the same weights by content, config,
-    fusion and options) is loaded from its bytes instead of traced again. Traces of the legacy
-    exporter (seconds) are not kept."""
+    :func:`state_dict_sha256`) traced with the ``deformable`` aggregation; a repeat of a recent
+    trace (the same weights by content, config, fusion and options; ``_TRACES``) is loaded from
+    its bytes instead of traced again. Traces of the legacy exporter (seconds) are not kept."""
     import onnx
 
     from prismad.model.perception import DeformableAggregation, set_deformable_impl
@@ -339,7 +340,7 @@ def _traced(model, content: str, execution: str, opset: int, exporter: str, opti
         if exporter == "legacy":  # quick to trace again: it does not push out a dynamo trace
             return proto, kind, list(errors)
         _TRACES[key] = (proto.SerializeToString(), kind, errors)
-        while len(_TRACES) > _KEEP_TRACES:
+        while len(_TRACES) > 1 and sum(len(t[0]) for t in _TRACES.values()) > _KEEP_TRACE_BYTES:
             _TRACES.popitem(last=False)
     _TRACES.move_to_end(key)
     data, kind, errors = _TRACES[key]

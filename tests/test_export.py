@@ -467,8 +467,9 @@ def test_provider_list_falls_back_to_the_cpu(exported, caplog):
 
 
 def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
-    """export_onnx keeps the last two traces: the same weights (by content), config and options
-    are loaded from their bytes (a fresh proto each time), anything else is traced again."""
+    """export_onnx keeps its last traces up to a byte budget (here: two of these): the same
+    weights (by content), config and options are loaded from their bytes (a fresh proto each
+    time), anything else is traced again."""
     from collections import OrderedDict
 
     import export.onnx_export as oe
@@ -479,9 +480,12 @@ def test_the_same_model_exported_again_is_traced_once(xs_cfg, monkeypatch):
     def fake_trace(model, execution, opset, exporter, optimize):
         traces.append(execution)
         graph = onnx.helper.make_graph([], f"g{len(traces)}", [], [])
-        return onnx.helper.make_model(graph), "dynamo", []
+        proto = onnx.helper.make_model(graph)
+        proto.doc_string = "x" * 1000  # ~1 kB a trace
+        return proto, "dynamo", []
 
     monkeypatch.setattr(oe, "_TRACES", OrderedDict())
+    monkeypatch.setattr(oe, "_KEEP_TRACE_BYTES", 2500)
     monkeypatch.setattr(oe, "_to_onnx_proto", fake_trace)
     torch.manual_seed(0)
     model = PrismAD(xs_cfg).eval()
