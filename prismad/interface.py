@@ -190,17 +190,10 @@ class PlannerBase:
         return list(self._expert_rows)
 
 
-def empty_state(cfg: ModelConfig, batch: int, backend: str = "numpy"):
-    """A state for ``batch`` fresh sequences (``valid`` False, zeros elsewhere)."""
-    out = {}
-    for s in state_specs(cfg):
-        arr = np.zeros(s.concrete_shape(batch), dtype=s.numpy_dtype)
-        out[s.name] = arr
-    if backend == "torch":
-        import torch
-
-        out = {k: torch.from_numpy(v) for k, v in out.items()}
-    return out
+def empty_state(cfg: ModelConfig, batch: int) -> dict[str, np.ndarray]:
+    """A state for ``batch`` fresh sequences (``valid`` False, zeros elsewhere; numpy)."""
+    return {s.name: np.zeros(s.concrete_shape(batch), dtype=s.numpy_dtype)
+            for s in state_specs(cfg)}
 
 
 def interface_metadata(cfg: ModelConfig) -> dict:

@@ -404,9 +404,8 @@ class PrismAD(nn.Module):
     def initial_state(self, batch: int) -> dict:
         from prismad.interface import empty_state
 
-        state = empty_state(self.cfg, batch, backend="torch")
         dev = self.plan_anchors.device
-        return {k: v.to(dev) for k, v in state.items()}
+        return {k: torch.from_numpy(v).to(dev) for k, v in empty_state(self.cfg, batch).items()}
 
 
 def _rows_of(out: dict) -> torch.Tensor:
