@@ -19,10 +19,14 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/prismad demo --out runs/demo
 
+# Two pytest-xdist workers: the suite's time is mostly ONNX tracing, one Python thread each, so
+# two modules trace side by side (tests/conftest.py keeps a module on one worker).
+TEST_WORKERS ?= 2
+
 # The import contract first (pyproject.toml [tool.importlinter]; docs/ARCHITECTURE.md, "Layers").
 test: setup test-deps
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray"
+	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray" -n $(TEST_WORKERS) --dist loadgroup
 	$(MAKE) test-nuscenes
 	$(MAKE) test-ray
 

@@ -13,6 +13,18 @@ from prismad.model.prismad import PrismAD
 # tests/nuscenes need the nuscenes extra and run in their own venv (make test-nuscenes sets this)
 collect_ignore = [] if __import__("os").environ.get("PRISMAD_NUSCENES_TESTS") == "1" else ["nuscenes"]
 
+# `make test` runs the suite on two pytest-xdist workers (--dist loadgroup): each module stays on
+# one worker (its module-scoped servers and models are built once), and the modules that read
+# the session's sparse ONNX export (``xs_onnx_sparse``, minutes to trace) share a worker.
+_SHARED_EXPORT = {"test_export", "test_bench_peer"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        group = "xs-onnx-sparse" if module in _SHARED_EXPORT else module
+        item.add_marker(pytest.mark.xdist_group(group))
+
 
 def simple_rig_ego2img(height: int, width: int) -> torch.Tensor:
     """A six-camera ring (docs/ARCHITECTURE.md §2 order) at 1.5 m height, 70° horizontal FOV: [6, 4, 4]."""
