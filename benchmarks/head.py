@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from prismad.model.fusion import select_command
-from prismad.model.prismad import PERCEPTION_KEYS, perception_record, plan_step_from, sanitize_state
+from prismad.model.prismad import PERCEPTION_KEYS, Perception, plan_step_from, sanitize_state
 
 HEAD_INPUTS = PERCEPTION_KEYS + ("command", "ego_status", "top_k", "expert_mask")
 HEAD_GRAPH_VERSION = 3  # bump when PlanningHead or its export changes: cached exports are keyed by it
@@ -47,11 +47,11 @@ class PlanningHead(nn.Module):
                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
                 ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
         m = self.model
-        flat = dict(zip(PERCEPTION_KEYS, (det_feature, det_embed, det_conf, det_anchor, det_logits,
-                                          det_slot, map_feature, map_embed, map_conf, ego_token,
-                                          agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)))
-        step = plan_step_from(m, flat, command, ego_status, top_k, expert_mask, self.execution,
-                              self.trace)
+        perception = Perception(det_feature, det_embed, det_conf, det_anchor, det_logits,
+                                det_slot, map_feature, map_embed, map_conf, ego_token,
+                                agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)
+        step = plan_step_from(m, perception, command, ego_status, top_k, expert_mask,
+                              self.execution, self.trace)
         fused, w_motion, w_plan, executed = step.fused, step.route_motion, step.route_plan, step.executed
         plan, _, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
         if self.trace is not None:  # graph tensors, counted inside each expert's sub-graph (its If)
@@ -69,7 +69,7 @@ def capture_perception(model, inputs: dict, state: dict) -> dict:
     t_st = {k: torch.from_numpy(np.ascontiguousarray(v)).to(dev) for k, v in state.items()}
     with torch.inference_mode():
         _, new_state, aux = model(t_in, t_st, execution="sparse")
-        tensors = perception_record(aux, sanitize_state(t_st, t_st["valid"]))
+        tensors = Perception.of(aux, sanitize_state(t_st, t_st["valid"])).tensors()
     tensors.update({k: t_in[k] for k in ("command", "ego_status", "top_k", "expert_mask")})
     head_inputs = {k: v.detach().cpu().numpy().copy() for k, v in tensors.items()}
     return head_inputs, {k: v.cpu().numpy() for k, v in new_state.items()}

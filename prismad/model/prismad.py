@@ -6,7 +6,7 @@ state; it returns the docs/ARCHITECTURE.md §4 outputs, the new state and auxili
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -415,34 +415,56 @@ def _rows_of(out: dict) -> torch.Tensor:
 
 # The perception outputs and (sanitised) state the planning step reads, as flat tensors: what
 # training with frozen perception caches and what the planning-head benchmark feeds.
-PERCEPTION_KEYS = (
-    "det_feature", "det_embed", "det_conf", "det_anchor", "det_logits", "det_slot",
-    "map_feature", "map_embed", "map_conf", "ego_token",
-    "agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask",
-)
+@dataclass
+class Perception:
+    """What the planning step reads of perception (batch first): the detection and map
+    instances, the ego token, and the agents' and the ego's queued history from the state.
+    Head training caches it per frame (``prismad/train/headtrain.py``), the planning-head
+    benchmark exports its fields as a graph's inputs (``benchmarks/head.py``)."""
+    det_feature: torch.Tensor
+    det_embed: torch.Tensor
+    det_conf: torch.Tensor
+    det_anchor: torch.Tensor
+    det_logits: torch.Tensor
+    det_slot: torch.Tensor
+    map_feature: torch.Tensor
+    map_embed: torch.Tensor
+    map_conf: torch.Tensor
+    ego_token: torch.Tensor
+    agent_hist: torch.Tensor
+    agent_hist_mask: torch.Tensor
+    ego_hist: torch.Tensor
+    ego_hist_mask: torch.Tensor
+
+    @classmethod
+    def of(cls, aux: dict, state: dict) -> "Perception":
+        """From a forward pass's ``aux`` and the sanitised state it read."""
+        det, map_ = aux["det"], aux["map"]
+        return cls(det["feature"], det["embed"], det["conf"], det["anchor"], det["logits"],
+                   det["slot"], map_["feature"], map_["embed"], map_["conf"], aux["ego_token"],
+                   state["agent_hist"], state["agent_hist_mask"], state["ego_hist"],
+                   state["ego_hist_mask"])
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Field name -> tensor (the same tensors, not copies)."""
+        return {name: getattr(self, name) for name in PERCEPTION_KEYS}
 
 
-def perception_record(aux: dict, state: dict) -> dict:
-    """``PERCEPTION_KEYS`` from a forward pass's ``aux`` and the sanitised state it read."""
-    det, map_ = aux["det"], aux["map"]
-    return {
-        "det_feature": det["feature"], "det_embed": det["embed"], "det_conf": det["conf"],
-        "det_anchor": det["anchor"], "det_logits": det["logits"], "det_slot": det["slot"],
-        "map_feature": map_["feature"], "map_embed": map_["embed"], "map_conf": map_["conf"],
-        "ego_token": aux["ego_token"], "agent_hist": state["agent_hist"],
-        "agent_hist_mask": state["agent_hist_mask"], "ego_hist": state["ego_hist"],
-        "ego_hist_mask": state["ego_hist_mask"],
-    }
+PERCEPTION_KEYS = tuple(f.name for f in fields(Perception))
 
 
-def plan_step_from(model: PrismAD, flat: dict, command, ego_status, top_k, expert_mask,
-                   execution: str = "sparse", trace: str | None = None) -> PlanStep:
-    """:meth:`PrismAD.plan_step` on flat perception tensors (``PERCEPTION_KEYS``)."""
-    det = {"feature": flat["det_feature"], "embed": flat["det_embed"], "conf": flat["det_conf"],
-           "anchor": flat["det_anchor"], "logits": flat["det_logits"], "slot": flat["det_slot"]}
-    map_ = {"feature": flat["map_feature"], "embed": flat["map_embed"], "conf": flat["map_conf"]}
-    st = {k: flat[k] for k in ("agent_hist", "agent_hist_mask", "ego_hist", "ego_hist_mask")}
-    return model.plan_step(det, map_, flat["ego_token"], st, command, ego_status, top_k, expert_mask,
+def plan_step_from(model: PrismAD, perception: "Perception | dict", command, ego_status, top_k,
+                   expert_mask, execution: str = "sparse", trace: str | None = None) -> PlanStep:
+    """:meth:`PrismAD.plan_step` on perception outputs (a :class:`Perception`, or a mapping of
+    its field names, as the tests build them)."""
+    p = perception if isinstance(perception, Perception) else Perception(
+        **{k: perception[k] for k in PERCEPTION_KEYS})
+    det = {"feature": p.det_feature, "embed": p.det_embed, "conf": p.det_conf,
+           "anchor": p.det_anchor, "logits": p.det_logits, "slot": p.det_slot}
+    map_ = {"feature": p.map_feature, "embed": p.map_embed, "conf": p.map_conf}
+    st = {"agent_hist": p.agent_hist, "agent_hist_mask": p.agent_hist_mask,
+          "ego_hist": p.ego_hist, "ego_hist_mask": p.ego_hist_mask}
+    return model.plan_step(det, map_, p.ego_token, st, command, ego_status, top_k, expert_mask,
                            execution, trace)
 
 

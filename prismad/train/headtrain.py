@@ -25,11 +25,11 @@ import torch
 from prismad.eval.evaluate import ground_truth, score
 from prismad.sequences import run_sequences
 from prismad.model.fusion import select_command
-from prismad.model.prismad import perception_record, plan_step_from, sanitize_state
+from prismad.model.prismad import Perception, plan_step_from, sanitize_state
 from prismad.train.losses import detection_loss, labels_in_range
 from prismad.train.trainer import Trainer, planner_terms
 
-# Per frame, the cache holds PERCEPTION_KEYS (what the planning step reads from perception),
+# Per frame, the cache holds the fields of Perception (what the planning step reads of perception),
 # "det_assign" (the GT box matched to each detection instance, -1: none; for the motion loss)
 # and these targets.
 # What the planner losses and the metrics read from the targets, per frame.
@@ -63,7 +63,7 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
                                                   desc="perception cache"):
         labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
         _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], labels)
-        rec = {**perception_record(aux, sanitize_state(st, st["valid"])), "det_assign": assign}
+        rec = {**Perception.of(aux, sanitize_state(st, st["valid"])).tensors(), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
         rec = {k: v.cpu() for k, v in rec.items()}  # the cache lives on the host
         for k, v in rec.items():
