@@ -223,6 +223,26 @@ def open_socket(port: int, timeout: float = 5.0) -> socket.socket:
     return s
 
 
+def start_drip(socks: list, period_s: float, rounds: int | None = None) -> threading.Event:
+    """A daemon thread that sends one header byte on each of ``socks`` every ``period_s``
+    (a slowloris client), for ``rounds`` rounds or until the returned event is set."""
+    stop = threading.Event()
+
+    def drip():
+        n = 0
+        while not stop.is_set() and (rounds is None or n < rounds):
+            for s in socks:
+                try:
+                    s.sendall(b"X")
+                except OSError:
+                    pass
+            n += 1
+            time.sleep(period_s)
+
+    threading.Thread(target=drip, daemon=True).start()
+    return stop
+
+
 def closed_within(sock: socket.socket, seconds: float) -> tuple[bool, bytes]:
     """Whether the server closed ``sock`` within ``seconds`` (and what it sent before)."""
     sock.settimeout(0.2)
@@ -463,18 +483,7 @@ def _cases(ctx: _Ctx) -> dict:
         socks = [open_socket(ctx.server.port) for _ in range(20)]
         for s in socks:
             s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\n")
-        stop = threading.Event()
-
-        def drip():
-            while not stop.is_set():
-                for s in socks:
-                    try:
-                        s.sendall(b"X")
-                    except OSError:
-                        pass
-                time.sleep(0.5)
-
-        threading.Thread(target=drip, daemon=True).start()
+        stop = start_drip(socks, 0.5)
         t0 = time.monotonic()
         results = [closed_within(s, 15) for s in socks]
         seconds = time.monotonic() - t0

@@ -8,11 +8,9 @@ RSS of the (in-process) server: ``BOMB_RSS_MB`` over what the process held befor
 
 from __future__ import annotations
 
-import base64
 import gzip
 import json
 import logging
-import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -23,7 +21,7 @@ import pytest
 
 from benchmarks.faults import (BIG, PeakRSS, closed_within, deep_json, frame_parts, gzip_zeros,
                                jpeg_bytes, kserve_body, model_rows, neuroncap_body, open_socket,
-                               png_bytes, torch_blob, zero_stride_blob)
+                               png_bytes, start_drip, torch_blob, zero_stride_blob)
 from prismad.checkpoint import save_checkpoint
 from prismad.config import CAMERA_NAMES
 from prismad.planner import TorchPlanner
@@ -632,18 +630,7 @@ def test_slowloris_and_idle_connections_are_closed(srv, normal_answer):
     idle = open_socket(port)
     for s in slow:
         s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\n")
-
-    def drip():
-        for _ in range(10):
-            for s in slow:
-                try:
-                    s.sendall(b"X")
-                except OSError:
-                    pass
-            time.sleep(0.3)
-
-    dripper = threading.Thread(target=drip, daemon=True)
-    dripper.start()
+    start_drip(slow, 0.3, rounds=10)
     t0 = time.monotonic()
     results = [closed_within(s, 4.0) for s in slow]
     assert all(closed for closed, _ in results)
