@@ -17,7 +17,8 @@ from prismad.config import EGO_STATUS_DIM, ModelConfig, get_config
 from prismad.model.diffusion import DiffusionPlanDecoder, Schedule
 from prismad.model.prismad import PrismAD, plan_step_from
 from tests.conftest import make_inputs
-from tests.test_model import assert_outputs_close, fake_perception, independent_fusion, run
+from tests.test_model import (fake_perception, run, sparse_equals_dense_at_k,
+                              sparse_equals_dense_on_mixed_routing)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -238,29 +239,11 @@ def test_training_noise_is_shared_by_the_experts_of_a_frame(dcfg):
 # -- sparse == dense, isolation ------------------------------------------------------------------
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_sparse_equals_dense_for_diffusion_experts(dmodel, dcfg, k):
-    inputs = make_inputs(dcfg, 6, seed=k, top_k=[k] * 6)
-    sparse, s_state, s_aux = run(dmodel, inputs, execution="sparse")
-    rows = list(s_aux["expert_rows"])
-    dense, d_state, aux = run(dmodel, inputs, execution="dense")
-    assert_outputs_close(sparse, dense)
-    assert_outputs_close(s_state, d_state)
-    ref = independent_fusion(aux["router_logits"], aux["experts"], inputs["command"], inputs["top_k"],
-                             inputs["expert_mask"])
-    assert_outputs_close({key: sparse[key] for key in ref}, ref)
-    assert rows == sparse["expert_active"].sum(0).tolist()
-    if k == 1:
-        assert rows == [6, 0, 0]
+    sparse_equals_dense_at_k(dmodel, dcfg, k)
 
 
 def test_sparse_equals_dense_mixed_k_and_masks(dmodel, dcfg):
-    top_k = [1, 2, 3, 2, 3, 3, 2, 1]
-    masks = [[1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 1, 0], [1, 0, 0], [1, 1, 0], [1, 0, 1]]
-    inputs = make_inputs(dcfg, 8, seed=7, top_k=top_k, expert_mask=masks)
-    sparse, _, s_aux = run(dmodel, inputs)
-    rows = list(s_aux["expert_rows"])
-    dense, _, _ = run(dmodel, inputs, execution="dense")
-    assert_outputs_close(sparse, dense)
-    assert rows == sparse["expert_active"].sum(0).tolist() and rows[1] < 8 and rows[2] < 8
+    sparse_equals_dense_on_mixed_routing(dmodel, dcfg)
 
 
 def _per_expert(model, flat, command, status):

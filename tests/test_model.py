@@ -110,45 +110,59 @@ def test_output_and_state_shapes_match_the_interface(xs_model, xs_cfg):
     assert bool(new_state["valid"].all())
 
 
-@pytest.mark.parametrize("k", [1, 2, 3])
-def test_sparse_equals_dense_for_each_k(xs_model, xs_cfg, k):
-    inputs = make_inputs(xs_cfg, 6, seed=k, top_k=[k] * 6)
-    sparse, s_state, s_aux = run(xs_model, inputs, execution="sparse")
+def sparse_equals_dense_at_k(model, cfg, k: int) -> None:
+    """Six rows at top-K ``k``: sparse and dense agree (outputs and state), both match the
+    paper's fusion formulas on the dense path's per-expert outputs (``independent_fusion``),
+    dense ran every expert on every row and sparse each expert on exactly its rows."""
+    inputs = make_inputs(cfg, 6, seed=k, top_k=[k] * 6)
+    sparse, s_state, s_aux = run(model, inputs, execution="sparse")
     rows = list(s_aux["expert_rows"])
-    dense, d_state, aux = run(xs_model, inputs, execution="dense")
+    dense, d_state, aux = run(model, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
     assert_outputs_close(s_state, d_state)
-    # both against the paper's formulas on the dense path's per-expert outputs
     ref = independent_fusion(aux["router_logits"], aux["experts"], inputs["command"], inputs["top_k"],
                              inputs["expert_mask"])
-    assert_outputs_close({k: sparse[k] for k in ref}, ref)
+    assert_outputs_close({key: sparse[key] for key in ref}, ref)
     assert aux["expert_rows"] == [6, 6, 6]  # dense really ran everything
-    executed = sparse["expert_active"].sum(0).tolist()
-    assert rows == executed  # each expert got exactly the rows that activate it
+    assert rows == sparse["expert_active"].sum(0).tolist()  # each expert: exactly its rows
     if k == 1:
         assert rows == [6, 0, 0]
     if k == 3:
         assert rows == [6, 6, 6]
 
 
-def test_sparse_equals_dense_for_mixed_k_and_masks(xs_model, xs_cfg):
-    top_k = [1, 2, 3, 2, 3, 3, 2, 1]
-    masks = [[1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 1, 0], [1, 0, 0], [1, 1, 0], [1, 0, 1]]
-    inputs = make_inputs(xs_cfg, 8, seed=7, top_k=top_k, expert_mask=masks)
-    sparse, _, s_aux = run(xs_model, inputs)
-    rows = list(s_aux["expert_rows"])
-    dense, _, aux = run(xs_model, inputs, execution="dense")
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_sparse_equals_dense_for_each_k(xs_model, xs_cfg, k):
+    sparse_equals_dense_at_k(xs_model, xs_cfg, k)
+
+
+MIXED_TOP_K = [1, 2, 3, 2, 3, 3, 2, 1]
+MIXED_MASKS = [[1, 1, 1], [1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 1, 0], [1, 0, 0], [1, 1, 0], [1, 0, 1]]
+
+
+def sparse_equals_dense_on_mixed_routing(model, cfg):
+    """A batch of mixed top-K and masks run sparse and dense: the outputs agree, and each
+    expert processed exactly the rows that activate it (geometry and intent fewer than all).
+    Returns (inputs, sparse outputs, dense aux) for further checks."""
+    inputs = make_inputs(cfg, 8, seed=7, top_k=MIXED_TOP_K, expert_mask=MIXED_MASKS)
+    sparse, _, s_aux = run(model, inputs)
+    dense, _, aux = run(model, inputs, execution="dense")
     assert_outputs_close(sparse, dense)
+    rows = list(s_aux["expert_rows"])
+    assert rows == sparse["expert_active"].sum(0).tolist() and rows[1] < 8 and rows[2] < 8
+    return inputs, sparse, aux
+
+
+def test_sparse_equals_dense_for_mixed_k_and_masks(xs_model, xs_cfg):
+    inputs, sparse, aux = sparse_equals_dense_on_mixed_routing(xs_model, xs_cfg)
     ref = independent_fusion(aux["router_logits"], aux["experts"], inputs["command"], inputs["top_k"],
                              inputs["expert_mask"])
     assert_outputs_close({k: sparse[k] for k in ref}, ref)
     active = sparse["expert_active"]
-    mask = torch.tensor(masks, dtype=torch.bool)
+    mask = torch.tensor(MIXED_MASKS, dtype=torch.bool)
     assert not bool((active & ~mask).any())  # nothing outside the mask runs
-    assert rows == active.sum(0).tolist()
     # K clamped to the allowed experts: row 5 (mask interaction only, K=3) runs one expert.
     assert active[5].tolist() == [True, False, False]
-    assert rows[1] < 8 and rows[2] < 8
 
 
 def test_a_row_does_not_depend_on_its_batch(xs_model, xs_cfg):
