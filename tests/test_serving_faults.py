@@ -541,9 +541,10 @@ def test_admission_503_before_decode_and_everyone_admitted_answered(ckpt, planne
             held = [pool.submit(post_v1, http, NORMAL, {"command": 2}) for _ in range(3)]
             t0 = time.time()
             # admitted before their bodies are read: wait until all three are decoded too
-            # (one in the model, two queued), or a late decode moves the sum below
-            while ((service.in_flight < 3 or service.engine.queue_depth < 2)
-                   and time.time() - t0 < 30):
+            # (one in the model, two queued behind it), or a late decode moves the sum below;
+            # two queued alone is not enough (the first may not have left the queue yet)
+            while ((service.in_flight < 3 or not rec.entered.is_set()
+                    or service.engine.queue_depth < 2) and time.time() - t0 < 30):
                 time.sleep(0.01)
             decoded = service.metrics.decode_seconds._sum.get()
             r = post_v1(http, NORMAL, {"command": 2})
