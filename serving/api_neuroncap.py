@@ -309,24 +309,6 @@ def _frame_job(service, engine, parcel: list, owner: str, sequence_id: str, fres
                           request_id=request_id, arrival=t_arrival, hold=hold)
 
 
-def _inline_schema(model) -> dict:
-    """A model's JSON schema with its ``$defs`` inlined (the body is parsed by hand)."""
-    schema = model.model_json_schema()
-    defs = schema.pop("$defs", {})
-
-    def sub(node):
-        if isinstance(node, dict):
-            ref = node.get("$ref", "")
-            if ref.startswith("#/$defs/"):
-                return sub(dict(defs[ref.split("/")[-1]]))
-            return {k: sub(v) for k, v in node.items()}
-        if isinstance(node, list):
-            return [sub(v) for v in node]
-        return node
-
-    return sub(schema)
-
-
 @router.get("/alive", summary="NeuroNCAP: true once the model is loaded",
             responses={503: {"description": "model not ready"}})
 async def alive(request: Request):
@@ -356,8 +338,9 @@ async def reset(request: Request, owner: str = Depends(authenticate)) -> bool:
                         422: {"description": "invalid field"},
                         501: {"description": "PyTorch is not installed"},
                         503: {"description": "overloaded or not ready"}},
+             # the body is read by hand; serving/app.py puts the model's schema in components
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-                 "schema": _inline_schema(NeuroncapInput)}}}})
+                 "schema": {"$ref": "#/components/schemas/NeuroncapInput"}}}}})
 async def infer(request: Request, owner: str = Depends(authenticate)) -> NeuroncapOutput:
     service = get_service(request)
     engine = service.require_engine()

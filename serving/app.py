@@ -172,7 +172,7 @@ def create_app(config: ServingConfig, planners: list | None = None,
 
     from serving.api_kserve import router as kserve_router
     from serving.api_native import router as native_router
-    from serving.api_neuroncap import router as neuroncap_router
+    from serving.api_neuroncap import NeuroncapInput, router as neuroncap_router
 
     # the three protocol adapters (docs/ARCHITECTURE.md, "Serving")
     for router in (native_router, kserve_router, neuroncap_router):
@@ -187,7 +187,9 @@ def create_app(config: ServingConfig, planners: list | None = None,
             schema = get_openapi(title=app.title, version=app.version,
                                  description=app.description, routes=app.routes)
             comps = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (JsonFrame, BatchRequest):  # bodies parsed by hand, documented here
+            # the bodies the routes read themselves (limits first, then one pool job): their
+            # pydantic schemas, referenced from the routes' openapi_extra
+            for model in (JsonFrame, BatchRequest, NeuroncapInput):
                 js = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 comps.update(js.pop("$defs", {}))
                 comps[model.__name__] = js

@@ -229,3 +229,26 @@ def test_a_frame_is_parsed_and_decoded_in_one_pool_job(server, pool_jobs):
     assert jobs == ["_frame_job"] * 2
     engine = service.engine
     assert not engine._holds and not engine._decoding
+
+
+def test_openapi_documents_the_infer_body(server):
+    _, http = server
+    doc = http.get("/openapi.json").json()
+    body = doc["paths"]["/infer"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    schemas = doc["components"]["schemas"]
+    assert body == {"$ref": "#/components/schemas/NeuroncapInput"}
+    fields = set(schemas["NeuroncapInput"]["properties"])
+    assert {"images", "canbus", "calibration", "ego2world"} <= fields
+    refs = [v["$ref"].rsplit("/", 1)[-1] for v in _refs(schemas["NeuroncapInput"])]
+    assert refs and all(r in schemas for r in refs)  # every nested model is in components
+
+
+def _refs(node):
+    if isinstance(node, dict):
+        if "$ref" in node:
+            yield node
+        for v in node.values():
+            yield from _refs(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _refs(v)
