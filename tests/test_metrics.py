@@ -410,3 +410,15 @@ def test_chamfer_distance_of_shifted_and_reversed_polylines():
     res = map_map([{"pred": shifted[None], "pred_label": np.array([0]), "pred_score": np.array([0.9]),
                     "gt": line[None], "gt_label": np.array([0])}], num_classes=3)
     assert res["per_class"][0]["ap_by_threshold"] == [0.0, 1.0, 1.0]  # 0.7 m: misses only at 0.5 m
+
+
+def test_steering_from_yaw_rate_is_the_bicycle_model_above_one_metre_per_second():
+    from prismad.config import MIN_STEER_SPEED, WHEELBASE, steering_from_yaw_rate
+
+    assert WHEELBASE == 2.588 and MIN_STEER_SPEED == 1.0
+    # 0.1 rad/s at 5 m/s: curvature 0.02 /m, road-wheel angle atan(2.588 * 0.02)
+    assert math.isclose(steering_from_yaw_rate(0.1, 5.0), math.atan(0.05176), rel_tol=1e-12)
+    assert math.isclose(steering_from_yaw_rate(-0.1, 5.0), -math.atan(0.05176), rel_tol=1e-12)
+    assert math.isclose(steering_from_yaw_rate(0.1, -2.0), math.atan(-0.1294), rel_tol=1e-12)
+    assert steering_from_yaw_rate(0.5, 0.99) == 0.0 and steering_from_yaw_rate(0.5, 0.0) == 0.0
+    assert steering_from_yaw_rate(0.5, 1.0) == math.atan(2.588 * 0.5)
