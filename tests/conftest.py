@@ -20,6 +20,8 @@ _SHARED_EXPORT = {"test_export", "test_bench_peer"}
 
 
 def pytest_collection_modifyitems(config, items):
+    if not config.pluginmanager.hasplugin("xdist"):  # the nuScenes venv runs without it
+        return
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1]
         group = "xs-onnx-sparse" if module in _SHARED_EXPORT else module
