@@ -574,12 +574,14 @@ async def _infer(request: Request, model: str, version: str | None, owner: str) 
         return await _admitted_infer(request, service, owner)
 
 
-def _request_job(service, engine, body: bytes, encoding: str, header_length: str | None,
+def _request_job(service, engine, parcel: list, encoding: str, header_length: str | None,
                  limit: int, owner: str, rid: str, t_arrival: float | None, hold):
     """(decode pool) an inference request's body -> (its parsed form, one engine request per
     batch row), in one job: decompress, parse the tensors, check the deadline, name the
     sequence's hold, split the rows (``prismad_decode_seconds``: per row, the rows' share of
-    the split, the tensors already being pixels), assemble each row's request."""
+    the split, the tensors already being pixels), assemble each row's request. ``parcel``
+    holds the only reference to the body (up to --max-batch-body-mb), dropped once parsed."""
+    body = parcel.pop()
     if encoding:
         body = _decompress(body, encoding, limit)
     parsed = parse_infer(body, header_length, engine.cfg)
@@ -605,18 +607,17 @@ def _request_job(service, engine, body: bytes, encoding: str, header_length: str
 async def _admitted_infer(request: Request, service, owner: str) -> Response:
     engine = service.require_engine()
     limit = int(service.config.max_batch_body_mb * 2**20)
-    body = await read_body(request, limit)
+    parcel = [await read_body(request, limit)]
     rid = request_id(request)
     hold = engine.announce_frame()  # the batcher sees the rows coming; attached in the job
     try:
         parsed, reqs = await service.run_blocking(
-            _request_job, service, engine, body, request.headers.get("content-encoding", ""),
+            _request_job, service, engine, parcel, request.headers.get("content-encoding", ""),
             request.headers.get("inference-header-content-length"), limit, owner, rid,
             arrival(request), hold)
     except BaseException:
         hold.release()
         raise
-    del body
     log_field(request, "frames", len(reqs))
     if parsed.sequence_id is not None:
         log_field(request, "seq", parsed.sequence_id)
