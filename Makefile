@@ -26,7 +26,7 @@ TEST_WORKERS ?= 2
 # The import contract first (pyproject.toml [tool.importlinter]; docs/ARCHITECTURE.md, "Layers").
 test: setup test-deps
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray" -n $(TEST_WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray" -n $(TEST_WORKERS) --dist loadgroup -rs
 	$(MAKE) test-nuscenes
 	$(MAKE) test-ray
 
