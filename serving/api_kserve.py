@@ -610,14 +610,10 @@ async def _admitted_infer(request: Request, service, owner: str) -> Response:
     parcel = [await read_body(request, limit)]
     rid = request_id(request)
     hold = engine.announce_frame()  # the batcher sees the rows coming; attached in the job
-    try:
-        parsed, reqs = await service.run_blocking(
-            _request_job, service, engine, parcel, request.headers.get("content-encoding", ""),
-            request.headers.get("inference-header-content-length"), limit, owner, rid,
-            arrival(request), hold)
-    except BaseException:
-        hold.release()
-        raise
+    parsed, reqs = await service.run_holding(
+        hold, _request_job, service, engine, parcel, request.headers.get("content-encoding", ""),
+        request.headers.get("inference-header-content-length"), limit, owner, rid,
+        arrival(request), hold)
     log_field(request, "frames", len(reqs))
     if parsed.sequence_id is not None:
         log_field(request, "seq", parsed.sequence_id)

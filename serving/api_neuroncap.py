@@ -350,14 +350,10 @@ async def infer(request: Request, owner: str = Depends(authenticate)) -> Neuronc
         parcel = [await read_body(request, int(service.config.max_batch_body_mb * 2**20))]
         sequence_id, fresh = _runs(request).get(owner)
         log_field(request, "seq", sequence_id)
-        hold = engine.hold_sequence(owner, sequence_id)  # released by the engine or below
-        try:
-            req = await service.run_blocking(_frame_job, service, engine, parcel, owner,
-                                             sequence_id, fresh, request_id(request),
-                                             arrival(request), hold)
-        except BaseException:
-            hold.release()
-            raise
+        hold = engine.hold_sequence(owner, sequence_id)
+        req = await service.run_holding(hold, _frame_job, service, engine, parcel, owner,
+                                        sequence_id, fresh, request_id(request),
+                                        arrival(request), hold)
         result = await service.infer(req, request)
     runs = _runs(request)
     runs.advanced(owner, sequence_id)

@@ -182,6 +182,16 @@ class PlanService:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.decode_pool, functools.partial(fn, *args, **kwargs))
 
+    async def run_holding(self, hold, fn, *args):
+        """:meth:`run_blocking` for a frame's job that holds ``hold`` (its place among the
+        frames the batcher sees coming, and its sequence's slot): released here when the job
+        fails; otherwise the engine releases it when it queues the frame."""
+        try:
+            return await self.run_blocking(fn, *args)
+        except BaseException:
+            hold.release()
+            raise
+
     # -- admission and deadlines -------------------------------------------------------
     @contextlib.contextmanager
     def admit(self):
@@ -223,12 +233,8 @@ class PlanService:
         engine = self.require_engine()
         self.check_deadline(arrival, _timeout_s(meta))
         hold = engine.hold_sequence(owner, meta.sequence_id)
-        try:
-            return await self.run_blocking(self._assemble, engine, parts, meta, prefix, owner,
-                                           request_id, arrival, hold)
-        except BaseException:
-            hold.release()
-            raise
+        return await self.run_holding(hold, self._assemble, engine, parts, meta, prefix, owner,
+                                      request_id, arrival, hold)
 
     async def prepare_body(self, body: bytes, content_type: str, owner: str,
                            request_id: str = "", arrival: float | None = None, on_meta=None
@@ -244,12 +250,8 @@ class PlanService:
         """
         engine = self.require_engine()
         hold = engine.announce_frame()
-        try:
-            return await self.run_blocking(self._frame_job, engine, body, content_type, owner,
-                                           request_id, arrival, hold, on_meta)
-        except BaseException:
-            hold.release()
-            raise
+        return await self.run_holding(hold, self._frame_job, engine, body, content_type, owner,
+                                      request_id, arrival, hold, on_meta)
 
     def _frame_job(self, engine, body, content_type, owner, request_id, arrival, hold, on_meta):
         """(decode pool) :meth:`prepare_body`'s job."""
