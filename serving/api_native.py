@@ -112,14 +112,13 @@ async def _plan_batch(request: Request, service, owner: str) -> Response:
         parts = await service.run_blocking(parse_multipart, body,
                                            request.headers["content-type"])
         raw = group_batch_parts(parts)
-        split = lambda i, f: (*split_multipart_frame(f, f"{i}."), f"{i}.")  # noqa: E731
+        split = lambda i, f: split_multipart_frame(f, f"{i}.")  # noqa: E731
     else:
         doc = await service.run_blocking(loads_json, body)
         if not isinstance(doc, dict) or not isinstance(doc.get("frames"), list):
             raise BadRequest("frames: expected {\"frames\": [frame, ...]}")
         raw = doc["frames"]
-        split = lambda i, f: (*parse_json_frame(f, f"frames[{i}]."),  # noqa: E731
-                              f"frames[{i}].images.")
+        split = lambda i, f: parse_json_frame(f, f"frames[{i}].")  # noqa: E731
     limit = service.config.max_frames_per_request
     if not raw or len(raw) > limit:
         raise BadRequest(f"frames: expected 1 to {limit} frames, got {len(raw)}")

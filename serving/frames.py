@@ -590,8 +590,9 @@ def parse_meta(data, prefix: str = "meta.") -> FrameMeta:
         raise InvalidFrame(describe_validation(exc, prefix)) from None
 
 
-def parse_json_frame(data, prefix: str = "") -> tuple[dict[str, bytes], FrameMeta]:
-    """A JSON frame (meta fields + ``images``: camera -> base64) -> (bytes per camera, meta)."""
+def parse_json_frame(data, prefix: str = "") -> tuple[dict[str, bytes], FrameMeta, str]:
+    """A JSON frame (meta fields + ``images``: camera -> base64) -> (bytes per camera, meta,
+    the images' field prefix in error messages)."""
     if isinstance(data, (bytes, str)):
         check_json(data)
     try:
@@ -603,7 +604,7 @@ def parse_json_frame(data, prefix: str = "") -> tuple[dict[str, bytes], FrameMet
         raise InvalidFrame(describe_validation(exc, prefix)) from None
     parts = {name: decode_base64(text, f"{prefix}images.{name}")
              for name, text in frame.images.items()}
-    return parts, FrameMeta.model_validate(frame.model_dump(exclude={"images"}))
+    return parts, FrameMeta.model_validate(frame.model_dump(exclude={"images"})), f"{prefix}images."
 
 
 def parse_multipart(body: bytes, content_type: str) -> dict[str, bytes]:
@@ -657,11 +658,12 @@ def parse_multipart(body: bytes, content_type: str) -> dict[str, bytes]:
     return parts
 
 
-def split_multipart_frame(parts: dict[str, bytes], prefix: str = "") -> tuple[dict, FrameMeta]:
+def split_multipart_frame(parts: dict[str, bytes], prefix: str = "") -> tuple[dict, FrameMeta, str]:
+    """A frame's parts -> (bytes per camera, meta, the images' field prefix: the part names)."""
     if "meta" not in parts:
         raise BadRequest(f"{prefix}meta: missing part (the frame's JSON metadata)")
     meta = parse_meta(parts["meta"], f"{prefix}meta.")
-    return {k: v for k, v in parts.items() if k != "meta"}, meta
+    return {k: v for k, v in parts.items() if k != "meta"}, meta, prefix
 
 
 def parse_frame_body(body: bytes, content_type: str) -> tuple[dict[str, bytes], FrameMeta, str]:
@@ -669,8 +671,8 @@ def parse_frame_body(body: bytes, content_type: str) -> tuple[dict[str, bytes], 
     name, the validated meta, the field prefix of the images in error messages). The camera
     names are checked by :func:`decode_frame`, the one check every protocol's frames pass."""
     if content_type.split(";", 1)[0].strip().lower() == "multipart/form-data":
-        return (*split_multipart_frame(parse_multipart(body, content_type)), "")
-    return (*parse_json_frame(body), "images.")
+        return split_multipart_frame(parse_multipart(body, content_type))
+    return parse_json_frame(body)
 
 
 def group_batch_parts(parts: dict[str, bytes]) -> list[dict[str, bytes]]:
