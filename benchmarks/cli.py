@@ -35,25 +35,19 @@ def _fps(args) -> int:
 
     if args.from_json:  # re-render a saved report (figures recomputed from its raw calls)
         report = rederive(json.loads(Path(args.from_json).read_text()))
-        text = fps_markdown(report)
-        _emit(args, report, text)
-        if args.plot:
-            fps_plot(report, args.plot)
-        return 0
-    report = run_fps(
-        config=args.config, checkpoint=args.checkpoint,
-        backends=tuple(parse_backends(args.backend)),
-        executions=tuple(parse_choice_list(args.execution, "--execution", EXECUTIONS)),
-        top_ks=tuple(parse_int_list(args.top_k, "--top-k", 1, 3)),
-        batch_sizes=tuple(parse_int_list(args.batch_sizes, "--batch-sizes", 1, 4096)),
-        iters=args.iters, warmup=args.warmup, block=args.block, threads=args.threads or None,
-        device=args.device, precision=args.precision,
-        parts=tuple(parse_choice_list(args.parts, "--parts", ("model", "head"))),
-        profile=args.profile,
-        frames=args.frames, scenes=args.scenes, workdir=args.workdir, note=args.note,
-        max_seconds=args.max_seconds, log=_log)
-    text = fps_markdown(report)
-    _emit(args, report, text)
+    else:
+        report = run_fps(
+            config=args.config, checkpoint=args.checkpoint,
+            backends=tuple(parse_backends(args.backend)),
+            executions=tuple(parse_choice_list(args.execution, "--execution", EXECUTIONS)),
+            top_ks=tuple(parse_int_list(args.top_k, "--top-k", 1, 3)),
+            batch_sizes=tuple(parse_int_list(args.batch_sizes, "--batch-sizes", 1, 4096)),
+            iters=args.iters, warmup=args.warmup, block=args.block,
+            threads=args.threads or None, device=args.device, precision=args.precision,
+            parts=tuple(parse_choice_list(args.parts, "--parts", ("model", "head"))),
+            profile=args.profile, frames=args.frames, scenes=args.scenes, workdir=args.workdir,
+            note=args.note, max_seconds=args.max_seconds, log=_log)
+    _emit(args, report, fps_markdown(report))
     if args.plot:
         fps_plot(report, args.plot)
     return 0

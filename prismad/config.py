@@ -60,6 +60,8 @@ def steering_from_yaw_rate(yaw_rate: float, speed: float) -> float:
     (m/s); 0 below ``MIN_STEER_SPEED``. The ego status of sources without a steering signal
     (nuScenes poses, NeuroNCAP's CAN bus) comes from here."""
     return math.atan(WHEELBASE * yaw_rate / speed) if abs(speed) >= MIN_STEER_SPEED else 0.0
+
+
 BOX_DIM = 11  # x, y, z, log l, log w, log h, sin yaw, cos yaw, vx, vy, vz
 
 

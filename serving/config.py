@@ -28,8 +28,7 @@ def _opt(default, help: str, **bounds):
 
 
 class ServingConfig(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid",
-                                      validate_default=False)
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid")
 
     # -- model -------------------------------------------------------------------------
     model: str = _opt("", "checkpoint directory (torch) or .onnx file (onnx)")

@@ -413,8 +413,6 @@ def _rows_of(out: dict) -> torch.Tensor:
     return torch.ones_like(out["plan_score"][:, 0, 0], dtype=torch.long).sum()
 
 
-# The perception outputs and (sanitised) state the planning step reads, as flat tensors: what
-# training with frozen perception caches and what the planning-head benchmark feeds.
 @dataclass
 class Perception:
     """What the planning step reads of perception (batch first): the detection and map
