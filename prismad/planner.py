@@ -23,10 +23,14 @@ class TorchPlanner(PlannerBase):
     backend = "torch"
 
     def __init__(self, model, execution: str = "sparse", device: str = "cpu", threads: int | None = None,
-                 model_id: str | None = None, compile: bool = False, precision: str = "fp32"):
+                 model_id: str | None = None, compile: bool = False, precision: str = "fp32",
+                 fold_batchnorm: bool = True):
         """``device``: cpu, cuda[:N] or auto (CUDA when available); ``compile``: the forward
         pass through ``torch.compile`` (compiled at the first calls of each batch size);
-        ``precision`` ``"bf16"``: under ``torch.autocast`` (float outputs come back as fp32)."""
+        ``precision`` ``"bf16"``: under ``torch.autocast`` (float outputs come back as fp32);
+        ``fold_batchnorm``: run a copy of ``model`` whose backbone BatchNorms are folded into
+        its convolutions (the same function, one operation fewer per conv; ``False``: the
+        model as given, e.g. the benchmarks' reference row)."""
         from prismad.devices import autocast, resolve_device
 
         if execution not in ("sparse", "dense"):
@@ -34,6 +38,13 @@ class TorchPlanner(PlannerBase):
         if threads:
             torch.set_num_threads(threads)
         self.device = resolve_device(str(device))
+        if fold_batchnorm:
+            import copy
+
+            from prismad.model.backbone import fold_batchnorm as fold
+
+            model = copy.deepcopy(model).eval()  # the caller's model keeps its BatchNorms
+            fold(model.encoder.backbone)
         self.model = model.to(self.device).eval()
         self.cfg: ModelConfig = model.cfg
         self.execution = execution

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -285,3 +286,63 @@ def test_zero_init_residual_option():
     cfg = BackboneConfig(block="bottleneck", layers=(1, 1, 1, 1), base_width=8)
     assert torch.all(ResNet(cfg).layer1[0].bn3.weight == 1)
     assert torch.all(ResNet(cfg, zero_init_residual=True).layer1[0].bn3.weight == 0)
+
+
+def _randomise_batchnorms(module, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            c = m.num_features
+            m.running_mean.copy_(torch.randn(c, generator=g) * 0.2)
+            m.running_var.copy_(torch.rand(c, generator=g) * 1.5 + 0.25)
+            m.weight.data.copy_(torch.rand(c, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(c, generator=g) * 0.1)
+
+
+@pytest.mark.parametrize("name", ["xs", "paper"])
+def test_fold_batchnorm_keeps_the_function(name):
+    """Folded BatchNorms (eval statistics) give the encoder's outputs, and the folded
+    backbone refuses to train."""
+    from prismad.model.backbone import fold_batchnorm
+
+    cfg = get_config(name)
+    torch.manual_seed(0)
+    enc = build_image_encoder(cfg).eval()
+    _randomise_batchnorms(enc)
+    import copy
+
+    folded = copy.deepcopy(enc)
+    n = fold_batchnorm(folded.backbone)
+    bns = sum(isinstance(m, torch.nn.BatchNorm2d) for m in enc.backbone.modules())
+    assert n == bns and not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    h, w = (32, 64) if name == "xs" else (64, 128)
+    x = torch.randint(0, 256, (1, 2, h, w, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        ref, out = enc(x), folded(x)
+    for r, o in zip(ref, out):
+        assert torch.allclose(o, r, rtol=1e-4, atol=1e-4 * float(r.abs().max()))
+    with pytest.raises(RuntimeError, match="inference only"):
+        folded.train()
+
+
+def test_torch_planner_folds_a_copy(xs_model):
+    """TorchPlanner runs a folded copy: the caller's model keeps its BatchNorms, and the plans
+    and boxes agree with the unfolded planner's."""
+    import copy
+
+    from prismad.interface import empty_state
+    from prismad.planner import TorchPlanner
+    from tests.conftest import make_inputs
+
+    model = copy.deepcopy(xs_model)
+    _randomise_batchnorms(model, seed=1)
+    folded = TorchPlanner(model)
+    plain = TorchPlanner(model, fold_batchnorm=False)
+    assert plain.model is model and any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.model.modules())
+    inputs = {k: v.numpy() for k, v in make_inputs(model.cfg, 2, seed=3).items()}
+    state = empty_state(model.cfg, 2)
+    a, _ = folded.plan(inputs, state)
+    b, _ = plain.plan(inputs, state)
+    for key in ("plan", "agent_boxes"):
+        assert np.abs(a[key] - b[key]).max() <= 1e-4, key

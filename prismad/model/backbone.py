@@ -174,6 +174,9 @@ class ResNet(nn.Module):
                 p.requires_grad_(False)
 
     def train(self, mode: bool = True) -> "ResNet":
+        if mode and getattr(self, "folded", False):
+            raise RuntimeError("this ResNet's BatchNorms are folded into its convolutions "
+                               "(fold_batchnorm): it is for inference only")
         super().train(mode)
         self._freeze_stages()  # frozen BatchNorms stay in eval mode
         return self
@@ -185,6 +188,44 @@ class ResNet(nn.Module):
             x = layer(x)
             outs.append(x)
         return outs
+
+
+def _folded_conv(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
+    """``conv`` followed by ``bn`` (eval mode: running statistics) as one conv with a bias."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
+                    conv.padding, conv.dilation, conv.groups, bias=True,
+                    padding_mode=conv.padding_mode).to(conv.weight.device, conv.weight.dtype)
+    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    with torch.no_grad():
+        out.weight.copy_(conv.weight * scale.view(-1, 1, 1, 1))
+        out.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
+    return out
+
+
+@torch.no_grad()
+def fold_batchnorm(backbone: ResNet) -> int:
+    """Fold every BatchNorm of ``backbone`` into the convolution before it, in place; returns
+    how many were folded. Inference only: the running statistics become part of the weights,
+    and ``train()`` raises afterwards. The same function, computed with one operation fewer
+    per conv (on this CPU the eval-mode BatchNorm between two channels-last convolutions cost
+    about a third of the paper backbone's time: ``prismad bench fps``, docs/ARCHITECTURE.md
+    "Inference speed")."""
+    n = 0
+    for module in backbone.modules():
+        for conv_name, bn_name in (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3")):
+            conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                setattr(module, conv_name, _folded_conv(conv, bn))
+                setattr(module, bn_name, nn.Identity())
+                n += 1
+        if (isinstance(module, nn.Sequential) and len(module) == 2
+                and isinstance(module[0], nn.Conv2d) and isinstance(module[1], nn.BatchNorm2d)):
+            module[0] = _folded_conv(module[0], module[1])  # a downsample branch
+            module[1] = nn.Identity()
+            n += 1
+    backbone.folded = True
+    return n
 
 
 # ----------------------------------------------------------------------------------------
