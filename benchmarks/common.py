@@ -324,8 +324,8 @@ def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print, d
     """The ONNX export of ``checkpoint`` (reused when an earlier run exported the same weights
     in the current form: ``prismad.expert_gates`` says how many experts sit in an If, 2 in a
     sparse export since the interaction expert runs in the main graph, 3 before that; and the
-    same deformable aggregation and precision)."""
-    from export.onnx_export import GATED_EXPERTS, export_checkpoint
+    same deformable aggregation, in its current ONNX form, and precision)."""
+    from export.onnx_export import DEFORMABLE_FORMS, GATED_EXPERTS, export_checkpoint
     from export.ort_planner import OrtPlanner
     from prismad.checkpoint import weights_hash
 
@@ -337,6 +337,9 @@ def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print, d
         meta = OrtPlanner(path, weights_sha256=digest, execution=execution, cache=False).metadata
         # (exports made before the key existed traced the reference aggregation)
         if (meta.get("expert_gates") == gates and meta.get("deformable", "reference") == deformable
+                # (exports made before the key existed wrote the reference in today's form,
+                # the fast aggregation in an older one)
+                and meta.get("deformable_form", DEFORMABLE_FORMS["reference"]) == DEFORMABLE_FORMS[deformable]
                 and meta.get("precision", "fp32") == precision):
             return path, {"path": str(path), "export_s": None, "reused": True}
     except (OSError, ValueError):

@@ -404,7 +404,10 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
                         ref_model = copy.deepcopy(model)
                         set_deformable_impl(ref_model, "reference")
                     m = ref_model
-                p = TorchPlanner(m, execution=execution, device=device, compile="compile" in mods)
+                # the reference row is the implementation as it was: reference aggregation,
+                # BatchNorms unfolded
+                p = TorchPlanner(m, execution=execution, device=device, compile="compile" in mods,
+                                 fold_batchnorm=impl != "reference")
                 planners[(backend, execution)] = AutocastPlanner(p, cast) if cast else p
                 providers[backend] = p.execution_provider
             else:
@@ -492,7 +495,9 @@ def run_fps(config: str | None = "tiny", checkpoint: str | None = None,
     prof = None
     if profile and full:
         inputs, _ = src.batch(0, 1, 3)
-        prof = profile_top_ops(model, inputs, empty_state(cfg, 1), top=8)
+        # what the torch row ran (TorchPlanner's copy, BatchNorms folded), else the model
+        ran = getattr(planners.get(("torch", executions[0])), "model", None)
+        prof = profile_top_ops(ran if ran is not None else model, inputs, empty_state(cfg, 1), top=8)
         log("top operators (self time, one batch-1 top-3 forward): " + ", ".join(
             f"{o['op']} {o['share']:.0%}" for o in prof["top_ops"]))
         if ref_model is not None:  # before / after: the reference deformable aggregation too

@@ -37,6 +37,8 @@ Metadata (``metadata_props``), all strings:
 ``prismad.input_conventions`` JSON: RGB uint8 0..255 (normalised inside), camera order,
                           command vocabulary, ego-status layout, units
 ``prismad.execution``     ``sparse`` or ``dense``
+``prismad.deformable``    ``fast`` or ``reference`` (the deformable aggregation traced);
+                          ``prismad.deformable_form`` its ONNX formulation (``DEFORMABLE_FORMS``)
 ``prismad.expert_gates``  how many experts sit in their own ``If`` (2, geometry and intent,
                           for a dynamo sparse export; 0 otherwise)
 ``prismad.weights_sha256`` sha256 of the checkpoint's weights file (the model id uses it)
@@ -434,6 +436,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "torch_version": torch.__version__,
         "precision": precision,
         "deformable": deformable,
+        "deformable_form": DEFORMABLE_FORMS[deformable],
     }
     proto.producer_name = "prismad"
     proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
@@ -719,6 +722,11 @@ def _strip_trace_metadata(graph) -> None:
                 _strip_trace_metadata(g)
 
 
+# how each deformable aggregation is written in ONNX (an export in another form is re-made)
+DEFORMABLE_FORMS = {
+    "fast": "gridsample-visible-stacked",  # the visible samples, one GridSample per level
+    "reference": "gridsample-all-einsum",  # every point in every camera, then an einsum
+}
 EXPERT_META = META_PREFIX + "expert"
 # the experts a sparse export gates with an If: the interaction expert is active on every row
 # (prismad.model.router.top_k_active), so it runs in the main graph on all rows

@@ -15,7 +15,7 @@ import torch
 
 from prismad.config import get_config
 from prismad.model.perception import (DEFORMABLE_IMPLS, DeformableAggregation, SparseHead,
-                                      feature_table, set_deformable_impl)
+                                      feature_planes, feature_table, set_deformable_impl)
 from prismad.model.prismad import PrismAD
 from tests.conftest import make_inputs, simple_rig_ego2img
 
@@ -75,13 +75,14 @@ def paper_case(request):
     return agg, args, want
 
 
-@pytest.mark.parametrize("impl", ["fast", "fast_gather"])
+@pytest.mark.parametrize("impl", ["fast", "fast_grid"])
 def test_module_matches_reference_paper_sizes(paper_case, impl):
     agg, args, want = paper_case
     with torch.no_grad():
         agg.impl = impl
         got = agg(*args)
-        got_table = agg(*args, table=feature_table(args[3]))
+        table = (feature_planes if impl == "fast_grid" else feature_table)(args[3])
+        got_table = agg(*args, table=table)
         agg.impl = "fast"
     assert want.abs().max() > 0.1  # something was sampled
     # (logits spread over ~+-50: their float32 rounding moves the weights by ~1e-6)
@@ -279,8 +280,9 @@ def test_onnx_export_of_the_module_matches_reference(paper_case, tmp_path):
             program = torch.onnx.export(Wrapper(), args, dynamo=True, opset_version=20, verbose=False)
     path = tmp_path / "agg.onnx"
     program.save(str(path))
-    ops = {node.op_type for node in program.model_proto.graph.node}
-    assert {"NonZero", "Gather", "ScatterND"} <= ops and "GridSample" not in ops
+    ops = [node.op_type for node in program.model_proto.graph.node]
+    # the visible samples only (NonZero), one GridSample per level, summed into the instances
+    assert {"NonZero", "GridSample", "ScatterND"} <= set(ops) and ops.count("GridSample") == 4
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -297,3 +299,47 @@ def test_feature_table_rows():
     row = (b * 6 + cam) * 30 + 24 + y * 3 + x
     torch.testing.assert_close(table[row], maps[1][b, cam, :, y, x])
     assert math.isclose(float(table[(b * 6 + cam) * 30 + 1 * 6 + 5, 3]), float(maps[0][b, cam, 3, 1, 5]))
+
+
+def test_feature_planes_layout():
+    """One image per level: the (batch, camera) maps top to bottom, a zero row above the first
+    and below each."""
+    maps = [torch.randn(2, 3, 4, 5, 6), torch.randn(2, 3, 4, 2, 3)]
+    planes, hw = feature_planes(maps)
+    assert hw == ((5, 6), (2, 3))
+    assert planes[0].shape == (1, 4, 1 + 2 * 3 * 6, 6) and planes[1].shape == (1, 4, 1 + 2 * 3 * 3, 3)
+    b, cam, y = 1, 2, 3
+    top = 1 + (b * 3 + cam) * 6
+    torch.testing.assert_close(planes[0][0, :, top + y], maps[0][b, cam, :, y])
+    zero_rows = [0] + [1 + m * 6 + 5 for m in range(6)]
+    assert float(planes[0][0, :, zero_rows].abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("impl", ["fast", "fast_grid"])
+def test_batched_points_at_the_image_borders_match_reference(impl):
+    """Several frames in a batch, and key points just outside the cameras' borders (inside the
+    visibility margin, where a corner row of a fine level would read the neighbouring camera
+    in the stacked image): the same as the reference."""
+    agg, (feature, embed, key_points, maps, ego2img, wh) = _module_case(13, 60, batch=3, seed=5)
+    w_img, h_img = wh
+    # move half of the points onto rays through pixels just outside / at the image borders of
+    # the front camera
+    cam = ego2img[0, 0]
+    inv = torch.linalg.inv(cam)
+    g = torch.Generator().manual_seed(7)
+    m = key_points.shape[1] // 2
+    u = torch.rand(3, m, 13, generator=g) * (w_img + 8) - 4
+    v = torch.where(torch.rand(3, m, 13, generator=g) < 0.5, torch.full((3, m, 13), -1.2),
+                    torch.full((3, m, 13), h_img + 1.2)) + torch.randn(3, m, 13, generator=g) * 0.5
+    depth = torch.rand(3, m, 13, generator=g) * 30 + 2
+    pix = torch.stack([u * depth, v * depth, depth, torch.ones_like(depth)], -1)
+    key_points[:, :m] = (pix @ inv.T)[..., :3]
+    with torch.no_grad():
+        agg.impl = impl
+        got = agg(feature, embed, key_points, maps, ego2img, wh)
+        agg.impl = "reference"
+        want = agg(feature, embed, key_points, maps, ego2img, wh)
+    # fast_grid: a row coordinate in the stacked image (hundreds of rows) carries ~1e-5 px of
+    # float32 rounding into the bilinear weights
+    tol = 1e-5 if impl == "fast" else 5e-5
+    torch.testing.assert_close(got, want, atol=tol, rtol=tol)

@@ -30,7 +30,7 @@ _BOX_FIX_POINTS = torch.tensor(
 )
 
 
-DEFORMABLE_IMPLS = ("fast", "fast_gather", "reference")
+DEFORMABLE_IMPLS = ("fast", "fast_grid", "reference")
 
 
 def feature_table(feature_maps) -> tuple[torch.Tensor, tuple[tuple[int, int], ...]]:
@@ -45,6 +45,30 @@ def feature_table(feature_maps) -> tuple[torch.Tensor, tuple[tuple[int, int], ..
     parts = [f.permute(0, 1, 3, 4, 2).reshape(b, ncam, -1, c) for f in feature_maps]
     table = torch.cat(parts, 2) if len(parts) > 1 else parts[0]
     return table.reshape(-1, c), tuple((int(f.shape[-2]), int(f.shape[-1])) for f in feature_maps)
+
+
+def _exporting() -> bool:
+    return torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()
+
+
+def aggregation_table(feature_maps):
+    """What the fast aggregation reads, built once per frame for both heads:
+    :func:`feature_table` eagerly, :func:`feature_planes` while exporting to ONNX."""
+    return feature_planes(feature_maps) if _exporting() else feature_table(feature_maps)
+
+
+def feature_planes(feature_maps) -> tuple[list[torch.Tensor], tuple[tuple[int, int], ...]]:
+    """The image features as one image per level for the ONNX form of
+    :class:`DeformableAggregation`'s fast path: ``[1, C, 1 + B * Ncam * (h + 1), w]``, the
+    (batch, camera) maps stacked top to bottom, each followed by a zero row, below one leading
+    zero row (so a bilinear corner just outside a camera reads zero, as zero padding would);
+    and the ``(h, w)`` of each level."""
+    planes = []
+    for f in feature_maps:
+        b, ncam, c, h, w = f.shape
+        p = F.pad(f, (0, 0, 0, 1)).permute(2, 0, 1, 3, 4).reshape(1, c, b * ncam * (h + 1), w)
+        planes.append(F.pad(p, (0, 0, 1, 0)))
+    return planes, tuple((int(f.shape[-2]), int(f.shape[-1])) for f in feature_maps)
 
 
 class DeformableAggregation(nn.Module):
@@ -70,10 +94,12 @@ class DeformableAggregation(nn.Module):
       weight and sum in one kernel, nothing [B, Ncam, C, N, P]-sized is materialised. The
       weight logits use the linearity of ``weights_fc`` (``W (f + a + cam) = W (f + a) + W cam``):
       one [B, N, D] and one [B, Ncam, D] product instead of [B, N, Ncam, D]. While exporting
-      to ONNX (``embedding_bag`` has no fused ONNX form), or with ``"fast_gather"`` (the
+      to ONNX (``embedding_bag`` has no fused ONNX form), or with ``"fast_grid"`` (the
       export's formulation run eagerly, for its tests), the same visible samples go through
-      ``Gather`` (corner rows) ``-> Mul, ReduceSum`` (softmax x bilinear weights per group)
-      ``-> ScatterND(add)`` (into the instances).
+      one ``GridSample`` per level on :func:`feature_planes` (every (batch, camera) map
+      stacked into one image with zero rows between them, so each sample is one bilinear
+      lookup of C channels, nothing per corner materialised) ``-> Mul, ReduceSum`` (softmax
+      weights per group, over the levels) ``-> ScatterND(add)`` (into the instances).
     """
 
     def __init__(self, dims: int, num_groups: int, num_cams: int, num_levels: int, num_points: int,
@@ -102,8 +128,9 @@ class DeformableAggregation(nn.Module):
         ``table``: :func:`feature_table` of ``feature_maps`` if the caller has it (fast path)."""
         if self._impl == "reference":
             return self._forward_reference(feature, anchor_embed, key_points, feature_maps, ego2img, image_wh)
-        if table is None:
-            table = feature_table(feature_maps)
+        planes = self._impl == "fast_grid" or _exporting()
+        if table is None or planes != isinstance(table[0], (list, tuple)):
+            table = feature_planes(feature_maps) if planes else feature_table(feature_maps)
         return self._forward_fast(feature, anchor_embed, key_points, table, ego2img, image_wh)
 
     def _camera_embed(self, ego2img, image_wh):
@@ -157,7 +184,8 @@ class DeformableAggregation(nn.Module):
         return self.output_proj(out)
 
     def _forward_fast(self, feature, anchor_embed, key_points, table, ego2img, image_wh):
-        table, level_hw = table
+        data, level_hw = table
+        planes = data if isinstance(data, (list, tuple)) else None  # feature_planes
         b, n, npts, _ = key_points.shape
         ncam, nlev, g, c = self.num_cams, self.num_levels, self.num_groups, self.dims
         cg, lp = c // g, nlev * npts
@@ -188,44 +216,55 @@ class DeformableAggregation(nn.Module):
         offs = (torch.arange(g, device=dev) * (ncam * lp))[:, None] + torch.arange(nlev, device=dev)[None] * npts
         satt = att.reshape(-1)[base[:, None, None] + offs[None]]
 
-        # bilinear corners per level, as grid_sample computes them (zero padding)
-        s_tot = sum(h * w for h, w in level_hw)
-        cam_row = (kb * ncam + kc) * s_tot
-        rows, bws, off = [], [], 0
-        for h, w in level_hw:
-            ix = (sgx + 1) * (w / 2) - 0.5
-            iy = (sgy + 1) * (h / 2) - 0.5
-            x0f, y0f = ix.floor(), iy.floor()
-            wx1, wy1 = ix - x0f, iy - y0f
-            wx0, wy0 = 1 - wx1, 1 - wy1
-            x0, y0 = x0f.long(), y0f.long()
-            xs = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)
-            ys = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
-            bw = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], 1)
-            inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-            bws.append(torch.where(inside, bw, torch.zeros_like(bw)))
-            rows.append(cam_row[:, None] + off + ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1))
-            off += h * w
-        rows = torch.stack(rows, 1)  # [K, L, 4] table rows
-        bw = torch.stack(bws, 1)  # [K, L, 4] bilinear weights (0 outside a level)
-        groups = torch.arange(g, device=dev)
-        if self._impl == "fast_gather" or torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting():
-            # ONNX: Gather the corners' rows [K, L * 4, G, C/G] -> Mul by (softmax x bilinear)
-            # weights per group -> ReduceSum over levels and corners -> ScatterND(add) into
-            # the instances
-            corners = table.index_select(0, rows.reshape(-1)).view(k, nlev * 4, g, cg)
-            wk = (satt.transpose(1, 2)[:, :, None, :] * bw[..., None]).reshape(k, nlev * 4, g, 1)
-            per_sample = (corners * wk.to(table.dtype)).sum(1).reshape(k, c)
-            out = table.new_zeros(b * n, c).index_add(0, kb * n + kn, per_sample).view(b, n, c)
+        if planes is not None:
+            # ONNX: per level one GridSample of the visible samples on the cameras' maps stacked
+            # into one image (feature_planes) -> weights per group, summed over the levels ->
+            # ScatterND(add) into the instances
+            cam_index = (kb * ncam + kc).to(sgy.dtype)
+            per_level = []
+            for (h, w), plane in zip(level_hw, planes):
+                iy = (sgy + 1) * (h / 2) - 0.5
+                # a sample whose two corner rows both lie outside its camera weighs 0; one
+                # corner row outside reads a zero separator row, as zero padding would
+                tall = (iy + 1.5 + cam_index * (h + 1)) * (2.0 / plane.shape[2]) - 1
+                gy = torch.where((iy > -1) & (iy < h), tall, torch.full_like(tall, -2.0))
+                grid = torch.stack([sgx, gy], -1).view(1, k, 1, 2).to(plane.dtype)
+                sampled = F.grid_sample(plane, grid, mode="bilinear", padding_mode="zeros",
+                                        align_corners=False)  # [1, C, K, 1]
+                per_level.append(sampled.view(g, cg, k))
+            wts = satt.permute(2, 1, 0)[:, :, None, :].to(planes[0].dtype)  # [L, G, 1, K]
+            per_sample = (torch.stack(per_level, 0) * wts).sum(0).reshape(c, k).transpose(0, 1)
+            out = per_sample.new_zeros(b * n, c).index_add(0, kb * n + kn, per_sample).view(b, n, c)
         else:
+            # bilinear corners per level, as grid_sample computes them (zero padding)
+            s_tot = sum(h * w for h, w in level_hw)
+            cam_row = (kb * ncam + kc) * s_tot
+            rows, bws, off = [], [], 0
+            for h, w in level_hw:
+                ix = (sgx + 1) * (w / 2) - 0.5
+                iy = (sgy + 1) * (h / 2) - 0.5
+                x0f, y0f = ix.floor(), iy.floor()
+                wx1, wy1 = ix - x0f, iy - y0f
+                wx0, wy0 = 1 - wx1, 1 - wy1
+                x0, y0 = x0f.long(), y0f.long()
+                xs = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)
+                ys = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
+                bw = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], 1)
+                inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+                bws.append(torch.where(inside, bw, torch.zeros_like(bw)))
+                rows.append(cam_row[:, None] + off + ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1))
+                off += h * w
+            rows = torch.stack(rows, 1)  # [K, L, 4] table rows
+            bw = torch.stack(bws, 1)  # [K, L, 4] bilinear weights (0 outside a level)
             # one bag per (group, instance), bags in (group, b, n) order; rows of C/G channels
+            groups = torch.arange(g, device=dev)
             ind = rows[None] * g + groups[:, None, None, None]  # [G, K, L, 4]
             psw = satt.transpose(0, 1)[..., None] * bw[None]  # [G, K, L, 4]
             counts = vis.sum((2, 3)).reshape(-1)  # samples per instance
             starts = counts.cumsum(0) - counts
             bags = (groups[:, None] * (k * nlev * 4) + starts[None] * (nlev * 4)).reshape(-1)
-            out = F.embedding_bag(ind.reshape(-1), table.reshape(-1, cg), bags, mode="sum",
-                                  per_sample_weights=psw.reshape(-1).to(table.dtype))
+            out = F.embedding_bag(ind.reshape(-1), data.reshape(-1, cg), bags, mode="sum",
+                                  per_sample_weights=psw.reshape(-1).to(data.dtype))
             out = out.view(g, b, n, cg).permute(1, 2, 0, 3).reshape(b, n, c)
         return self.output_proj(out.to(feature.dtype))
 
@@ -428,7 +467,7 @@ class SparseHead(nn.Module):
         temp_embed = self.anchor_encoder(temp_anchor)
 
         if table is None and self.needs_table:
-            table = feature_table(feature_maps)
+            table = aggregation_table(feature_maps)
         outputs = []
         slot = None
         for i, layer in enumerate(self.layers):
@@ -492,7 +531,7 @@ class SparseHead(nn.Module):
         no_temp = torch.zeros(b, dtype=torch.bool, device=dn_valid.device)
         temp = feature.new_zeros(b, 1, feature.shape[-1])
         anchor, outputs = dn_anchor, []
-        table = feature_table(feature_maps) if self.needs_table else None
+        table = aggregation_table(feature_maps) if self.needs_table else None
         for i, layer in enumerate(self.layers):
             embed = self.anchor_encoder(anchor)
             extra = () if i == 0 else (temp, temp, no_temp)

@@ -17,7 +17,7 @@ from prismad.model.experts import PlanningExpert
 from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
 from prismad.model.layers import gather_rows, inverse_4x4
 from prismad.model.partition import EgoEncoder, SemanticPartition, ego_motion_from
-from prismad.model.perception import SparseHead, feature_table
+from prismad.model.perception import SparseHead, aggregation_table
 from prismad.model.router import INTERACTION, Router, check_routing_inputs, gate, top_k_active
 
 STAGES = (1, 2, 3)
@@ -147,7 +147,7 @@ class PrismAD(nn.Module):
         image_wh = (cfg.image_width, cfg.image_height)
         ego2img = inputs["ego2img"]
         # the channels-last feature table of the fast deformable aggregation, once for both heads
-        table = feature_table(feats) if self.det_head.needs_table or self.map_head.needs_table else None
+        table = aggregation_table(feats) if self.det_head.needs_table or self.map_head.needs_table else None
         det = self.det_head(feats, ego2img, image_wh,
                             {"feat": st["det_feat"], "anchor": st["det_anchor"], "conf": st["det_conf"]},
                             prev2cur, dt, valid, table=table)
