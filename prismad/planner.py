@@ -63,7 +63,11 @@ class TorchPlanner(PlannerBase):
 
         model = load_model(path)
         kwargs.setdefault("model_id", f"prismad-{model.cfg.name}-{weights_hash(path)[:12]}")
-        return cls(model, **kwargs)
+        if kwargs.pop("fold_batchnorm", True):  # nobody else holds this model: fold it, no copy
+            from prismad.model.backbone import fold_batchnorm
+
+            fold_batchnorm(model.eval().encoder.backbone)
+        return cls(model, fold_batchnorm=False, **kwargs)
 
     def plan(self, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray]):
         validate_batch(self.cfg, inputs, state)

@@ -114,6 +114,7 @@ class ResNet(nn.Module):
         block = BLOCKS[cfg.block]
         width = cfg.base_width
         self.frozen_stages = cfg.frozen_stages
+        self.folded = False  # BatchNorms folded into the convolutions (fold_batchnorm)
 
         self.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(width)
@@ -174,7 +175,7 @@ class ResNet(nn.Module):
                 p.requires_grad_(False)
 
     def train(self, mode: bool = True) -> "ResNet":
-        if mode and getattr(self, "folded", False):
+        if mode and self.folded:
             raise RuntimeError("this ResNet's BatchNorms are folded into its convolutions "
                                "(fold_batchnorm): it is for inference only")
         super().train(mode)
@@ -208,9 +209,8 @@ def fold_batchnorm(backbone: ResNet) -> int:
     """Fold every BatchNorm of ``backbone`` into the convolution before it, in place; returns
     how many were folded. Inference only: the running statistics become part of the weights,
     and ``train()`` raises afterwards. The same function, computed with one operation fewer
-    per conv (on this CPU the eval-mode BatchNorm between two channels-last convolutions cost
-    about a third of the paper backbone's time: ``prismad bench fps``, docs/ARCHITECTURE.md
-    "Inference speed")."""
+    per conv (the paper backbone's BatchNorms were ~5 % of its time here: ``prismad bench
+    fps``, docs/ARCHITECTURE.md "Inference speed")."""
     n = 0
     for module in backbone.modules():
         for conv_name, bn_name in (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3")):

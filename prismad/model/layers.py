@@ -64,11 +64,17 @@ class Attention(nn.Module):
         return self.value_out(out) if self.decoupled else out
 
 
+def exporting() -> bool:
+    """Whether the model is being traced for ONNX (TorchScript or dynamo): the forms written
+    for the export apply."""
+    return torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()
+
+
 def _attend(q, k, v, mask):
     """softmax(q k^T / sqrt(d), masked) v. ONNX exports write it out: the exporter's
     ``scaled_dot_product_attention`` transposes the keys through ~10 shape ops (reshape to 3-d
     and back, for any rank), one ``Transpose`` here; PyTorch keeps its fused kernel."""
-    if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()):
+    if not exporting():
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     scores = (q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1)
     if mask is not None:  # every row has a real key (Attention's contract): no empty softmax

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from prismad.config import BOX_DIM, ModelConfig
-from prismad.model.layers import FFN, Attention, BoxEncoder, PolylineEncoder, gather_rows, mlp
+from prismad.model.layers import FFN, Attention, BoxEncoder, PolylineEncoder, exporting, gather_rows, mlp
 
 # Fixed key points of a box, as fractions of its size (SparseDrive's seven: centre + faces).
 _BOX_FIX_POINTS = torch.tensor(
@@ -47,14 +47,10 @@ def feature_table(feature_maps) -> tuple[torch.Tensor, tuple[tuple[int, int], ..
     return table.reshape(-1, c), tuple((int(f.shape[-2]), int(f.shape[-1])) for f in feature_maps)
 
 
-def _exporting() -> bool:
-    return torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting()
-
-
 def aggregation_table(feature_maps):
     """What the fast aggregation reads, built once per frame for both heads:
     :func:`feature_table` eagerly, :func:`feature_planes` while exporting to ONNX."""
-    return feature_planes(feature_maps) if _exporting() else feature_table(feature_maps)
+    return feature_planes(feature_maps) if exporting() else feature_table(feature_maps)
 
 
 def feature_planes(feature_maps) -> tuple[list[torch.Tensor], tuple[tuple[int, int], ...]]:
@@ -128,7 +124,7 @@ class DeformableAggregation(nn.Module):
         ``table``: :func:`feature_table` of ``feature_maps`` if the caller has it (fast path)."""
         if self._impl == "reference":
             return self._forward_reference(feature, anchor_embed, key_points, feature_maps, ego2img, image_wh)
-        planes = self._impl == "fast_grid" or _exporting()
+        planes = self._impl == "fast_grid" or exporting()
         if table is None or planes != isinstance(table[0], (list, tuple)):
             table = feature_planes(feature_maps) if planes else feature_table(feature_maps)
         return self._forward_fast(feature, anchor_embed, key_points, table, ego2img, image_wh)
