@@ -724,7 +724,8 @@ def _strip_trace_metadata(graph) -> None:
 
 # how each deformable aggregation is written in ONNX (an export in another form is re-made)
 DEFORMABLE_FORMS = {
-    "fast": "gridsample-visible-stacked",  # the visible samples, one GridSample per level
+    # the visible samples, one GridSample per level, their weights from the factorised softmax
+    "fast": "gridsample-visible-stacked-factored",
     "reference": "gridsample-all-einsum",  # every point in every camera, then an einsum
 }
 EXPERT_META = META_PREFIX + "expert"

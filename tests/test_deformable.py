@@ -106,6 +106,25 @@ def test_module_gradients_match_reference():
         assert float((a - b).abs().max()) <= 1e-5 * scale + 1e-7, (float((a - b).abs().max()), scale)
 
 
+def test_factorised_softmax_is_stable_with_extreme_logits():
+    """The fast path never forms the (camera, level, point) softmax; its normaliser is a sum
+    over (level, point) of per-instance and per-camera factors. With logits of several hundred
+    whose instance and camera maxima sit at different (level, point), a stabiliser that
+    subtracted the two maxima separately would underflow to 0 / 0: the exact one does not."""
+    agg, (feature, embed, key_points, maps, ego2img, wh) = _module_case(13, 120, seed=5)
+    with torch.no_grad():
+        agg.weights_fc.weight.mul_(15.0)  # x 300 in all: logits of several hundred
+        agg.impl = "reference"
+        want = agg(feature, embed, key_points, maps, ego2img, wh)
+        agg.impl = "fast"
+        got = agg(feature, embed, key_points, maps, ego2img, wh)
+        wf = agg.weights_fc(feature + embed)
+        wc = torch.nn.functional.linear(agg._camera_embed(ego2img, wh), agg.weights_fc.weight)
+    assert float(wf.abs().max()) > 200 and float(wc.abs().max()) > 200
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+
 def test_points_outside_every_camera_give_zero_and_match():
     agg, (feature, embed, key_points, maps, ego2img, wh) = _module_case(13, 50)
     key_points = torch.full_like(key_points, 0.0)

@@ -89,7 +89,12 @@ class DeformableAggregation(nn.Module):
       feature table (:func:`feature_table`), one bag per (channel group, instance): gather,
       weight and sum in one kernel, nothing [B, Ncam, C, N, P]-sized is materialised. The
       weight logits use the linearity of ``weights_fc`` (``W (f + a + cam) = W (f + a) + W cam``):
-      one [B, N, D] and one [B, Ncam, D] product instead of [B, N, Ncam, D]. While exporting
+      one [B, N, D] and one [B, Ncam, D] product instead of [B, N, Ncam, D]; and the softmax
+      is never formed over all (camera, level, point) logits ``wf[n, q] + wc[cam, q]``: its
+      normaliser factorises as ``sum_q exp(wf[n, q] + m[q]) * sum_cam exp(wc[cam, q] - m[q])``
+      (``m[q] = max_cam wc[cam, q]``, so ``max_q wf[n, q] + m[q]`` is the largest logit and the
+      stabiliser of the plain softmax), ``Ncam`` times fewer exponentials, and only the
+      visible samples' weights are computed from it. While exporting
       to ONNX (``embedding_bag`` has no fused ONNX form), or with ``"fast_grid"`` (the
       export's formulation run eagerly, for its tests), the same visible samples go through
       one ``GridSample`` per level on :func:`feature_planes` (every (batch, camera) map
@@ -186,11 +191,17 @@ class DeformableAggregation(nn.Module):
         ncam, nlev, g, c = self.num_cams, self.num_levels, self.num_groups, self.dims
         cg, lp = c // g, nlev * npts
         dev = feature.device
-        # softmax weights over (camera, level, point) per group: [B, N, G, Ncam * L * P]
+        # softmax weights over (camera, level, point) per group of the logits wf + wc, without
+        # forming the [B, N, G, Ncam * L * P] tensor: only the visible samples' weights are
+        # needed, and the normaliser factorises over the cameras (see the docstring)
         cam_embed = self._camera_embed(ego2img, image_wh)
-        wf = self.weights_fc(feature + anchor_embed).view(b, n, g, 1, lp)
-        wc = F.linear(cam_embed, self.weights_fc.weight).view(b, ncam, g, lp).transpose(1, 2)
-        att = (wf + wc[:, None]).reshape(b, n, g, ncam * lp).softmax(-1)
+        wf = self.weights_fc(feature + anchor_embed).view(b, n, g, lp)
+        wc = F.linear(cam_embed, self.weights_fc.weight).view(b, ncam, g, lp)
+        m2 = wc.detach().amax(1)  # [B, G, LP]; the stabilisers are constants (as in softmax)
+        e2 = (wc - m2[:, None]).exp().sum(1)  # [B, G, LP]
+        t = wf + m2[:, None]  # [B, N, G, LP]; max over LP = the max logit over (camera, LP)
+        lmax = t.detach().amax(-1, keepdim=True)
+        den = ((t - lmax).exp() * e2[:, None]).sum(-1)  # [B, N, G]
 
         grid, front = self._grid(key_points, ego2img, image_wh, with_front=True)  # [B, Ncam, N * P, 2]
         gx, gy = grid[..., 0], grid[..., 1]
@@ -207,10 +218,13 @@ class DeformableAggregation(nn.Module):
         k = idx.shape[0]
         sg = grid.reshape(-1, 2).index_select(0, (kb * ncam + kc) * (n * npts) + kn * npts + kp)
         sgx, sgy = sg[:, 0], sg[:, 1]
-        # each sample's weights [K, G, L] straight from the flat softmax
-        base = (kb * n + kn) * (g * ncam * lp) + kc * lp + kp
-        offs = (torch.arange(g, device=dev) * (ncam * lp))[:, None] + torch.arange(nlev, device=dev)[None] * npts
-        satt = att.reshape(-1)[base[:, None, None] + offs[None]]
+        # each sample's weights [K, G, L]: exp(wf + wc - max) / normaliser of its instance
+        inst = kb * n + kn
+        offs = (torch.arange(g, device=dev) * lp)[:, None] + torch.arange(nlev, device=dev)[None] * npts
+        lf = wf.reshape(-1)[(inst * (g * lp) + kp)[:, None, None] + offs[None]]
+        lc = wc.reshape(-1)[((kb * ncam + kc) * (g * lp) + kp)[:, None, None] + offs[None]]
+        rows_g = inst[:, None] * g + torch.arange(g, device=dev)[None]  # [K, G]
+        satt = (lf + lc - lmax.reshape(-1)[rows_g][..., None]).exp() / den.reshape(-1)[rows_g][..., None]
 
         if planes is not None:
             # ONNX: per level one GridSample of the visible samples on the cameras' maps stacked
@@ -230,7 +244,7 @@ class DeformableAggregation(nn.Module):
                 per_level.append(sampled.view(g, cg, k))
             wts = satt.permute(2, 1, 0)[:, :, None, :].to(planes[0].dtype)  # [L, G, 1, K]
             per_sample = (torch.stack(per_level, 0) * wts).sum(0).reshape(c, k).transpose(0, 1)
-            out = per_sample.new_zeros(b * n, c).index_add(0, kb * n + kn, per_sample).view(b, n, c)
+            out = per_sample.new_zeros(b * n, c).index_add(0, inst, per_sample).view(b, n, c)
         else:
             # bilinear corners per level, as grid_sample computes them (zero padding)
             s_tot = sum(h * w for h, w in level_hw)
