@@ -24,9 +24,15 @@ demo: setup
 TEST_WORKERS ?= 2
 
 # The import contract first (pyproject.toml [tool.importlinter]; docs/ARCHITECTURE.md, "Layers").
+# The nuScenes venv (a separate directory, ~2 min of pip) is built while the main suite runs;
+# its log is printed only when that build fails.
 test: setup test-deps
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray" -n $(TEST_WORKERS) --dist loadgroup -rs
+	@mkdir -p runs
+	$(MAKE) --no-print-directory $(NSTAMP) > runs/venv-nuscenes-build.log 2>&1 & nv=$$!; \
+	$(BIN)/python -m pytest tests --ignore=tests/nuscenes -m "not ray" -n $(TEST_WORKERS) --dist loadgroup -rs; \
+	rc=$$?; if ! wait $$nv; then cat runs/venv-nuscenes-build.log; echo "the nuScenes venv did not build"; exit 1; fi; \
+	exit $$rc
 	$(MAKE) test-nuscenes
 	$(MAKE) test-ray
 
