@@ -7,8 +7,9 @@
 # Steps (the schedule is fixed here, before training; nothing is picked by validation or test):
 #   1. perception + base planner on sequence lanes (8 scenes in parallel), 4 epochs, with query
 #      denoising and dense image supervision (prismad/train/perception_aux.py)
-#   2-4. perception frozen and cached: base planner 30 epochs (it also trains the intent
-#      tokens' status encoder), three experts 30 epochs, router
+#   2-4. perception frozen and cached: base planner 120 epochs in three cosine cycles of 30, 30
+#      and 60 epochs (it also trains the intent tokens' status encoder), three experts 30
+#      epochs, router
 #      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
 #      paper-protocol model (configs/tiny_no_ego_status.json: no ego status anywhere), both
 #      at lr 1e-3 given explicitly (the configs' "training" preset is tiny's too; the flag keeps the recipe self-contained)
@@ -23,15 +24,27 @@ RUNS=${1:-runs/see}
 DATA=${2:-synthetic}
 P=${PRISMAD:-prismad}
 T=${THREADS:-1}
+CYCLES="30 30 60"  # the base planner's cosine cycles (epochs) for the served and paper-protocol models
 step() {  # step NAME CMD...: run CMD unless NAME is done; mark it done after
   local name=$1; shift
   if [[ -f "$RUNS/done/$name" ]]; then echo "recipe: $name done"; return; fi
   echo "recipe: $name"; "$@"; mkdir -p "$RUNS/done"; touch "$RUNS/done/$name"
 }
-heads() {  # heads CONFIG OUT: steps 2-4 on step 1's frozen perception
-  local cfg=$1 out=$2
-  step "$(basename "$out")-planner" $P train --config "$cfg" --data "$DATA" --stage 1 --init "$RUNS/stage1" \
-    --freeze-perception --epochs 30 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage1.json"
+heads() {  # heads CONFIG OUT [CYCLES]: steps 2-4 on step 1's frozen perception
+  # CYCLES: the base planner's epochs per cosine cycle (default "30"; the served and the
+  # paper-protocol models: "30 30 60", each cycle continuing the last one's planner)
+  local cfg=$1 out=$2 cycles=${3:-30} init="$RUNS/stage1" n=0 dir name
+  local last; last=$(wc -w <<< "$cycles")
+  for epochs in $cycles; do
+    n=$((n + 1))
+    # the last cycle writes OUT/stage1 (the experts' start and the --stage1 baseline)
+    if [[ $n == "$last" ]]; then dir=$out; else dir=$out/base$n; fi
+    if [[ $last == 1 ]]; then name=$(basename "$out")-planner; else name=$(basename "$out")-planner-cycle$n; fi
+    step "$name" $P train --config "$cfg" --data "$DATA" --stage 1 \
+      --init "$init" --freeze-perception --epochs "$epochs" --lr 1e-3 --out "$dir" --threads "$T" --resume \
+      --json "$dir/train_planner_stage1.json"
+    init=$dir/stage1
+  done
   step "$(basename "$out")-experts" $P train --config "$cfg" --data "$DATA" --stage 2 --init "$out/stage1" \
     --freeze-perception --epochs 30 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage2.json"
   step "$(basename "$out")-router" $P train --config "$cfg" --data "$DATA" --stage 3 --freeze-perception \
@@ -40,12 +53,12 @@ heads() {  # heads CONFIG OUT: steps 2-4 on step 1's frozen perception
 step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 4 --lr 1e-3 \
   --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"
 if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
-  heads tiny "$RUNS/planner" & a=$!
-  heads configs/tiny_no_ego_status.json "$RUNS/noego" & b=$!
+  heads tiny "$RUNS/planner" "$CYCLES" & a=$!
+  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES" & b=$!
   wait $a; wait $b
 else
-  heads tiny "$RUNS/planner"
-  heads configs/tiny_no_ego_status.json "$RUNS/noego"
+  heads tiny "$RUNS/planner" "$CYCLES"
+  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES"
 fi
 if [[ "${DIFFUSION:-1}" == 1 ]]; then heads configs/tiny_diffusion.json "$RUNS/diffusion"; fi
 if [[ "${CONTROLS:-1}" == 0 ]]; then echo "recipe: controls skipped (CONTROLS=0)"; exit 0; fi
