@@ -4,7 +4,8 @@
 #
 #   bash checkpoints/tiny/recipe.sh [RUNS] [DATA]      (defaults: runs/see, synthetic)
 #
-# Steps (the schedule is fixed here, before training; nothing is picked by validation or test):
+# Steps (the schedule is fixed here, before training; the base planner's later cycles were added
+# after the first schedule's train and val fit showed it underfit; nothing is picked by test):
 #   1. perception + base planner on sequence lanes (8 scenes in parallel), 4 epochs, with query
 #      denoising and dense image supervision (prismad/train/perception_aux.py)
 #   2-4. perception frozen and cached: base planner 120 epochs in three cosine cycles of 30, 30
