@@ -143,6 +143,8 @@ def _run(args) -> int:
     args.device_resolved = device
     if args.stage not in ("1", "2", "3", "all"):
         raise UserError("--stage must be 1, 2, 3 or all")
+    if not args.collision_weight >= 0:
+        raise UserError(f"--collision-weight must be >= 0, got {args.collision_weight}")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     if args.freeze_perception and stages[0] == 1 and not args.init:
         raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
@@ -162,7 +164,8 @@ def _run(args) -> int:
                          seed=args.seed, train_top_k=args.train_top_k, noisy_gating=args.fusion == "noisy",
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
                          freeze_perception=args.freeze_perception,
-                         perception_aux=not args.no_perception_aux)
+                         perception_aux=not args.no_perception_aux,
+                         collision_weight=args.collision_weight)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
         if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():
@@ -216,6 +219,10 @@ def register(sub) -> None:
     p.add_argument("--train-top-k", type=int, default=2, choices=(1, 2, 3), help="stage-3 top-K")
     p.add_argument("--fusion", default="noisy", choices=("noisy", "gating"),
                    help="stage-3 gating with or without the learned noise")
+    p.add_argument("--collision-weight", type=float, default=0.0, metavar="W",
+                   help="> 0: every plan also learns to keep clear of the GT agents' boxes (a hinge "
+                   "on the ego-agent box clearance, VAD's ego-agent constraint) at weight W; "
+                   "default 0: imitation only")
     p.add_argument("--num-scenes", type=int, help="training scenes (default: the whole split)")
     p.add_argument("--val-scenes", type=int, default=0, help="validate on this many val scenes per epoch")
     p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")

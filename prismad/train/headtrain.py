@@ -106,10 +106,10 @@ def head_forward(model, frames: dict, top_k: int, execution: str = "sparse"):
     return plan_step_from(model, frames, frames["command"], frames["ego_status"], top, mask, execution)
 
 
-def head_terms(model, frames: dict, stage: int, top_k: int) -> dict:
+def head_terms(model, frames: dict, stage: int, top_k: int, collision_weight: float = 0.0) -> dict:
     step = head_forward(model, frames, top_k)
     return planner_terms(step.agents["index"], step.agents["anchor"][..., 0:2], frames["det_assign"],
-                         step.per_expert, step.fused, frames, stage)
+                         step.per_expert, step.fused, frames, stage, collision_weight)
 
 
 @torch.no_grad()
@@ -164,4 +164,4 @@ class HeadTrainer(Trainer):
         for module in self.model.perception_modules():
             module.eval()
         top_k = self.sc.train_top_k if self.sc.stage == 3 else 3
-        return self.optimise(head_terms(self.model, frames, self.sc.stage, top_k))
+        return self.optimise(head_terms(self.model, frames, self.sc.stage, top_k, self.sc.collision_weight))

@@ -5,7 +5,9 @@
 - map: the same with polyline L1 (either direction of a polyline is accepted);
 - motion: winner-takes-all over modes on matched agents (displacements relative to the agent)
   + mode classification towards the winner;
-- planning: the command's modes, winner-takes-all + classification;
+- planning: the command's modes, winner-takes-all + classification; optionally (``plan_col``,
+  off by default) a hinge on the clearance between the planned ego box and every GT agent box
+  (VAD's ego-agent constraint, with the open-loop metric's boxes);
 - ego status: L1 auxiliary regression.
 
 Every term is returned separately so training can log it.
@@ -29,6 +31,7 @@ WEIGHTS = {
     "map_cls": 1.0, "map_line": 0.25,
     "motion_reg": 0.1, "motion_cls": 0.2,
     "plan_reg": 2.0, "plan_cls": 1.0, "ego_status": 0.2,
+    "plan_col": 1.0,  # only present when the stage asks for it (StageConfig.collision_weight)
     # training-only perception supervision (prismad/train/perception_aux.py)
     "dn_cls": 2.0, "dn_box": 0.1, "dn_quality": 0.5, "dn_map_cls": 1.0, "dn_map_line": 0.25,
     "aux_heatmap": 1.0, "aux_depth": 1.0,
@@ -197,6 +200,88 @@ def plan_loss(plan, plan_score, command, gt_future, gt_mask, probs: bool = False
     cls = _mode_cls(scores, best, probs)
     n = has.float().sum().clamp(min=1.0)
     return {"plan_reg": (l1 * has).sum() / n, "plan_cls": (cls * has).sum() / n}
+
+
+# the open-loop metric's ego box (prismad.metrics), repeated here to keep this module torch-only
+_EGO_LENGTH, _EGO_WIDTH, _EGO_CENTER_OFFSET = 4.084, 1.85, 0.5
+
+
+def _headings(traj: torch.Tensor) -> torch.Tensor:
+    """Unit heading vectors (..., T, 2) of waypoints (..., T, 2), as
+    :func:`prismad.geometry.yaw_from_trajectory` defines the heading (central differences with
+    the origin prepended, the last step's backward difference, straight ahead for a trajectory
+    that moves less than 0.5 m), without gradient."""
+    traj = traj.detach()
+    full = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)
+    nxt = torch.cat([full[..., 2:, :], full[..., -1:, :]], -2)
+    delta = nxt - full[..., :-1, :]
+    delta[..., -1, :] = full[..., -1, :] - full[..., -2, :]
+    norm = delta.norm(dim=-1, keepdim=True)
+    ahead = torch.zeros_like(delta)
+    ahead[..., 0] = 1.0
+    still = (traj[..., -1, :] - traj[..., 0, :]).norm(dim=-1) < 0.5
+    unit = torch.where(norm > 1e-6, delta / norm.clamp(min=1e-6), ahead)
+    return torch.where(still[..., None, None], ahead, unit)
+
+
+def box_clearance(ego_xy: torch.Tensor, ego_dir: torch.Tensor, agent_xy: torch.Tensor,
+                  agent_dir: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
+    """Signed clearance (metres) between the ego box at rear-axle waypoints ``ego_xy`` (..., 2)
+    heading ``ego_dir`` (unit, ..., 2) and agent boxes centred at ``agent_xy`` heading
+    ``agent_dir`` with (length, width) ``agent_size``, all broadcastable: the largest gap
+    between the boxes' projections over the four separating axes (> 0: apart, <= 0: they
+    overlap, by that much along the axis that separates them soonest). The separating-axis
+    test of :func:`prismad.geometry.boxes_intersect`, as a distance."""
+    centre = ego_xy + _EGO_CENTER_OFFSET * ego_dir
+    e_u, a_u = ego_dir, agent_dir
+    e_v = torch.stack([-e_u[..., 1], e_u[..., 0]], -1)
+    a_v = torch.stack([-a_u[..., 1], a_u[..., 0]], -1)
+    offset = agent_xy - centre
+
+    def dot(a, b):
+        return (a * b).sum(-1)
+
+    gaps = []
+    for axis in (e_u, e_v, a_u, a_v):
+        r_ego = 0.5 * _EGO_LENGTH * dot(e_u, axis).abs() + 0.5 * _EGO_WIDTH * dot(e_v, axis).abs()
+        r_agent = (0.5 * agent_size[..., 0] * dot(a_u, axis).abs()
+                   + 0.5 * agent_size[..., 1] * dot(a_v, axis).abs())
+        gaps.append(dot(offset, axis).abs() - r_ego - r_agent)
+    return torch.stack(gaps, -1).amax(-1)
+
+
+def plan_collision_loss(plan, command, gt_future, gt_mask, agent_future, agent_future_mask,
+                        gt_boxes, gt_labels, margin: float = 0.5, agent_future_yaw=None) -> dict:
+    """VAD-style ego-agent constraint on the command's plan modes ``plan`` [B,C,M,S,2]: for every
+    GT agent valid at step t, ``relu(min(margin, c_gt) - c_plan)`` with ``c`` the box clearance
+    (:func:`box_clearance`) of the plan and of the GT trajectory, so a plan need not be clearer
+    than the driver was; pairs the GT trajectory itself collides with are left out, as the
+    metric leaves them out. Summed over agents and steps, averaged over modes and over the
+    frames whose GT future is complete. Agent headings: ``agent_future_yaw`` [B,A,>=S] when
+    given, else each box's current yaw."""
+    rows = torch.arange(plan.shape[0], device=plan.device)
+    modes = plan[rows, command]  # [B, M, S, 2]
+    steps = modes.shape[-2]
+    counted = gt_mask.bool().all(-1)  # [B]
+    valid = agent_future_mask[:, :, :steps].bool() & (gt_labels >= 0)[..., None]  # [B, A, S]
+    a_xy = agent_future[:, :, :steps]  # [B, A, S, 2]
+    if agent_future_yaw is not None:
+        yaw = agent_future_yaw[:, :, :steps]
+        a_dir = torch.stack([yaw.cos(), yaw.sin()], -1)
+    else:
+        a_dir = F.normalize(gt_boxes[..., [7, 6]], dim=-1)[:, :, None].expand_as(a_xy)
+    a_size = gt_boxes[..., 3:5].exp()[:, :, None].expand_as(a_xy)
+    with torch.no_grad():
+        gt_xy = gt_future[:, None]  # [B, 1, S, 2]
+        c_gt = box_clearance(gt_xy, _headings(gt_future)[:, None], a_xy, a_dir, a_size)  # [B, A, S]
+        keep = valid & (c_gt > 0) & counted[:, None, None]
+        target = c_gt.clamp(max=margin)
+    m_xy = modes[:, :, None]  # [B, M, 1, S, 2]
+    c_plan = box_clearance(m_xy, _headings(modes)[:, :, None], a_xy[:, None], a_dir[:, None],
+                           a_size[:, None])  # [B, M, A, S]
+    hinge = F.relu(target[:, None] - c_plan) * keep[:, None]
+    n = counted.float().sum().clamp(min=1.0)
+    return {"plan_col": hinge.sum((-1, -2)).mean(-1).sum() / n}
 
 
 def status_loss(pred, gt) -> dict:

@@ -41,6 +41,7 @@ from prismad.train.losses import (
     labels_in_range,
     map_loss,
     motion_loss,
+    plan_collision_loss,
     plan_loss,
     status_loss,
     weighted_total,
@@ -68,6 +69,9 @@ class StageConfig:
     # a dense head that starts fresh on a trained perception (--init without its train state)
     # learns this many steps on detached features before its gradient reaches the backbone
     dense_warmup_steps: int = 300
+    # > 0: every planner's plan also learns the ego-agent clearance hinge (losses.plan_col) at
+    # this weight times WEIGHTS["plan_col"]; 0 (default): imitation only, as the paper trains
+    collision_weight: float = 0.0
 
 
 def _dist_info() -> tuple[int, int]:
@@ -99,7 +103,7 @@ def local_device(device=None) -> torch.device:
 
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
                  inputs: dict | None = None, denoise: bool = False, generator=None,
-                 dense_detached: bool = False) -> dict:
+                 dense_detached: bool = False, collision_weight: float = 0.0) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
@@ -117,7 +121,7 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels)
     terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
-                               aux["fused"], batch, stage))
+                               aux["fused"], batch, stage, collision_weight))
     return terms
 
 
@@ -142,10 +146,22 @@ def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, deno
     return terms
 
 
-def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batch: dict, stage: int) -> dict:
+def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batch: dict, stage: int,
+                  collision_weight: float = 0.0) -> dict:
     """Motion, planning and ego-status terms: per planner in stages 1-2, on the fused outputs
-    in stage 3. ``det_assign`` [B, N]: the GT box matched to each detection instance, or -1."""
+    in stage 3. ``det_assign`` [B, N]: the GT box matched to each detection instance, or -1.
+    ``collision_weight`` > 0 adds each plan's ego-agent clearance hinge (``plan_col``, already
+    multiplied by it)."""
     terms = {}
+
+    def collision(plan) -> dict:
+        if collision_weight <= 0:
+            return {}
+        t = plan_collision_loss(plan, *plan_args, batch["gt_agent_future"], batch["gt_agent_future_mask"],
+                                batch["gt_boxes"], batch["gt_labels"],
+                                agent_future_yaw=batch.get("gt_agent_future_yaw"))
+        return {k: collision_weight * v for k, v in t.items()}
+
     args = (agent_index, agent_centre, det_assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
             batch["gt_boxes"])
     plan_args = (batch["command"], batch["gt_ego_future"], batch["gt_ego_future_mask"])
@@ -153,7 +169,7 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
         names = ["base"] if stage == 1 else list(EXPERT_NAMES)
         for name, e in zip(names, per_expert):
             parts = {**motion_loss(e["motion"], e["motion_score"], *args),
-                     **plan_loss(e["plan"], e["plan_score"], *plan_args),
+                     **plan_loss(e["plan"], e["plan_score"], *plan_args), **collision(e["plan"]),
                      **status_loss(e["ego_status"], batch["gt_ego_status"])}
             terms.update({f"{name}/{k}": v for k, v in parts.items()})
             # a diffusion planner's earlier cascade layers learn the same way (DiffusionDrive)
@@ -163,6 +179,7 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
         f = fused
         terms.update({f"fused/{k}": v for k, v in motion_loss(f["motion"], f["motion_prob"], *args, probs=True).items()})
         terms.update({f"fused/{k}": v for k, v in plan_loss(f["plan"], f["plan_prob"], *plan_args, probs=True).items()})
+        terms.update({f"fused/{k}": v for k, v in collision(f["plan"]).items()})
     return terms
 
 
@@ -322,7 +339,8 @@ class Trainer:
             out, new_state, aux = fwd(inputs, state)
             terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
-                                 dense_detached=self.step < self.dense_warmup_until)
+                                 dense_detached=self.step < self.dense_warmup_until,
+                                 collision_weight=self.sc.collision_weight)
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
