@@ -21,13 +21,12 @@ for split in test turning; do
 done
 # the paper's claim: the mixture against one planner with the mixture's planner budget, and
 # the expert / fusion / top-K ablations (with the recipe's controls; CONTROLS=0 skips them)
-if [[ -d "$RUNS/single60/stage1" && -d "$RUNS/gating/stage3" ]]; then
-  for split in val test; do
-    $P eval --checkpoint "$S" --data "$DATA" --split $split --baselines --stage1 "$RUNS/single60/stage1" \
-      --json "$OUT/eval_tiny_${split}_single60.json"
-  done
+if [[ -d "$RUNS/single150/stage1" && -d "$RUNS/gating/stage3" ]]; then
+  $P eval --checkpoint "$S" --data "$DATA" --split test --baselines --stage1 "$RUNS/single150/stage1" \
+    --json "$OUT/eval_tiny_test_single150.json"
+  # val: the ablation tables, with the single planner as the stage-1 row
   $P eval --checkpoint "$S" --data "$DATA" --split val --ablations --gating-checkpoint "$RUNS/gating/stage3" \
-    --json "$OUT/ablations_tiny_val.json"
+    --baselines --stage1 "$RUNS/single150/stage1" --json "$OUT/ablations_tiny_val.json"
 else
   echo "evaluate: no controls in $RUNS (recipe CONTROLS=0): single-planner and ablation tables skipped"
 fi

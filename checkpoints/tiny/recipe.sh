@@ -18,8 +18,9 @@
 #   5. the DiffusionDrive variant (configs/tiny_diffusion.json: truncated-diffusion planning
 #      decoders, six anchors): the same three head steps on step 1's perception (DIFFUSION=0
 #      skips it)
-#   6. controls: a single planner with the mixture's planner budget (60 epochs), and a router
-#      trained without the learned noise (the fusion ablation's "gating" row)
+#   6. controls: a single planner with the mixture's planner budget (the served model's base
+#      planner, 120 epochs, trained 30 more as the experts are: 150), and a router trained
+#      without the learned noise (the fusion ablation's "gating" row)
 set -euo pipefail
 RUNS=${1:-runs/see}
 DATA=${2:-synthetic}
@@ -63,8 +64,8 @@ else
 fi
 if [[ "${DIFFUSION:-1}" == 1 ]]; then heads configs/tiny_diffusion.json "$RUNS/diffusion"; fi
 if [[ "${CONTROLS:-1}" == 0 ]]; then echo "recipe: controls skipped (CONTROLS=0)"; exit 0; fi
-step single60 $P train --config tiny --data "$DATA" --stage 1 --init "$RUNS/stage1" --freeze-perception \
-  --epochs 60 --out "$RUNS/single60" --threads "$T" --resume
+step single150 $P train --config tiny --data "$DATA" --stage 1 --init "$RUNS/planner/stage1" --freeze-perception \
+  --epochs 30 --lr 1e-3 --out "$RUNS/single150" --threads "$T" --resume
 step gating $P train --config tiny --data "$DATA" --stage 3 --init "$RUNS/planner/stage2" --freeze-perception \
   --epochs 5 --fusion gating --out "$RUNS/gating" --threads "$T" --resume
 echo "recipe: all done"
