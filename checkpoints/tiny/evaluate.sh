@@ -30,6 +30,8 @@ if [[ -d "$RUNS/single150/stage1" && -d "$RUNS/gating/stage3" ]]; then
 else
   echo "evaluate: no controls in $RUNS (recipe CONTROLS=0): single-planner and ablation tables skipped"
 fi
+# the experts' ego tokens (the paper's Fig. 2)
+$P eval --checkpoint "$S" --data "$DATA" --split val --tsne docs/eval/tsne_experts.png --json "$OUT/tsne_tiny_val.json"
 # the paper protocol: no ego status at all
 for split in val test; do
   $P eval --checkpoint "$RUNS/noego/stage3" --data "$DATA" --split $split --baselines \
