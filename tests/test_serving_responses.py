@@ -76,6 +76,25 @@ def _starlette_json(model) -> dict:
     return json.loads(json.dumps(model.model_dump(mode="json", exclude_none=True)))
 
 
+def _assert_same(new, old, path="$"):
+    """The same document: keys in the same order, the same types and values; floats may differ
+    in the last bit (numpy's vectorised arctan2 and math.atan2 disagree by 1 ulp on some
+    inputs, numpy >= 2.4)."""
+    assert type(new) is type(old), f"{path}: {type(new).__name__} != {type(old).__name__}"
+    if isinstance(new, dict):
+        assert list(new) == list(old), f"{path}: keys {list(new)} != {list(old)}"
+        for k in new:
+            _assert_same(new[k], old[k], f"{path}.{k}")
+    elif isinstance(new, list):
+        assert len(new) == len(old), f"{path}: {len(new)} items != {len(old)}"
+        for i, (a, b) in enumerate(zip(new, old)):
+            _assert_same(a, b, f"{path}[{i}]")
+    elif isinstance(new, float):
+        assert new == pytest.approx(old, rel=1e-15, abs=1e-15), f"{path}: {new} != {old}"
+    else:
+        assert new == old, f"{path}: {new!r} != {old!r}"
+
+
 @pytest.fixture(scope="module")
 def outputs(xs_model, xs_cfg):
     planner = TorchPlanner(xs_model)
@@ -103,7 +122,7 @@ def test_orjson_answer_has_the_same_content_as_the_pydantic_one(outputs, meta):
         old = _starlette_json(reference_response(result, engine, meta, "r1", 3.14159, t))
         PlanResponse.model_validate(new)  # a valid PlanResponse
         new["timing_ms"].pop("total"), old["timing_ms"].pop("total")  # wall clock
-        assert new == old
+        _assert_same(new, old)
         assert list(new) == list(old)  # the same field order too
         if "agents" in meta.include:
             assert len(new["agents"]) > 0 and len(new["map"]) > 0
