@@ -79,7 +79,7 @@ def _starlette_json(model) -> dict:
 def _assert_same(new, old, path="$"):
     """The same document: keys in the same order, the same types and values; floats may differ
     in the last bit (numpy's vectorised arctan2 and math.atan2 disagree by 1 ulp on some
-    inputs, numpy >= 2.4)."""
+    inputs where numpy dispatches to its AVX-512 kernels)."""
     assert type(new) is type(old), f"{path}: {type(new).__name__} != {type(old).__name__}"
     if isinstance(new, dict):
         assert list(new) == list(old), f"{path}: keys {list(new)} != {list(old)}"
