@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from prismad.config import EGO_STATUS_DIM, get_config
-from prismad.data.dataset import CachedWorldDataset, generate_split
+from prismad.data.dataset import open_synthetic
 from prismad.eval.baselines import blind_plans, train_blind_planner
 from prismad.eval.evaluate import constant_velocity_plans, ground_truth, score
 from prismad.model.partition import EGO_MOTION_DIM, ego_motion_from
@@ -35,17 +35,6 @@ def ego_motion(targets: dict, lag: int) -> np.ndarray:
     prev2cur = torch.linalg.solve(e2w, prev)
     dt = torch.as_tensor(np.asarray(targets["dt"]), dtype=torch.float64) * lag
     return ego_motion_from(prev2cur, dt, valid).float().numpy()
-
-
-# the default synthetic world's splits, in the cache `prismad train | eval` use (made if missing)
-SCENES = {"train": 160, "val": 40, "test": 40}
-
-
-def open_synthetic(split: str, cfg) -> CachedWorldDataset:
-    d = Path("cache") / "synthetic" / f"{cfg.image_width}x{cfg.image_height}" / f"{split}-{SCENES[split]}"
-    if not (d / "meta.json").is_file():
-        generate_split(split, SCENES[split], d, cfg.image_height, cfg.image_width, progress=False)
-    return CachedWorldDataset(d)
 
 
 def features(targets: dict, lags: tuple[int, ...]) -> np.ndarray:
@@ -64,7 +53,7 @@ def main(argv=None) -> int:
     cfg = get_config("tiny")
     splits = {}
     for name in ("train", "val", "test"):
-        ds = open_synthetic(name, cfg)
+        ds = open_synthetic(name, cfg, progress=False)
         splits[name] = (ds.all_targets(), ground_truth(ds, np.arange(len(ds))))
     train_t, _ = splits["train"]
     rows = []

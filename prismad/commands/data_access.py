@@ -7,37 +7,13 @@ from pathlib import Path
 
 from prismad.config import ModelConfig
 
-# Scenes per split of the default synthetic world (40 frames each at 2 Hz).
-DEFAULT_SCENES = {"train": 160, "val": 40, "test": 40, "turning": 17}
-CACHE_ROOT = Path("cache") / "synthetic"
-
-
-def synthetic_cache_dir(root: Path, split: str, num: int, cfg: ModelConfig) -> Path:
-    return root / f"{cfg.image_width}x{cfg.image_height}" / f"{split}-{num}"
-
 
 def open_split(data: str, split: str, cfg: ModelConfig, num_scenes: int | None = None, progress: bool = True):
     kind, _, arg = data.partition(":")
     if kind == "synthetic":
-        from prismad.data.dataset import CachedWorldDataset, generate_split
+        from prismad.data.dataset import open_synthetic
 
-        if split not in DEFAULT_SCENES:
-            raise ValueError(f"unknown split {split!r}: use one of {sorted(DEFAULT_SCENES)}")
-        num = num_scenes or DEFAULT_SCENES[split]
-        root = Path(arg) if arg else CACHE_ROOT
-        d = synthetic_cache_dir(root, split, num, cfg)
-        import torch.distributed as dist
-
-        distributed = dist.is_available() and dist.is_initialized()
-        if (not distributed or dist.get_rank() == 0) and not (d / "meta.json").is_file():
-            generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
-        if distributed:
-            dist.barrier()  # the other ranks wait for rank 0's cache
-        try:
-            return CachedWorldDataset(d)
-        except ValueError:  # an old cache version: rebuild it
-            generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
-            return CachedWorldDataset(d)
+        return open_synthetic(split, cfg, Path(arg) if arg else None, num_scenes, progress)
     if kind == "nuscenes":
         # nuscenes:ROOT[@v1.0-mini|@v1.0-trainval] (see prismad/data/nuscenes.py)
         from prismad.data.nuscenes import open_nuscenes

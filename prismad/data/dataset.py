@@ -348,3 +348,36 @@ class SceneBatchSampler(SequenceSampler):
         groups = self.ds.num_scenes // self.batch_size if self.drop_last else math.ceil(
             self.ds.num_scenes / self.batch_size)
         return groups * self.ds.frames_per_scene
+
+
+# Scenes per split of the default synthetic world (40 frames each at 2 Hz), and where
+# `prismad train | eval` (and the benchmarks) keep its rendered splits.
+DEFAULT_SCENES = {"train": 160, "val": 40, "test": 40, "turning": TURNING_SCENES}
+CACHE_ROOT = Path("cache") / "synthetic"
+
+
+def synthetic_cache_dir(root: Path, split: str, num: int, cfg: ModelConfig) -> Path:
+    return root / f"{cfg.image_width}x{cfg.image_height}" / f"{split}-{num}"
+
+
+def open_synthetic(split: str, cfg: ModelConfig, root: Path | None = None, num_scenes: int | None = None,
+                   progress: bool = True) -> CachedWorldDataset:
+    """A split of the synthetic world at the config's image size, rendered into its cache under
+    ``root`` (default :data:`CACHE_ROOT`) on first use (by rank 0 under ``torchrun``; the others
+    wait) and rendered again when the cache is of an older version."""
+    if split not in DEFAULT_SCENES:
+        raise ValueError(f"unknown split {split!r}: use one of {sorted(DEFAULT_SCENES)}")
+    num = num_scenes or DEFAULT_SCENES[split]
+    d = synthetic_cache_dir(root or CACHE_ROOT, split, num, cfg)
+    import torch.distributed as dist
+
+    distributed = dist.is_available() and dist.is_initialized()
+    if (not distributed or dist.get_rank() == 0) and not (d / "meta.json").is_file():
+        generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
+    if distributed:
+        dist.barrier()  # the other ranks wait for rank 0's cache
+    try:
+        return CachedWorldDataset(d)
+    except ValueError:  # an old cache version: rebuild it
+        generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
+        return CachedWorldDataset(d)
