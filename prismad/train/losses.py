@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
+from prismad.metrics import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
+
 # Box-L1 weights over the 11 anchor dims: position counts twice, vz not at all (SparseDrive).
 BOX_WEIGHTS = torch.tensor([2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
 
@@ -31,7 +33,6 @@ WEIGHTS = {
     "map_cls": 1.0, "map_line": 0.25,
     "motion_reg": 0.1, "motion_cls": 0.2,
     "plan_reg": 2.0, "plan_cls": 1.0, "ego_status": 0.2,
-    "plan_col": 1.0,  # only present when the stage asks for it (StageConfig.collision_weight)
     # training-only perception supervision (prismad/train/perception_aux.py)
     "dn_cls": 2.0, "dn_box": 0.1, "dn_quality": 0.5, "dn_map_cls": 1.0, "dn_map_line": 0.25,
     "aux_heatmap": 1.0, "aux_depth": 1.0,
@@ -202,10 +203,6 @@ def plan_loss(plan, plan_score, command, gt_future, gt_mask, probs: bool = False
     return {"plan_reg": (l1 * has).sum() / n, "plan_cls": (cls * has).sum() / n}
 
 
-# the open-loop metric's ego box (prismad.metrics), repeated here to keep this module torch-only
-_EGO_LENGTH, _EGO_WIDTH, _EGO_CENTER_OFFSET = 4.084, 1.85, 0.5
-
-
 def _headings(traj: torch.Tensor) -> torch.Tensor:
     """Unit heading vectors (..., T, 2) of waypoints (..., T, 2), as
     :func:`prismad.geometry.yaw_from_trajectory` defines the heading (central differences with
@@ -232,7 +229,7 @@ def box_clearance(ego_xy: torch.Tensor, ego_dir: torch.Tensor, agent_xy: torch.T
     between the boxes' projections over the four separating axes (> 0: apart, <= 0: they
     overlap, by that much along the axis that separates them soonest). The separating-axis
     test of :func:`prismad.geometry.boxes_intersect`, as a distance."""
-    centre = ego_xy + _EGO_CENTER_OFFSET * ego_dir
+    centre = ego_xy + EGO_CENTER_OFFSET * ego_dir
     e_u, a_u = ego_dir, agent_dir
     e_v = torch.stack([-e_u[..., 1], e_u[..., 0]], -1)
     a_v = torch.stack([-a_u[..., 1], a_u[..., 0]], -1)
@@ -243,7 +240,7 @@ def box_clearance(ego_xy: torch.Tensor, ego_dir: torch.Tensor, agent_xy: torch.T
 
     gaps = []
     for axis in (e_u, e_v, a_u, a_v):
-        r_ego = 0.5 * _EGO_LENGTH * dot(e_u, axis).abs() + 0.5 * _EGO_WIDTH * dot(e_v, axis).abs()
+        r_ego = 0.5 * EGO_LENGTH * dot(e_u, axis).abs() + 0.5 * EGO_WIDTH * dot(e_v, axis).abs()
         r_agent = (0.5 * agent_size[..., 0] * dot(a_u, axis).abs()
                    + 0.5 * agent_size[..., 1] * dot(a_v, axis).abs())
         gaps.append(dot(offset, axis).abs() - r_ego - r_agent)

@@ -69,8 +69,8 @@ class StageConfig:
     # a dense head that starts fresh on a trained perception (--init without its train state)
     # learns this many steps on detached features before its gradient reaches the backbone
     dense_warmup_steps: int = 300
-    # > 0: every planner's plan also learns the ego-agent clearance hinge (losses.plan_col) at
-    # this weight times WEIGHTS["plan_col"]; 0 (default): imitation only, as the paper trains
+    # > 0: every planner's plan also learns the ego-agent clearance hinge (plan_col,
+    # losses.plan_collision_loss) at this weight; 0 (default): imitation only, as the paper trains
     collision_weight: float = 0.0
 
 
@@ -153,6 +153,9 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
     ``collision_weight`` > 0 adds each plan's ego-agent clearance hinge (``plan_col``, already
     multiplied by it)."""
     terms = {}
+    args = (agent_index, agent_centre, det_assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
+            batch["gt_boxes"])
+    plan_args = (batch["command"], batch["gt_ego_future"], batch["gt_ego_future_mask"])
 
     def collision(plan) -> dict:
         if collision_weight <= 0:
@@ -162,9 +165,6 @@ def planner_terms(agent_index, agent_centre, det_assign, per_expert, fused, batc
                                 agent_future_yaw=batch.get("gt_agent_future_yaw"))
         return {k: collision_weight * v for k, v in t.items()}
 
-    args = (agent_index, agent_centre, det_assign, batch["gt_agent_future"], batch["gt_agent_future_mask"],
-            batch["gt_boxes"])
-    plan_args = (batch["command"], batch["gt_ego_future"], batch["gt_ego_future_mask"])
     if stage in (1, 2):
         names = ["base"] if stage == 1 else list(EXPERT_NAMES)
         for name, e in zip(names, per_expert):
