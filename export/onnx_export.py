@@ -725,7 +725,7 @@ def _strip_trace_metadata(graph) -> None:
 # how each deformable aggregation is written in ONNX (an export in another form is re-made)
 DEFORMABLE_FORMS = {
     # the visible samples, one GridSample per level, their weights from the factorised softmax
-    "fast": "gridsample-visible-stacked-factored",
+    "fast": "gridsample-visible-stacked-factored-rows",
     "reference": "gridsample-all-einsum",  # every point in every camera, then an einsum
 }
 EXPERT_META = META_PREFIX + "expert"

@@ -99,8 +99,11 @@ class DeformableAggregation(nn.Module):
       export's formulation run eagerly, for its tests), the same visible samples go through
       one ``GridSample`` per level on :func:`feature_planes` (every (batch, camera) map
       stacked into one image with zero rows between them, so each sample is one bilinear
-      lookup of C channels, nothing per corner materialised) ``-> Mul, ReduceSum`` (softmax
-      weights per group, over the levels) ``-> ScatterND(add)`` (into the instances).
+      lookup of C channels, nothing per corner materialised) ``-> Mul`` (softmax weights per
+      group) ``-> Add`` (over the levels, into one running sum: no [L, C, K] stack) ``->
+      ScatterND(add)`` (into the instances). Both paths gather each sample's logits as two
+      rows of (level, group) values (one per instance and point, one per camera and point),
+      not element by element.
     """
 
     def __init__(self, dims: int, num_groups: int, num_cams: int, num_levels: int, num_points: int,
@@ -151,14 +154,16 @@ class DeformableAggregation(nn.Module):
         w_img, h_img = image_wh
         pts = key_points.reshape(b, 1, n * npts, 3)
         pts_h = torch.cat([pts, torch.ones_like(pts[..., :1])], -1)
-        cam_pts = torch.einsum("bcij,bcpj->bcpi", ego2img, pts_h.expand(b, ncam, n * npts, 4))
+        # one broadcast MatMul with the projections' first three rows (u, v, depth)
+        cam_pts = pts_h @ ego2img[:, :, :3].transpose(-1, -2)  # [B, Ncam, N * P, 3]
         depth = cam_pts[..., 2]
         uv = cam_pts[..., :2] / depth.clamp(min=1e-5)[..., None]
         grid = torch.stack([uv[..., 0] / w_img * 2 - 1, uv[..., 1] / h_img * 2 - 1], -1)
-        # Points behind (or on) the image plane must not sample anything: push them outside.
         front = depth > 0.1
-        grid = torch.where(front[..., None], grid, torch.full_like(grid, -2.0))
-        return (grid, front) if with_front else grid
+        if with_front:  # the caller keeps only points in front: no need to move the others
+            return grid, front
+        # Points behind (or on) the image plane must not sample anything: push them outside.
+        return torch.where(front[..., None], grid, torch.full_like(grid, -2.0))
 
     def _forward_reference(self, feature, anchor_embed, key_points, feature_maps, ego2img, image_wh):
         b, n, _ = feature.shape
@@ -218,21 +223,26 @@ class DeformableAggregation(nn.Module):
         k = idx.shape[0]
         sg = grid.reshape(-1, 2).index_select(0, (kb * ncam + kc) * (n * npts) + kn * npts + kp)
         sgx, sgy = sg[:, 0], sg[:, 1]
-        # each sample's weights [K, G, L]: exp(wf + wc - max) / normaliser of its instance
+        # each sample's weights [K, L, G]: exp(wf + wc - max) / normaliser of its instance; the
+        # logits laid out with one row of (level, group) per (instance, point) and per
+        # (camera, point), so each sample gathers two rows (not L * G single elements)
         inst = kb * n + kn
-        offs = (torch.arange(g, device=dev) * lp)[:, None] + torch.arange(nlev, device=dev)[None] * npts
-        lf = wf.reshape(-1)[(inst * (g * lp) + kp)[:, None, None] + offs[None]]
-        lc = wc.reshape(-1)[((kb * ncam + kc) * (g * lp) + kp)[:, None, None] + offs[None]]
-        rows_g = inst[:, None] * g + torch.arange(g, device=dev)[None]  # [K, G]
-        satt = (lf + lc - lmax.reshape(-1)[rows_g][..., None]).exp() / den.reshape(-1)[rows_g][..., None]
+        wf_rows = wf.view(b, n, g, nlev, npts).permute(0, 1, 4, 3, 2).reshape(b * n * npts, nlev * g)
+        wc_rows = wc.view(b, ncam, g, nlev, npts).permute(0, 1, 4, 3, 2).reshape(b * ncam * npts, nlev * g)
+        lf = wf_rows.index_select(0, inst * npts + kp).view(k, nlev, g)
+        lc = wc_rows.index_select(0, (kb * ncam + kc) * npts + kp).view(k, nlev, g)
+        inst_max = lmax.reshape(b * n, g).index_select(0, inst)[:, None]  # [K, 1, G]
+        inst_den = den.reshape(b * n, g).index_select(0, inst)[:, None]
+        satt = (lf + lc - inst_max).exp() / inst_den
 
         if planes is not None:
             # ONNX: per level one GridSample of the visible samples on the cameras' maps stacked
             # into one image (feature_planes) -> weights per group, summed over the levels ->
             # ScatterND(add) into the instances
             cam_index = (kb * ncam + kc).to(sgy.dtype)
-            per_level = []
-            for (h, w), plane in zip(level_hw, planes):
+            wts = satt.reshape(k, nlev * g).transpose(0, 1).reshape(nlev, g, 1, k).to(planes[0].dtype)
+            acc = None  # sum over the levels of the samples weighted per group, [G, C / G, K]
+            for lev, ((h, w), plane) in enumerate(zip(level_hw, planes)):
                 iy = (sgy + 1) * (h / 2) - 0.5
                 # a sample whose two corner rows both lie outside its camera weighs 0; one
                 # corner row outside reads a zero separator row, as zero padding would
@@ -241,9 +251,9 @@ class DeformableAggregation(nn.Module):
                 grid = torch.stack([sgx, gy], -1).view(1, k, 1, 2).to(plane.dtype)
                 sampled = F.grid_sample(plane, grid, mode="bilinear", padding_mode="zeros",
                                         align_corners=False)  # [1, C, K, 1]
-                per_level.append(sampled.view(g, cg, k))
-            wts = satt.permute(2, 1, 0)[:, :, None, :].to(planes[0].dtype)  # [L, G, 1, K]
-            per_sample = (torch.stack(per_level, 0) * wts).sum(0).reshape(c, k).transpose(0, 1)
+                term = sampled.view(g, cg, k) * wts[lev]
+                acc = term if acc is None else acc + term
+            per_sample = acc.reshape(c, k).transpose(0, 1)
             out = per_sample.new_zeros(b * n, c).index_add(0, inst, per_sample).view(b, n, c)
         else:
             # bilinear corners per level, as grid_sample computes them (zero padding)
@@ -269,7 +279,7 @@ class DeformableAggregation(nn.Module):
             # one bag per (group, instance), bags in (group, b, n) order; rows of C/G channels
             groups = torch.arange(g, device=dev)
             ind = rows[None] * g + groups[:, None, None, None]  # [G, K, L, 4]
-            psw = satt.transpose(0, 1)[..., None] * bw[None]  # [G, K, L, 4]
+            psw = satt.permute(2, 0, 1)[..., None] * bw[None]  # [G, K, L, 4]
             counts = vis.sum((2, 3)).reshape(-1)  # samples per instance
             starts = counts.cumsum(0) - counts
             bags = (groups[:, None] * (k * nlev * 4) + starts[None] * (nlev * 4)).reshape(-1)
