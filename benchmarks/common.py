@@ -344,8 +344,16 @@ def exported_model(checkpoint: Path, execution: str, workdir: Path, log=print, d
             return path, {"path": str(path), "export_s": None, "reused": True}
     except (OSError, ValueError):
         pass
-    log(f"exporting {execution} ONNX model ({precision}, {deformable} deformable aggregation) to {path} ...")
     t0 = time.perf_counter()
+    if precision != "fp32":  # from the fp32 export (made first if need be): no second trace
+        from export.onnx_export import convert_precision
+
+        base, _ = exported_model(checkpoint, execution, workdir, log, deformable=deformable)
+        log(f"converting {base} to {precision} ({path}) ...")
+        info = convert_precision(base, path, precision)
+        return path, {"path": str(path), "export_s": round(time.perf_counter() - t0, 1),
+                      "exporter": info["exporter"], "reused": False, "converted_from": str(base)}
+    log(f"exporting {execution} ONNX model ({precision}, {deformable} deformable aggregation) to {path} ...")
     info = export_checkpoint(checkpoint, path, execution=execution, deformable=deformable, precision=precision)
     return path, {"path": str(path), "export_s": round(time.perf_counter() - t0, 1),
                   "exporter": info["exporter"], "reused": False}

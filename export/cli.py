@@ -32,23 +32,58 @@ def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
     }
 
 
+def onnx_parity(src, converted, batch: int = 3) -> dict:
+    """The fp32 export ``src`` and its conversion ``converted`` on the same random mixed-K
+    batch under ONNX Runtime; return max abs diffs."""
+    import numpy as np
+
+    from export.onnx_export import numpy_example
+    from export.ort_planner import OrtPlanner
+
+    ref, got = OrtPlanner(src, cache=False), OrtPlanner(converted, cache=False)
+    inputs, _ = numpy_example(ref.cfg, batch)
+    state = ref.initial_state(batch)
+    a, _ = ref.plan(inputs, state)
+    b, _ = got.plan(inputs, state)
+    return {"max_abs_diff": {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max())
+                             for k in a},
+            "expert_rows_fp32": ref.expert_rows, "expert_rows": got.expert_rows}
+
+
 def _run(args) -> int:
-    from export.onnx_export import export_checkpoint
+    from export.onnx_export import convert_precision, export_checkpoint
     from prismad.errors import UserError, write_json
 
     if args.opset is not None and not 17 <= args.opset <= 23:
         raise UserError("--opset must be between 17 and 23")
+    if (args.checkpoint is None) == (args.from_onnx is None):
+        raise UserError("give --checkpoint (export the weights) or --from-onnx (convert an fp32 "
+                        "export to --precision fp16|int8), not both")
+    if args.from_onnx is not None and args.precision == "fp32":
+        raise UserError("--from-onnx converts an fp32 export: give --precision fp16 or int8")
+    if args.calibration_frames < 1:
+        raise UserError("--calibration-frames must be >= 1")
     t0 = time.perf_counter()
-    report = export_checkpoint(args.checkpoint, args.out, execution=args.execution,
-                               opset=args.opset or 20, exporter=args.exporter,
-                               precision=args.precision, calibration_frames=args.calibration_frames)
+    if args.from_onnx is not None:
+        report = convert_precision(args.from_onnx, args.out, args.precision,
+                                   calibration_frames=args.calibration_frames)
+    else:
+        report = export_checkpoint(args.checkpoint, args.out, execution=args.execution,
+                                   opset=args.opset or 20, exporter=args.exporter,
+                                   precision=args.precision, calibration_frames=args.calibration_frames)
     report["export_seconds"] = round(time.perf_counter() - t0, 2)
     print(f"wrote {report['path']} ({report['bytes'] / 1e6:.2f} MB, {report['execution']} experts, "
           f"{report['precision']}, {report['exporter']} exporter, opset {report['opset']}, "
           f"{report['export_seconds']} s)")
     for err in report["fallback_errors"]:
         print(f"  (fell back: {err})", file=sys.stderr)
-    if args.verify:
+    if args.verify and args.from_onnx is not None:
+        check = onnx_parity(args.from_onnx, args.out)
+        report["parity"] = check
+        worst = max(check["max_abs_diff"].values())
+        print(f"{args.precision} vs the fp32 export (ONNX Runtime): max abs diff {worst:.2e}, expert rows "
+              f"{check['expert_rows']} (fp32 {check['expert_rows_fp32']})")
+    elif args.verify:
         check = parity_check(args.checkpoint, args.out)
         report["parity"] = check
         worst = max(check["max_abs_diff"].values())
@@ -66,8 +101,11 @@ def register(sub) -> None:
                     "per-row top_k and expert_mask inputs, and metadata (config, interface version, "
                     "input conventions, weights and graph hashes). Sparse execution runs each "
                     "expert on the rows that activate it only; dense runs all and masks.")
-    p.add_argument("--checkpoint", required=True, metavar="PATH",
-                   help="checkpoint directory or model.safetensors")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="checkpoint directory or model.safetensors (or give --from-onnx)")
+    p.add_argument("--from-onnx", metavar="PATH",
+                   help="convert this fp32 export to --precision fp16|int8 instead of tracing the "
+                   "model again (minutes at paper scale): the same graph as a direct export")
     p.add_argument("--out", required=True, metavar="PATH", help="ONNX file to write")
     p.add_argument("--execution", choices=("sparse", "dense"), default="sparse")
     p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32",

@@ -384,7 +384,6 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     are the same in every variant. ``deformable``: the deformable aggregation traced (``fast``,
     or ``reference`` for comparisons).
     """
-    import onnx
 
     if execution not in ("sparse", "dense"):
         raise ValueError("execution must be 'sparse' or 'dense'")
@@ -409,15 +408,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     if kind == "dynamo" and execution == "sparse" and sorted(gates) != list(GATED_EXPERTS):
         raise RuntimeError(f"the sparse export has If nodes for experts {sorted(gates)}, "
                            f"expected {list(GATED_EXPERTS)}")
-    quant = {}
-    if precision == "fp16":
-        proto, quant = to_fp16(proto, cfg)
-    elif precision == "int8":
-        proto, quant = quantize_int8(proto, cfg, frames=calibration_frames)
-    if precision != "fp32":  # the gates must survive the conversion, names and all
-        names = sorted(n.name for n in proto.graph.node if n.op_type == "If")
-        if names != sorted(g.name for g in gates.values()):
-            raise RuntimeError(f"the {precision} graph lost the experts' If gates ({names})")
+    proto, quant = _to_precision(proto, cfg, precision, calibration_frames)
 
     import torch
 
@@ -438,17 +429,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "deformable": deformable,
         "deformable_form": DEFORMABLE_FORMS[deformable],
     }
-    proto.producer_name = "prismad"
-    proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
-    data, digest = seal(proto, meta)
-    onnx.checker.check_model(proto, full_check=True)
-    zero_row_check(data, cfg, execution)
-
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(out)  # atomic: a reader never sees half a model
+    data, digest = _write(proto, meta, cfg, execution, out)
     return {
         "path": str(out),
         "bytes": len(data),
@@ -465,6 +446,86 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "expert_if_nodes": len(gates),
         "precision": precision,
         "deformable": deformable,
+        **({"quantization": quant} if quant else {}),
+    }
+
+
+def _to_precision(proto, cfg: ModelConfig, precision: str, calibration_frames: int):
+    """``proto`` (fp32, its experts' If gates labelled) at ``precision``: (proto, summary)."""
+    gates = sorted(n.name for n in proto.graph.node if n.op_type == "If")
+    quant = {}
+    if precision == "fp16":
+        proto, quant = to_fp16(proto, cfg)
+    elif precision == "int8":
+        proto, quant = quantize_int8(proto, cfg, frames=calibration_frames)
+    if precision != "fp32":  # the gates must survive the conversion, names and all
+        names = sorted(n.name for n in proto.graph.node if n.op_type == "If")
+        if names != gates:
+            raise RuntimeError(f"the {precision} graph lost the experts' If gates ({names})")
+    return proto, quant
+
+
+def _write(proto, meta: dict, cfg: ModelConfig, execution: str, out) -> tuple[bytes, str]:
+    """Seal ``proto`` with ``meta``, check it (ONNX checker, a zero-row run under ONNX Runtime)
+    and write it to ``out`` atomically; (the file's bytes, graph digest)."""
+    import onnx
+
+    proto.producer_name = "prismad"
+    proto.doc_string = f"PrismAD ({cfg.name}, {execution} experts); see metadata_props prismad.*"
+    data, digest = seal(proto, meta)
+    onnx.checker.check_model(proto, full_check=True)
+    zero_row_check(data, cfg, execution)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(out)  # atomic: a reader never sees half a model
+    return data, digest
+
+
+def convert_precision(src: str | Path, out: str | Path, precision: str,
+                      calibration_frames: int = 8) -> dict:
+    """An fp32 export of this project (``src``, any execution) at ``precision`` without tracing
+    the model again (minutes at paper scale): the conversion of :func:`export_onnx` applied to
+    its graph, its metadata (config, weights hash, interface, deformable form) carried over.
+    The result is the graph a direct ``export_onnx(..., precision=...)`` of the same weights
+    writes. Returns the same summary as :func:`export_onnx`."""
+    import onnx
+
+    from export.ort_planner import verify_model_bytes
+
+    if precision not in ("fp16", "int8"):
+        raise ValueError("convert to fp16 or int8 (the source is the fp32 export)")
+    src = Path(src)
+    if not src.is_file():
+        raise FileNotFoundError(2, "no ONNX model", str(src))
+    data = src.read_bytes()
+    meta, cfg, _ = verify_model_bytes(data, str(src))
+    if meta.get("precision", "fp32") != "fp32":
+        raise ValueError(f"{src}: is a {meta['precision']} export; convert from the fp32 one")
+    proto = onnx.load_model_from_string(data)
+    proto, quant = _to_precision(proto, cfg, precision, calibration_frames)
+    keep = {k: v for k, v in meta.items() if k not in ("graph_sha256", "metadata_sha256")}
+    keep["precision"] = precision
+    execution = keep["execution"]
+    data, digest = _write(proto, keep, cfg, execution, out)
+    return {
+        "path": str(out),
+        "bytes": len(data),
+        "exporter": keep.get("exporter"),
+        "fallback_errors": [],
+        "execution": execution,
+        "opset": next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None),
+        "config": cfg.name,
+        "model_id": keep.get("model_id"),
+        "weights_sha256": keep["weights_sha256"],
+        "graph_sha256": digest,
+        "interface_version": keep.get("interface_version"),
+        "nodes": len(proto.graph.node),
+        "expert_if_nodes": sum(1 for n in proto.graph.node if n.op_type == "If"),
+        "precision": precision,
+        "deformable": keep.get("deformable"),
+        "converted_from": str(src),
         **({"quantization": quant} if quant else {}),
     }
 

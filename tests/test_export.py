@@ -329,6 +329,21 @@ def test_cli_export(xs_checkpoint, tmp_path):
 
     with pytest.raises(UserError, match="opset"):
         args.func(args)
+    # --from-onnx: the fp32 file converted, checked against it under ONNX Runtime
+    half, report16 = tmp_path / "m16.onnx", tmp_path / "r16.json"
+    args = parser.parse_args(["export", "--from-onnx", str(out), "--precision", "fp16", "--out", str(half),
+                              "--json", str(report16)])
+    assert args.func(args) == 0 and half.is_file()
+    r = json.loads(report16.read_text())
+    assert r["precision"] == "fp16" and r["execution"] == "dense" and r["converted_from"] == str(out)
+    assert r["parity"]["max_abs_diff"]["plan_modes"] < 0.5
+    for argv, match in ((["--from-onnx", str(out), "--checkpoint", str(xs_checkpoint), "--precision", "int8"],
+                         "not both"),
+                        (["--from-onnx", str(out)], "fp16 or int8"),
+                        ([], "--checkpoint")):
+        args = parser.parse_args(["export", "--out", str(tmp_path / "x.onnx"), *argv])
+        with pytest.raises(UserError, match=match):
+            args.func(args)
 
 
 def test_sparse_graph_gates_geometry_and_intent(exported):
@@ -448,6 +463,27 @@ def test_precision_variants_keep_the_expert_gates(exported_precisions, ort_spars
     inputs = np_batch(xs_cfg, 4, seed=4, top_k=[3, 3, 3, 3])
     planner.plan(inputs, planner.initial_state(4))
     assert planner.expert_rows == [4, 4, 4]
+
+
+@pytest.mark.parametrize("precision", ["fp16", "int8"])
+def test_converting_the_fp32_export_gives_the_direct_exports_graph(exported, exported_precisions,
+                                                                  precision, tmp_path):
+    """prismad export --from-onnx: the fp32 file converted without tracing the model again is
+    the graph a direct export at that precision writes, with the fp32 file's metadata."""
+    from export.onnx_export import convert_precision
+
+    direct = exported_precisions[precision]
+    out = tmp_path / f"converted_{precision}.onnx"
+    info = convert_precision(exported["sparse"]["path"], out, precision, calibration_frames=2)
+    assert info["graph_sha256"] == direct["graph_sha256"]
+    assert info["expert_if_nodes"] == 2 and info["weights_sha256"] == direct["weights_sha256"]
+    planner = OrtPlanner(out, config="xs", cache=False, threads=1)
+    assert planner.metadata["precision"] == precision
+    assert planner.metadata["deformable_form"] == OrtPlanner(direct["path"], cache=False).metadata["deformable_form"]
+    with pytest.raises(ValueError, match="convert from the fp32 one"):
+        convert_precision(out, tmp_path / "again.onnx", "int8")
+    with pytest.raises(ValueError, match="fp16 or int8"):
+        convert_precision(exported["sparse"]["path"], tmp_path / "same.onnx", "fp32")
 
 
 def test_provider_list_falls_back_to_the_cpu(exported, caplog):
