@@ -6,11 +6,22 @@ import sys
 import time
 
 
-def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
-    """Run PyTorch and ONNX Runtime on the same random mixed-K batch; return max abs diffs."""
+def _compare(ref, got, batch: int):
+    """``ref`` and ``got`` (planners) on the same random mixed-K batch of ``got``'s config:
+    (ref's outputs, got's outputs, max abs diff per output)."""
     import numpy as np
 
     from export.onnx_export import numpy_example
+
+    inputs, _ = numpy_example(got.cfg, batch)
+    state = got.initial_state(batch)
+    a, _ = ref.plan(inputs, state)
+    b, _ = got.plan(inputs, state)
+    return a, b, {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max()) for k in a}
+
+
+def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
+    """Run PyTorch and ONNX Runtime on the same random mixed-K batch; return max abs diffs."""
     from export.ort_planner import OrtPlanner
     from prismad.planner import TorchPlanner
 
@@ -19,11 +30,7 @@ def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
         torch_planner = TorchPlanner.from_checkpoint(checkpoint_or_model, execution=ort_planner.execution)
     else:
         torch_planner = TorchPlanner(checkpoint_or_model, execution=ort_planner.execution)
-    inputs, _ = numpy_example(ort_planner.cfg, batch)
-    state = ort_planner.initial_state(batch)
-    a, _ = torch_planner.plan(inputs, state)
-    b, _ = ort_planner.plan(inputs, state)
-    diffs = {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max()) for k in a}
+    a, b, diffs = _compare(torch_planner, ort_planner, batch)
     return {
         "max_abs_diff": diffs,
         "expert_active_equal": bool((a["expert_active"] == b["expert_active"]).all()),
@@ -35,19 +42,11 @@ def parity_check(checkpoint_or_model, onnx_path, batch: int = 3) -> dict:
 def onnx_parity(src, converted, batch: int = 3) -> dict:
     """The fp32 export ``src`` and its conversion ``converted`` on the same random mixed-K
     batch under ONNX Runtime; return max abs diffs."""
-    import numpy as np
-
-    from export.onnx_export import numpy_example
     from export.ort_planner import OrtPlanner
 
     ref, got = OrtPlanner(src, cache=False), OrtPlanner(converted, cache=False)
-    inputs, _ = numpy_example(ref.cfg, batch)
-    state = ref.initial_state(batch)
-    a, _ = ref.plan(inputs, state)
-    b, _ = got.plan(inputs, state)
-    return {"max_abs_diff": {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max())
-                             for k in a},
-            "expert_rows_fp32": ref.expert_rows, "expert_rows": got.expert_rows}
+    _, _, diffs = _compare(ref, got, batch)
+    return {"max_abs_diff": diffs, "expert_rows_fp32": ref.expert_rows, "expert_rows": got.expert_rows}
 
 
 def _run(args) -> int:

@@ -384,7 +384,6 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
     are the same in every variant. ``deformable``: the deformable aggregation traced (``fast``,
     or ``reference`` for comparisons).
     """
-
     if execution not in ("sparse", "dense"):
         raise ValueError("execution must be 'sparse' or 'dense'")
     if precision not in PRECISIONS:
@@ -430,24 +429,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "deformable_form": DEFORMABLE_FORMS[deformable],
     }
     data, digest = _write(proto, meta, cfg, execution, out)
-    return {
-        "path": str(out),
-        "bytes": len(data),
-        "exporter": kind,
-        "fallback_errors": fallback_errors,
-        "execution": execution,
-        "opset": int(opset),
-        "config": cfg.name,
-        "model_id": meta["model_id"],
-        "weights_sha256": weights_sha256,
-        "graph_sha256": digest,
-        "interface_version": INTERFACE_VERSION,
-        "nodes": len(proto.graph.node),
-        "expert_if_nodes": len(gates),
-        "precision": precision,
-        "deformable": deformable,
-        **({"quantization": quant} if quant else {}),
-    }
+    return _summary(out, data, digest, proto, meta, cfg, quant, fallback_errors, int(opset))
 
 
 def _to_precision(proto, cfg: ModelConfig, precision: str, calibration_frames: int):
@@ -483,6 +465,30 @@ def _write(proto, meta: dict, cfg: ModelConfig, execution: str, out) -> tuple[by
     return data, digest
 
 
+def _summary(out, data: bytes, digest: str, proto, meta: dict, cfg: ModelConfig, quant: dict,
+             fallback_errors: list, opset, **extra) -> dict:
+    """What :func:`export_onnx` and :func:`convert_precision` return about the file written."""
+    return {
+        "path": str(out),
+        "bytes": len(data),
+        "exporter": meta.get("exporter"),
+        "fallback_errors": list(fallback_errors),
+        "execution": meta["execution"],
+        "opset": opset,
+        "config": cfg.name,
+        "model_id": meta.get("model_id"),
+        "weights_sha256": meta["weights_sha256"],
+        "graph_sha256": digest,
+        "interface_version": meta.get("interface_version"),
+        "nodes": len(proto.graph.node),
+        "expert_if_nodes": int(meta.get("expert_gates", 0)),
+        "precision": meta["precision"],
+        "deformable": meta.get("deformable"),
+        **extra,
+        **({"quantization": quant} if quant else {}),
+    }
+
+
 def convert_precision(src: str | Path, out: str | Path, precision: str,
                       calibration_frames: int = 8) -> dict:
     """An fp32 export of this project (``src``, any execution) at ``precision`` without tracing
@@ -507,27 +513,9 @@ def convert_precision(src: str | Path, out: str | Path, precision: str,
     proto, quant = _to_precision(proto, cfg, precision, calibration_frames)
     keep = {k: v for k, v in meta.items() if k not in ("graph_sha256", "metadata_sha256")}
     keep["precision"] = precision
-    execution = keep["execution"]
-    data, digest = _write(proto, keep, cfg, execution, out)
-    return {
-        "path": str(out),
-        "bytes": len(data),
-        "exporter": keep.get("exporter"),
-        "fallback_errors": [],
-        "execution": execution,
-        "opset": next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None),
-        "config": cfg.name,
-        "model_id": keep.get("model_id"),
-        "weights_sha256": keep["weights_sha256"],
-        "graph_sha256": digest,
-        "interface_version": keep.get("interface_version"),
-        "nodes": len(proto.graph.node),
-        "expert_if_nodes": sum(1 for n in proto.graph.node if n.op_type == "If"),
-        "precision": precision,
-        "deformable": keep.get("deformable"),
-        "converted_from": str(src),
-        **({"quantization": quant} if quant else {}),
-    }
+    data, digest = _write(proto, keep, cfg, keep["execution"], out)
+    opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None)
+    return _summary(out, data, digest, proto, keep, cfg, quant, [], opset, converted_from=str(src))
 
 
 # -- precision variants ------------------------------------------------------------------------

@@ -148,7 +148,8 @@ class DeformableAggregation(nn.Module):
     def _grid(self, key_points, ego2img, image_wh, with_front: bool = False):
         """Key points in every camera, normalised to [-1, 1] (``grid_sample``'s convention),
         [B, Ncam, N * P, 2]; points behind (or on) the image plane are put at -2 (outside).
-        ``with_front``: also the mask [B, Ncam, N * P] of the points in front."""
+        ``with_front``: instead the grid as projected and the mask [B, Ncam, N * P] of the
+        points in front (for a caller that drops the others)."""
         b, n, npts, _ = key_points.shape
         ncam = self.num_cams
         w_img, h_img = image_wh
