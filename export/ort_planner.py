@@ -40,12 +40,12 @@ from pathlib import Path
 
 import numpy as np
 
-from prismad.config import EXPERT_NAMES, ModelConfig, get_config
+from prismad.config import EXPERT_NAMES, ModelConfig
 from prismad.devices import available_cpus
 from prismad.interface import (INTERFACE_VERSION, PlannerBase, all_input_specs, all_output_specs,
                                output_specs, state_specs, validate_batch)
 
-from export.onnx_export import EXTRA_OUTPUTS, META_PREFIX, metadata_digest, read_model
+from export.onnx_export import EXTRA_OUTPUTS, verify_model_bytes  # noqa: F401 (re-exported)
 
 log = logging.getLogger("prismad.onnx")
 
@@ -242,62 +242,6 @@ class OrtPlanner(PlannerBase):
     @property
     def output_names(self) -> list[str]:
         return [s.name for s in output_specs(self.cfg)]
-
-
-def verify_model_bytes(data: bytes, where: str = "model", config: ModelConfig | str | None = None,
-                       execution: str | None = None, weights_sha256: str | None = None):
-    """Check an exported file's bytes; return (metadata without prefix, config, graph digest).
-
-    Raises ``ValueError`` with a one-line reason: not a PrismAD export, truncated or edited
-    (graph digest), another interface version, another config / execution / weights.
-    """
-    try:
-        raw, digest = read_model(data)
-    except ValueError as exc:
-        raise ValueError(f"{where}: not a readable ONNX file ({exc}; truncated?)") from None
-    meta = {k[len(META_PREFIX):]: v for k, v in raw.items() if k.startswith(META_PREFIX)}
-    for key in ("config", "interface_version", "graph_sha256", "execution", "weights_sha256"):
-        if key not in meta:
-            raise ValueError(f"{where}: not a PrismAD export (metadata {META_PREFIX}{key} missing)")
-    if meta["graph_sha256"] != digest:
-        raise ValueError(f"{where}: the graph or its weights do not match the hash stored at export "
-                         "(file truncated or edited); re-export it")
-    if meta["interface_version"] != INTERFACE_VERSION:
-        raise ValueError(f"{where}: exported for interface version {meta['interface_version']}, "
-                         f"this code speaks {INTERFACE_VERSION}; re-export it")
-    if "metadata_sha256" not in meta:
-        raise ValueError(f"{where}: exported without {META_PREFIX}metadata_sha256 (an older "
-                         "export, or its metadata was edited); re-export it")
-    if meta["metadata_sha256"] != metadata_digest(raw, digest):
-        raise ValueError(f"{where}: its metadata does not match the hash stored at export "
-                         "(metadata edited); re-export it")
-    try:
-        cfg = ModelConfig.from_json(meta["config"])
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ValueError(f"{where}: its config metadata is invalid ({exc})") from None
-    if config is not None:
-        want = get_config(config) if isinstance(config, (str, Path)) else config
-        if want.to_dict() != cfg.to_dict():
-            a, b = _flat(want.to_dict()), _flat(cfg.to_dict())
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"{where}: exported from config {cfg.name!r}, expected {want.name!r} "
-                             f"(differs in {', '.join(diff[:6])})")
-    if execution is not None and execution != meta["execution"]:
-        raise ValueError(f"{where}: exported with {meta['execution']} execution, expected {execution}")
-    if weights_sha256 is not None and weights_sha256 != meta["weights_sha256"]:
-        raise ValueError(f"{where}: exported from weights {meta['weights_sha256'][:12]}, "
-                         f"expected {weights_sha256[:12]}")
-    return meta, cfg, digest
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[prefix + k] = v
-    return out
 
 
 def _sidecar(path: Path) -> Path:
