@@ -67,3 +67,23 @@ def test_scene_batch_sampler_lanes(ds):
         assert b[0] // 40 != b[1] // 40
     lanes = {tuple(i // 40 for i in b) for b in batches}
     assert len(lanes) == 1
+
+
+def test_visible_pixels_in_the_targets_and_the_sidecar_of_an_older_cache(ds, cfg, tmp_path):
+    """Every box of the targets carries its visible pixels (SceneCamera.box_pixels by instance
+    id); a cache written without them gets the same counts from its sidecar file."""
+    item = ds.numpy_item(5)
+    scene, cam = ds.scene(0)
+    px = cam.box_pixels(5)
+    ids, vis = item["gt_instance_ids"], item["gt_visible_px"]
+    assert [px[int(i)] for i in ids[ids >= 0]] == vis[ids >= 0].tolist()
+    assert (vis[ids < 0] == 0).all() and (vis > 0).any()
+    generate_split("val", 1, tmp_path, cfg.image_height, cfg.image_width, progress=False)
+    with np.load(tmp_path / "targets.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    stored = arrays.pop("gt_visible_px")
+    np.savez(tmp_path / "targets.npz", **arrays)  # as an older cache wrote it
+    old = CachedWorldDataset(tmp_path)
+    assert np.array_equal(old.arrays["gt_visible_px"], stored)
+    assert (tmp_path / "visible_px.npy").is_file()
+    assert np.array_equal(CachedWorldDataset(tmp_path).targets(5)["gt_visible_px"], stored[5])

@@ -8,7 +8,7 @@ import pytest
 from prismad.camera import default_rig
 from prismad.data.groundtruth import command_from_future, frame_ground_truth, to_ego
 from prismad.preprocess import adjust_intrinsics, ego2img_from_calib, preprocess_frame
-from prismad.data.render import Renderer, SceneCamera, StaticWorld
+from prismad.data.render import Renderer, SceneCamera, StaticWorld, scene_boxes
 from prismad.data.roads import Network
 from prismad.data.world import (RECORD_STEPS, SAMPLE_EVERY, load_split_scene, scene_seed,
                                 simulate_scene)
@@ -85,6 +85,39 @@ def _empty_renderer(h, w):
     k, t = default_rig()
     kk = np.stack([adjust_intrinsics(x, (900, 1600), (h, w)) for x in k])
     return static, kk, t, Renderer(static, kk, t, h, w)
+
+
+def test_box_pixels_count_what_render_draws():
+    """Visible pixels per box against the rendered colours: unlit flat colours on an empty world,
+    so each pixel of a box's colour is that box's. A far box half hidden by a near one, a box
+    wholly behind a larger one (0), and a small box under the rig, in no camera's view (0)."""
+    static, k, t, r = _empty_renderer(H, W)
+    boxes = {"xy": np.array([[20.0, 0.0], [10.0, 1.2], [30.0, 0.0], [-0.2, 0.0]]),
+             "lwh": np.array([[2.0, 2.0, 1.5], [2.0, 2.0, 1.5], [1.0, 1.0, 1.0], [0.2, 0.2, 0.2]]),
+             "yaw": np.zeros(4), "color": [(255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0)]}
+    # the blue box at 30 m is inside the red one's shadow; the yellow one sits under the rig
+    img = r.render(np.eye(4), boxes)
+    px = r.box_pixels(np.eye(4), boxes)
+    drawn = [int((img == np.array(c, np.uint8)).all(-1).sum()) for c in boxes["color"]]
+    assert px.tolist() == drawn
+    assert px[0] > 0 and px[1] > 0 and px[2] == 0 and px[3] == 0
+    # without the near box, the far one shows more of itself; with no boxes, nothing
+    alone = {k_: (v[[0]] if isinstance(v, np.ndarray) else v[:1]) for k_, v in boxes.items()}
+    assert r.box_pixels(np.eye(4), alone)[0] > px[0]
+    none = {"xy": np.zeros((0, 2)), "lwh": np.zeros((0, 3)), "yaw": np.zeros(0), "color": []}
+    assert r.box_pixels(np.eye(4), none).shape == (0,)
+
+
+def test_scene_box_pixels_follow_the_ground_truth_ids(scene):
+    """SceneCamera.box_pixels is keyed by the actor's index, the ground truth's instance id."""
+    cam = SceneCamera(scene, H, W)
+    f = 10
+    px = cam.box_pixels(f)
+    gt = frame_ground_truth(scene, f)
+    assert set(int(i) for i in gt["instance_ids"]) <= set(px)
+    counts = cam.renderer.box_pixels(scene.ego2world(f), scene_boxes(scene, f))
+    assert sorted(px.values()) == sorted(counts.tolist())
+    assert any(v > 0 for v in px.values()) and any(v == 0 for v in px.values())
 
 
 def test_box_behind_camera_not_drawn():

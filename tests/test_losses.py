@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from prismad.train.anchors import kmeans, motion_anchors, plan_anchors
@@ -110,3 +111,22 @@ def test_kmeans_finds_two_clusters_and_anchor_frames():
     ego = np.stack([np.arange(1, 7) * 1.0, np.zeros(6)], -1)[None].repeat(6, 0)
     pa = plan_anchors(ego, np.ones((6, 6), bool), np.full(6, 2), 3, 6, 6, fallback=np.zeros((3, 6, 6, 2)))
     assert pa.shape == (3, 6, 6, 2) and np.allclose(pa[2, :, -1, 0].numpy(), 6.0, atol=1e-2)
+
+
+def test_detection_targets_leave_out_unobserved_and_out_of_range_boxes():
+    from prismad.train.losses import labels_in_range
+    from prismad.train.trainer import detection_targets
+
+    boxes = torch.zeros(1, 4, 11)
+    boxes[0, :, 0] = torch.tensor([5.0, 10.0, 50.0, 20.0])  # the third is beyond +-40 m
+    labels = torch.tensor([[0, 8, 0, -1]])
+    vis = torch.tensor([[120, 0, 40, 0]], dtype=torch.int32)
+    assert labels_in_range(boxes, labels, 40.0).tolist() == [[0, 8, -1, -1]]
+    assert labels_in_range(boxes, labels, 40.0, vis).tolist() == [[0, -1, -1, -1]]
+    batch = {"gt_boxes": boxes, "gt_labels": labels, "gt_visible_px": vis}
+    assert detection_targets(batch, 40.0).tolist() == [[0, -1, -1, -1]]
+    assert detection_targets(batch, 40.0, "all").tolist() == [[0, 8, -1, -1]]
+    # a batch that does not say (nuScenes: its converter keeps observed boxes only)
+    assert detection_targets({"gt_boxes": boxes, "gt_labels": labels}, 40.0).tolist() == [[0, 8, -1, -1]]
+    with pytest.raises(ValueError, match="detection targets"):
+        detection_targets(batch, 40.0, "seen")

@@ -422,3 +422,52 @@ def test_steering_from_yaw_rate_is_the_bicycle_model_above_one_metre_per_second(
     assert math.isclose(steering_from_yaw_rate(0.1, -2.0), math.atan(-0.1294), rel_tol=1e-12)
     assert steering_from_yaw_rate(0.5, 0.99) == 0.0 and steering_from_yaw_rate(0.5, 0.0) == 0.0
     assert steering_from_yaw_rate(0.5, 1.0) == math.atan(2.588 * 0.5)
+
+
+def test_query_class_decoding_and_the_observed_boxes_metric():
+    """perception_quality on hand-made outputs: the second query's best class is car (0.6) but
+    it sits on the truck, so only its truck score (0.5) can find the truck; the car at 30 m is
+    unobserved, so it counts against car AP in ``detection`` and not in ``detection_observed``."""
+    import torch
+
+    from prismad.config import DET_CLASSES, MAP_CLASSES
+    from prismad.eval.evaluate import _instances, perception_quality
+
+    car, truck = DET_CLASSES.index("car"), DET_CLASSES.index("truck")
+    k = len(DET_CLASSES)
+
+    def logit(p):
+        return float(np.log(p / (1 - p)))
+
+    logits = torch.full((1, 2, k), logit(0.01))
+    logits[0, 0, car] = logit(0.9)
+    logits[0, 1, car], logits[0, 1, truck] = logit(0.6), logit(0.5)
+    anchor = torch.zeros(1, 2, 11)
+    anchor[0, :, 0] = torch.tensor([10.2, 20.1])
+    map_logits = torch.full((1, 1, len(MAP_CLASSES)), logit(0.01))
+    aux = {"det": {"anchor": anchor, "logits": logits},
+           "map": {"anchor": torch.zeros(1, 1, 40), "logits": map_logits}}
+    inst = _instances(aux, 1)
+    assert len(inst) == 1 and len(inst[0]["det_label"]) == 2 * k  # one prediction per class
+
+    gt_boxes = np.zeros((4, 11), np.float32)
+    gt_boxes[:3, 0] = [10.0, 20.0, 30.0]
+    targets = {"gt_boxes": gt_boxes, "gt_labels": np.array([car, truck, car, -1]),
+               "gt_visible_px": np.array([300, 80, 0, 0], np.int32),
+               "gt_map_polylines": np.zeros((1, 20, 2), np.float32), "gt_map_labels": np.array([-1])}
+
+    class OneFrame:
+        def targets(self, idx):
+            return targets
+
+    q = perception_quality(inst, OneFrame(), [0], 40.0)
+    det, obs = q["detection"]["per_class"], q["detection_observed"]["per_class"]
+    # car: TP (0.9) then FP (the truck's 0.6): recall 1/2 of two GT, 1/1 of the one observed
+    assert det["car"]["ap_by_threshold"] == [0.5, 0.5, 0.5, 0.5] and det["car"]["num_gt"] == 2
+    assert obs["car"]["ap_by_threshold"] == [1.0, 1.0, 1.0, 1.0] and obs["car"]["num_gt"] == 1
+    # truck: found by the second query's truck score; best-class decoding would give 0
+    assert det["truck"]["ap"] == 1.0 and obs["truck"]["ap"] == 1.0
+    assert q["detection"]["map"] == pytest.approx(0.75) and q["detection_observed"]["map"] == 1.0
+    # without the pixel counts (nuScenes targets), only the metric over every box
+    del targets["gt_visible_px"]
+    assert "detection_observed" not in perception_quality(inst, OneFrame(), [0], 40.0)

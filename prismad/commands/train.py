@@ -165,7 +165,8 @@ def _run(args) -> int:
                          max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
                          freeze_perception=args.freeze_perception,
                          perception_aux=not args.no_perception_aux,
-                         collision_weight=args.collision_weight)
+                         collision_weight=args.collision_weight,
+                         detection_targets=args.detection_targets)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
         if init is not None and not (init / "model.safetensors").is_file() and not init.is_file():
@@ -223,6 +224,9 @@ def register(sub) -> None:
                    help="> 0: every plan also learns to keep clear of the GT agents' boxes (a hinge "
                    "on the ego-agent box clearance, VAD's ego-agent constraint) at weight W; "
                    "default 0: imitation only")
+    p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
+                   help="the boxes detection learns: 'observed' (default: seen in at least one "
+                   "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")
     p.add_argument("--num-scenes", type=int, help="training scenes (default: the whole split)")
     p.add_argument("--val-scenes", type=int, default=0, help="validate on this many val scenes per epoch")
     p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")

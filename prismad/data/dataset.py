@@ -66,6 +66,7 @@ def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.
         "gt_boxes": np.zeros((nmax, BOX_DIM), np.float32),
         "gt_labels": np.full(nmax, -1, np.int64),
         "gt_instance_ids": np.full(nmax, -1, np.int64),
+        "gt_visible_px": np.zeros(nmax, np.int32),
         "gt_agent_future": np.zeros((nmax, 12, 2), np.float32),
         "gt_agent_future_yaw": np.zeros((nmax, 12), np.float32),
         "gt_agent_future_mask": np.zeros((nmax, 12), bool),
@@ -76,6 +77,10 @@ def frame_targets(gt: dict, nmax: int = NMAX, mmax: int = MMAX) -> dict[str, np.
         t["gt_boxes"][:k] = encode_boxes(gt["boxes"][order])
         t["gt_labels"][:k] = gt["labels"][order]
         t["gt_instance_ids"][:k] = gt["instance_ids"][order]
+        # pixels of the box seen in the six views (docs/ARCHITECTURE.md, "Observed boxes");
+        # without a count (a caller that did not render) every box counts as observed
+        vis = gt.get("visible_px")
+        t["gt_visible_px"][:k] = 1 if vis is None else np.asarray(vis)[order]
         t["gt_agent_future"][:k] = gt["agent_future"][order]
         t["gt_agent_future_yaw"][:k] = gt["agent_future_yaw"][order]
         t["gt_agent_future_mask"][:k] = gt["agent_future_mask"][order]
@@ -193,6 +198,8 @@ class WorldDataset(_SequenceDataset):
         s, f = self.locate(idx)
         scene, cam = self.scene(s)
         gt = frame_ground_truth(scene, f)
+        px = cam.box_pixels(f)
+        gt["visible_px"] = np.array([px.get(int(i), 0) for i in gt["instance_ids"]], np.int32)
         prev = scene.timestamp(f - 1) if f > 0 else None
         out = frame_inputs(gt, cam.render(f), cam.ego2img, s, f, prev)
         out.update(frame_targets(gt))
@@ -273,6 +280,11 @@ class CachedWorldDataset(_SequenceDataset):
         self.images = np.load(d / "images.npy", mmap_mode="r")
         with np.load(d / "targets.npz") as z:
             self.arrays = {k: z[k] for k in z.files}
+        if "gt_visible_px" not in self.arrays and "nuscenes_version" not in self.meta:
+            # a synthetic cache rendered before boxes carried their visible pixels: count them
+            # once (the renderer's id pass, no image is drawn again) into a file beside it
+            self.arrays["gt_visible_px"] = _visibility_sidecar(self)
+
 
     def targets(self, idx: int) -> dict:
         self.locate(idx)
@@ -289,6 +301,34 @@ class CachedWorldDataset(_SequenceDataset):
 
     def __getitem__(self, idx: int) -> dict:
         return _to_torch(self.numpy_item(idx))
+
+
+def _visibility_sidecar(ds: "CachedWorldDataset") -> np.ndarray:
+    """``gt_visible_px`` [frames, NMAX] of a synthetic cache without it, from
+    ``visible_px.npy`` beside the cache, counted and written there on first use."""
+    path = ds.cache_dir / "visible_px.npy"
+    n = len(ds.arrays["gt_instance_ids"])
+    if path.is_file():
+        vis = np.load(path)
+        if vis.shape == ds.arrays["gt_instance_ids"].shape:
+            return vis
+    ids = ds.arrays["gt_instance_ids"]
+    vis = np.zeros(ids.shape, np.int32)
+    world = WorldDataset(ds.meta["split"], ds.num_scenes, ds.height, ds.width, keep_scenes=1,
+                         scene_offset=int(ds.meta.get("scene_offset", 0)))
+    from tqdm import tqdm
+
+    for s in tqdm(range(ds.num_scenes), desc=f"data visibility {ds.meta['split']}", unit="scene"):
+        _, cam = world.scene(s)
+        for f in range(ds.frames_per_scene):
+            i = ds.index(s, f)
+            px = cam.box_pixels(f)
+            vis[i] = [px.get(int(g), 0) if g >= 0 else 0 for g in ids[i]]
+    assert len(vis) == n
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, vis)
+    tmp.replace(path)
+    return vis
 
 
 # ------------------------------------------------------------------------------------

@@ -335,12 +335,14 @@ class Renderer:
         p = polys_xy @ world2ego[:2, :2].T + world2ego[:2, 3]
         return np.concatenate([p, np.zeros(p.shape[:-1] + (1,))], -1)
 
-    def _draw_boxes(self, img, corners_c: np.ndarray, shade, base_cols, k) -> None:
-        """Front faces of every box, far to near (painter's algorithm), clipped and shaded."""
-        vis_box = (corners_c[..., 2] > NEAR).any(1)
-        if not vis_box.any():
-            return
-        corners_c, shade, base_cols = corners_c[vis_box], shade[vis_box], base_cols[vis_box]
+    def _box_faces(self, corners_c: np.ndarray, k):
+        """The drawable front faces of boxes in camera coordinates, far to near: the indices
+        into ``corners_c`` of the boxes in painting order, their projected faces (B, 6, M, 2)
+        and which faces to fill (B, 6)."""
+        vis_box = np.flatnonzero((corners_c[..., 2] > NEAR).any(1))
+        if not len(vis_box):
+            return vis_box, None, None
+        corners_c = corners_c[vis_box]
         centre = corners_c.mean(1)
         faces = corners_c[:, _FACES]  # (B, 6, 4, 3)
         nb = len(faces)
@@ -352,11 +354,50 @@ class Renderer:
         uv, ok = self._project_batch(faces.reshape(nb * 6, 4, 3), k)
         ok = ok.reshape(nb, 6) & facing
         uv = uv.reshape(nb, 6, uv.shape[1], 2)
-        cols = np.clip(base_cols[:, None, :] * shade[:, :, None], 0, 255).astype(np.int64).tolist()
         order = np.argsort(-np.einsum("bi,bi->b", centre, centre))  # far to near
-        for b in order:
-            for f in np.flatnonzero(ok[b]):
-                cv2.fillPoly(img, [uv[b, f]], cols[b][f], lineType=cv2.LINE_8, shift=SHIFT)
+        return vis_box[order], uv[order], ok[order]
+
+    def _draw_boxes(self, img, corners_c: np.ndarray, shade, base_cols, k) -> None:
+        """Front faces of every box, far to near (painter's algorithm), clipped and shaded."""
+        idx, uv, ok = self._box_faces(corners_c, k)
+        if not len(idx):
+            return
+        cols = np.clip(base_cols[idx, None, :] * shade[idx, :, None], 0, 255).astype(np.int64).tolist()
+        for j in range(len(idx)):
+            for f in np.flatnonzero(ok[j]):
+                cv2.fillPoly(img, [uv[j, f]], cols[j][f], lineType=cv2.LINE_8, shift=SHIFT)
+
+    def box_pixels(self, ego2world: np.ndarray, boxes: dict) -> np.ndarray:
+        """Pixels of each of ``boxes`` (as :meth:`render` takes them) left visible in the six
+        views, summed over the cameras: the same boxes, clipping, culling and painting order
+        as :meth:`render`, drawn as box ids, with the scene's static boxes (buildings, signal
+        poles) as occluders. The synthetic world's analogue of the lidar points of a nuScenes
+        box: a box with none is not observed (docs/ARCHITECTURE.md, "Observed boxes")."""
+        st = self.static
+        world2ego = np.linalg.inv(ego2world)
+        nd = len(np.asarray(boxes["xy"]).reshape(-1, 2))
+        xy = np.concatenate([np.asarray(boxes["xy"], float).reshape(-1, 2), st.box_xy])
+        lwh = np.concatenate([np.asarray(boxes["lwh"], float).reshape(-1, 3), st.box_lwh])
+        yaw = np.concatenate([np.asarray(boxes["yaw"], float).reshape(-1), st.box_yaw])
+        z0 = np.concatenate([np.asarray(boxes.get("z0", np.zeros(nd)), float).reshape(-1), st.box_z0])
+        counts = np.zeros(nd, np.int64)
+        if nd == 0:
+            return counts
+        keep = np.flatnonzero(np.linalg.norm(xy - ego2world[:2, 3], axis=1) - 0.5 * lwh[:, :2].max(1) < BOX_RANGE)
+        corners_w = _box_corners(xy[keep], lwh[keep], yaw[keep], z0[keep])
+        corners_e = (corners_w.reshape(-1, 3) @ world2ego[:3, :3].T + world2ego[:3, 3]).reshape(-1, 8, 3)
+        ids = np.empty((self.h, self.w), np.int32)
+        for ci in range(len(self.k)):
+            r, t = self.ego2cam[ci, :3, :3], self.ego2cam[ci, :3, 3]
+            idx, uv, ok = self._box_faces(corners_e @ r.T + t, self.k[ci])
+            if not len(idx):
+                continue
+            ids.fill(0)
+            for j in range(len(idx)):
+                for f in np.flatnonzero(ok[j]):
+                    cv2.fillPoly(ids, [uv[j, f]], int(keep[idx[j]]) + 1, lineType=cv2.LINE_8, shift=SHIFT)
+            counts += np.bincount(ids.ravel(), minlength=len(xy) + 1)[1:nd + 1]
+        return counts
 
 
 def clip_near_batch(polys: np.ndarray, near: float = NEAR) -> np.ndarray:
@@ -430,6 +471,14 @@ class SceneCamera:
             static = StaticWorld(scene.net, scene.appearance, rng)
             scene._static_world = static
         self.renderer = Renderer(static, self.k, self.cam2ego, height, width)
+
+    def box_pixels(self, sample: int) -> dict[int, int]:
+        """Visible pixels of every actor box at ``sample`` (:meth:`Renderer.box_pixels`), by
+        the actor's index in ``scene.agents``."""
+        tr = self.scene.tracks[sample]
+        sel = [i for i, a in enumerate(self.scene.agents) if tr[i, 4] > 0 and not a.is_ego]
+        counts = self.renderer.box_pixels(self.scene.ego2world(sample), scene_boxes(self.scene, sample))
+        return dict(zip(sel, counts.tolist()))
 
     def render(self, sample: int) -> np.ndarray:
         return self.renderer.render(self.scene.ego2world(sample), scene_boxes(self.scene, sample),

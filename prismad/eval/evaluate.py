@@ -58,38 +58,61 @@ def collect(model, dataset, top_k: int = 3, experts: list[str] | None = None, la
 
 
 def _instances(aux: dict, b: int) -> list[dict]:
-    """Every detection / map instance of a batch: BEV centres, polylines, labels, scores."""
+    """Every detection / map prediction of a batch: BEV centres, polylines, labels, scores.
+
+    Decoded as SparseDrive's and MapTR's decoders do: each instance gives one prediction per
+    class, scored by that class's sigmoid (so a query whose best class is "car" still offers
+    its "truck" score), rather than its best class alone."""
     det, map_ = aux["det"], aux["map"]
-    d_xy, d_lab, d_conf = det["anchor"][..., :2], det["logits"].argmax(-1), det["conf"]
-    m_pts = map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2)
-    m_lab, m_conf = map_["logits"].argmax(-1), map_["conf"]
-    d_xy, d_lab, d_conf, m_pts, m_lab, m_conf = (t.cpu() for t in (d_xy, d_lab, d_conf, m_pts, m_lab, m_conf))
-    return [{"det_xy": d_xy[i].numpy(), "det_label": d_lab[i].numpy(), "det_score": d_conf[i].numpy(),
-             "map_pts": m_pts[i].numpy(), "map_label": m_lab[i].numpy(), "map_score": m_conf[i].numpy()}
+
+    def per_class(xy, logits):
+        q, k = logits.shape[1:]
+        scores = logits.sigmoid().reshape(b, q * k)
+        labels = torch.arange(k).repeat(q)
+        return xy.repeat_interleave(k, dim=1), labels, scores
+
+    d_xy, d_lab, d_conf = per_class(det["anchor"][..., :2].cpu(), det["logits"].float().cpu())
+    m_pts, m_lab, m_conf = per_class(map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2).cpu(),
+                                     map_["logits"].float().cpu())
+    return [{"det_xy": d_xy[i].numpy(), "det_label": d_lab.numpy(), "det_score": d_conf[i].numpy(),
+             "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy()}
             for i in range(b)]
 
 
 def perception_quality(instances: list[dict], dataset, indices, det_range: float) -> dict:
     """Detection mAP (centre distance) and map mAP (Chamfer) over the frames ``indices``; boxes
-    (GT and predicted) count within ``det_range`` metres in x and y of the ego."""
+    (GT and predicted) count within ``det_range`` metres in x and y of the ego.
+
+    ``detection`` counts every GT box in range; where the targets say which boxes were seen
+    (``gt_visible_px``, the synthetic world), ``detection_observed`` counts only those, as the
+    nuScenes benchmark keeps only boxes with a lidar or radar point (docs/ARCHITECTURE.md,
+    "Observed boxes"). The predictions are the same in both."""
     from prismad.config import DET_CLASSES, MAP_CLASSES
     from prismad.eval.perception_metrics import detection_map, map_map
 
-    det_frames, map_frames = [], []
+    det_frames, obs_frames, map_frames = [], [], []
     for inst, idx in zip(instances, indices):
         t = dataset.targets(int(idx))
         valid = np.asarray(t["gt_labels"]) >= 0
         gt_xy, gt_lab = np.asarray(t["gt_boxes"])[valid, :2], np.asarray(t["gt_labels"])[valid]
         g_in = (np.abs(gt_xy) <= det_range).all(-1)
         p_in = (np.abs(inst["det_xy"]) <= det_range).all(-1)
-        det_frames.append({"pred": inst["det_xy"][p_in], "pred_label": inst["det_label"][p_in],
-                           "pred_score": inst["det_score"][p_in], "gt": gt_xy[g_in], "gt_label": gt_lab[g_in]})
+        pred = {"pred": inst["det_xy"][p_in], "pred_label": inst["det_label"][p_in],
+                "pred_score": inst["det_score"][p_in]}
+        det_frames.append({**pred, "gt": gt_xy[g_in], "gt_label": gt_lab[g_in]})
+        if "gt_visible_px" in t:
+            seen = g_in & (np.asarray(t["gt_visible_px"])[valid] > 0)
+            obs_frames.append({**pred, "gt": gt_xy[seen], "gt_label": gt_lab[seen]})
         mvalid = np.asarray(t["gt_map_labels"]) >= 0
         map_frames.append({"pred": inst["map_pts"], "pred_label": inst["map_label"], "pred_score": inst["map_score"],
                            "gt": np.asarray(t["gt_map_polylines"])[mvalid],
                            "gt_label": np.asarray(t["gt_map_labels"])[mvalid]})
-    return {"detection": {**detection_map(det_frames, len(DET_CLASSES), DET_CLASSES), "range_m": det_range},
-            "map": map_map(map_frames, len(MAP_CLASSES), MAP_CLASSES)}
+    out = {"detection": {**detection_map(det_frames, len(DET_CLASSES), DET_CLASSES), "range_m": det_range}}
+    if obs_frames and len(obs_frames) == len(det_frames):
+        out["detection_observed"] = {**detection_map(obs_frames, len(DET_CLASSES), DET_CLASSES),
+                                     "range_m": det_range, "gt": "boxes with at least one visible pixel"}
+    out["map"] = map_map(map_frames, len(MAP_CLASSES), MAP_CLASSES)
+    return out
 
 
 def ground_truth(dataset, indices) -> dict:

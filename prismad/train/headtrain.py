@@ -61,7 +61,8 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
     n = len(dataset)
     for slots, batch, st, _, aux in run_sequences(model, dataset, lanes=lanes, progress=progress,
                                                   desc="perception cache"):
-        labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
+        labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy,
+                                 batch.get("gt_visible_px"))
         _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], labels)
         rec = {**Perception.of(aux, sanitize_state(st, st["valid"])).tensors(), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])

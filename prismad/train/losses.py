@@ -75,11 +75,16 @@ def _oriented_gt(pred, gt):
     return torch.where((rev < fwd)[:, None, None], gt.flip(-2), gt)
 
 
-def labels_in_range(gt_boxes, gt_labels, range_xy: float):
+def labels_in_range(gt_boxes, gt_labels, range_xy: float, visible_px=None):
     """GT labels with boxes outside the detection range (|x| or |y| > range_xy) set to -1:
-    they are not the head's to find, nor evaluated (docs/ARCHITECTURE.md)."""
-    inside = (gt_boxes[..., :2].abs() <= range_xy).all(-1)
-    return torch.where(inside, gt_labels, torch.full_like(gt_labels, -1))
+    they are not the head's to find, nor evaluated (docs/ARCHITECTURE.md). With
+    ``visible_px`` (the pixels of each box seen in the six views), unobserved boxes (none) are
+    set to -1 as well, as nuScenes trains and evaluates only boxes with a lidar or radar point
+    (docs/ARCHITECTURE.md, "Observed boxes")."""
+    keep = (gt_boxes[..., :2].abs() <= range_xy).all(-1)
+    if visible_px is not None:
+        keep = keep & (visible_px > 0)
+    return torch.where(keep, gt_labels, torch.full_like(gt_labels, -1))
 
 
 def detection_loss(layers, gt_boxes, gt_labels) -> tuple[dict, torch.Tensor]:

@@ -72,6 +72,20 @@ class StageConfig:
     # > 0: every planner's plan also learns the ego-agent clearance hinge (plan_col,
     # losses.plan_collision_loss) at this weight; 0 (default): imitation only, as the paper trains
     collision_weight: float = 0.0
+    # "observed": the detection head (and the matching that gives the motion targets) learns
+    # only the boxes seen in the images (docs/ARCHITECTURE.md, "Observed boxes"); "all": every
+    # box in range, seen or not (the shipped perception until 2026-12-21)
+    detection_targets: str = "observed"
+
+
+def detection_targets(batch: dict, range_xy: float, which: str = "observed"):
+    """The GT labels the detection head learns: in range, and observed unless ``which`` is
+    "all" (a batch without ``gt_visible_px``, as from nuScenes, whose converter keeps only
+    observed boxes, counts as all observed)."""
+    if which not in ("observed", "all"):
+        raise ValueError(f"detection targets: 'observed' or 'all', got {which!r}")
+    vis = batch.get("gt_visible_px") if which == "observed" else None
+    return labels_in_range(batch["gt_boxes"], batch["gt_labels"], range_xy, vis)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -103,13 +117,15 @@ def local_device(device=None) -> torch.device:
 
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
                  inputs: dict | None = None, denoise: bool = False, generator=None,
-                 dense_detached: bool = False, collision_weight: float = 0.0) -> dict:
+                 dense_detached: bool = False, collision_weight: float = 0.0,
+                 targets: str = "observed") -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
-    features with ``dense_detached`` (the head learns, the backbone gets none of its gradient)."""
+    features with ``dense_detached`` (the head learns, the backbone gets none of its gradient).
+    ``targets``: the boxes detection learns (:func:`detection_targets`)."""
     terms = {}
-    det_labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy)
+    det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
     if stage in (1, 2):
         det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels)
         terms.update(det_terms)
@@ -340,7 +356,8 @@ class Trainer:
             terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
                                  dense_detached=self.step < self.dense_warmup_until,
-                                 collision_weight=self.sc.collision_weight)
+                                 collision_weight=self.sc.collision_weight,
+                                 targets=self.sc.detection_targets)
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
