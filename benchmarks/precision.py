@@ -48,6 +48,8 @@ def _run_split(planner, dataset, lanes: int = LANES, top_k: int = 3, log=print) 
             state[k][lane] = v
         plans.append(out["plan"])
         index.extend(s.index for s in slots)
+        # the served outputs carry each instance's best class and score only, so mAP here is
+        # of best-class decoding (prismad eval decodes one prediction per query and class)
         for i in range(b):
             inst.append({"det_xy": out["agent_boxes"][i, :, :2], "det_label": out["agent_labels"][i],
                          "det_score": out["agent_scores"][i], "map_pts": out["map_polylines"][i],

@@ -37,7 +37,7 @@ TARGET_KEYS = (
     "command", "ego_status", "gt_ego_status", "gt_ego_future", "gt_ego_future_mask",
     "gt_agent_future", "gt_agent_future_mask", "gt_boxes", "gt_labels",
 )
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: det_assign matches observed boxes only (docs/ARCHITECTURE.md, "Observed boxes")
 DEFAULT_CACHE_ROOT = Path("cache") / "perception"  # for datasets without a cache directory
 
 
