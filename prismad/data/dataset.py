@@ -198,8 +198,7 @@ class WorldDataset(_SequenceDataset):
         s, f = self.locate(idx)
         scene, cam = self.scene(s)
         gt = frame_ground_truth(scene, f)
-        px = cam.box_pixels(f)
-        gt["visible_px"] = np.array([px.get(int(i), 0) for i in gt["instance_ids"]], np.int32)
+        gt["visible_px"] = visible_px(cam, f, gt["instance_ids"])
         prev = scene.timestamp(f - 1) if f > 0 else None
         out = frame_inputs(gt, cam.render(f), cam.ego2img, s, f, prev)
         out.update(frame_targets(gt))
@@ -285,7 +284,6 @@ class CachedWorldDataset(_SequenceDataset):
             # once (the renderer's id pass, no image is drawn again) into a file beside it
             self.arrays["gt_visible_px"] = _visibility_sidecar(self)
 
-
     def targets(self, idx: int) -> dict:
         self.locate(idx)
         return {k: v[idx] for k, v in self.arrays.items()}
@@ -303,16 +301,22 @@ class CachedWorldDataset(_SequenceDataset):
         return _to_torch(self.numpy_item(idx))
 
 
+def visible_px(cam, sample: int, instance_ids: np.ndarray) -> np.ndarray:
+    """The visible pixels (:meth:`SceneCamera.box_pixels`) of the boxes ``instance_ids`` at
+    ``sample``, 0 for padding (-1)."""
+    px = cam.box_pixels(sample)
+    return np.array([px.get(int(i), 0) for i in instance_ids], np.int32)
+
+
 def _visibility_sidecar(ds: "CachedWorldDataset") -> np.ndarray:
     """``gt_visible_px`` [frames, NMAX] of a synthetic cache without it, from
     ``visible_px.npy`` beside the cache, counted and written there on first use."""
     path = ds.cache_dir / "visible_px.npy"
-    n = len(ds.arrays["gt_instance_ids"])
+    ids = ds.arrays["gt_instance_ids"]
     if path.is_file():
         vis = np.load(path)
-        if vis.shape == ds.arrays["gt_instance_ids"].shape:
+        if vis.shape == ids.shape:
             return vis
-    ids = ds.arrays["gt_instance_ids"]
     vis = np.zeros(ids.shape, np.int32)
     world = WorldDataset(ds.meta["split"], ds.num_scenes, ds.height, ds.width, keep_scenes=1,
                          scene_offset=int(ds.meta.get("scene_offset", 0)))
@@ -322,9 +326,7 @@ def _visibility_sidecar(ds: "CachedWorldDataset") -> np.ndarray:
         _, cam = world.scene(s)
         for f in range(ds.frames_per_scene):
             i = ds.index(s, f)
-            px = cam.box_pixels(f)
-            vis[i] = [px.get(int(g), 0) if g >= 0 else 0 for g in ids[i]]
-    assert len(vis) == n
+            vis[i] = visible_px(cam, f, ids[i])
     tmp = path.with_suffix(".tmp.npy")
     np.save(tmp, vis)
     tmp.replace(path)

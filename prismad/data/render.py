@@ -281,28 +281,20 @@ class Renderer:
         quads_e = self._to_ego(np.concatenate(quads), world2ego) if quads else np.zeros((0, 4, 3))
         layer_of = np.concatenate(layer_of) if layer_of else np.zeros(0, int)
         # boxes: dynamic + static, near the ego
-        xy = np.concatenate([np.asarray(boxes["xy"], float).reshape(-1, 2), st.box_xy])
-        lwh = np.concatenate([np.asarray(boxes["lwh"], float).reshape(-1, 3), st.box_lwh])
-        yaw = np.concatenate([np.asarray(boxes["yaw"], float).reshape(-1), st.box_yaw])
-        z0 = np.concatenate([np.asarray(boxes.get("z0", np.zeros(len(boxes["xy"]))), float).reshape(-1),
-                             st.box_z0])
         colors = list(boxes["color"]) + list(st.box_color)
         nd = len(boxes["xy"])
         if signal_state is not None:
             for idx, arm, turn in st.signal_heads:
                 colors[nd + idx] = (40, 230, 70) if signal_state(arm, turn) else (235, 40, 30)
-        keep = np.linalg.norm(xy - ego_xy, axis=1) - 0.5 * lwh[:, :2].max(1) < BOX_RANGE
-        corners_w = _box_corners(xy[keep], lwh[keep], yaw[keep], z0[keep])
-        colors = [colors[i] for i in np.flatnonzero(keep)]
+        keep, yaw, corners_e = self._near_boxes(ego2world, boxes)
+        colors = [colors[i] for i in keep]
         # face shading from the world-frame normals and the sun
-        c, s = np.cos(yaw[keep])[:, None], np.sin(yaw[keep])[:, None]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         nx = _FACE_NORMALS[None, :, 0] * c - _FACE_NORMALS[None, :, 1] * s
         ny = _FACE_NORMALS[None, :, 0] * s + _FACE_NORMALS[None, :, 1] * c
         nz = np.broadcast_to(_FACE_NORMALS[None, :, 2], nx.shape)
         lam = np.clip(nx * self.sun[0] + ny * self.sun[1] + nz * self.sun[2], 0, 1)
         shade = self.ambient + (1.0 - self.ambient) * lam  # (B, 6)
-        corners_e = corners_w.reshape(-1, 3) @ world2ego[:3, :3].T + world2ego[:3, 3]
-        corners_e = corners_e.reshape(-1, 8, 3)
         base_cols = np.array([self.light(cc) for cc in colors], float).reshape(-1, 3)
 
         rng = np.random.default_rng(frame_seed)
@@ -367,25 +359,33 @@ class Renderer:
             for f in np.flatnonzero(ok[j]):
                 cv2.fillPoly(img, [uv[j, f]], cols[j][f], lineType=cv2.LINE_8, shift=SHIFT)
 
+    def _near_boxes(self, ego2world: np.ndarray, boxes: dict):
+        """``boxes`` (as :meth:`render` takes them) and the scene's static boxes within
+        ``BOX_RANGE`` of the ego: their indices into the two lists concatenated, their world
+        yaw and their corners in the ego frame (B, 8, 3)."""
+        st = self.static
+        nd = len(boxes["xy"])
+        xy = np.concatenate([np.asarray(boxes["xy"], float).reshape(-1, 2), st.box_xy])
+        lwh = np.concatenate([np.asarray(boxes["lwh"], float).reshape(-1, 3), st.box_lwh])
+        yaw = np.concatenate([np.asarray(boxes["yaw"], float).reshape(-1), st.box_yaw])
+        z0 = np.concatenate([np.asarray(boxes.get("z0", np.zeros(nd)), float).reshape(-1), st.box_z0])
+        keep = np.flatnonzero(np.linalg.norm(xy - ego2world[:2, 3], axis=1) - 0.5 * lwh[:, :2].max(1) < BOX_RANGE)
+        world2ego = np.linalg.inv(ego2world)
+        corners_w = _box_corners(xy[keep], lwh[keep], yaw[keep], z0[keep])
+        corners_e = (corners_w.reshape(-1, 3) @ world2ego[:3, :3].T + world2ego[:3, 3]).reshape(-1, 8, 3)
+        return keep, yaw[keep], corners_e
+
     def box_pixels(self, ego2world: np.ndarray, boxes: dict) -> np.ndarray:
         """Pixels of each of ``boxes`` (as :meth:`render` takes them) left visible in the six
         views, summed over the cameras: the same boxes, clipping, culling and painting order
         as :meth:`render`, drawn as box ids, with the scene's static boxes (buildings, signal
         poles) as occluders. The synthetic world's analogue of the lidar points of a nuScenes
         box: a box with none is not observed (docs/ARCHITECTURE.md, "Observed boxes")."""
-        st = self.static
-        world2ego = np.linalg.inv(ego2world)
-        nd = len(np.asarray(boxes["xy"]).reshape(-1, 2))
-        xy = np.concatenate([np.asarray(boxes["xy"], float).reshape(-1, 2), st.box_xy])
-        lwh = np.concatenate([np.asarray(boxes["lwh"], float).reshape(-1, 3), st.box_lwh])
-        yaw = np.concatenate([np.asarray(boxes["yaw"], float).reshape(-1), st.box_yaw])
-        z0 = np.concatenate([np.asarray(boxes.get("z0", np.zeros(nd)), float).reshape(-1), st.box_z0])
+        nd = len(boxes["xy"])
         counts = np.zeros(nd, np.int64)
         if nd == 0:
             return counts
-        keep = np.flatnonzero(np.linalg.norm(xy - ego2world[:2, 3], axis=1) - 0.5 * lwh[:, :2].max(1) < BOX_RANGE)
-        corners_w = _box_corners(xy[keep], lwh[keep], yaw[keep], z0[keep])
-        corners_e = (corners_w.reshape(-1, 3) @ world2ego[:3, :3].T + world2ego[:3, 3]).reshape(-1, 8, 3)
+        keep, _, corners_e = self._near_boxes(ego2world, boxes)
         ids = np.empty((self.h, self.w), np.int32)
         for ci in range(len(self.k)):
             r, t = self.ego2cam[ci, :3, :3], self.ego2cam[ci, :3, 3]
@@ -396,7 +396,7 @@ class Renderer:
             for j in range(len(idx)):
                 for f in np.flatnonzero(ok[j]):
                     cv2.fillPoly(ids, [uv[j, f]], int(keep[idx[j]]) + 1, lineType=cv2.LINE_8, shift=SHIFT)
-            counts += np.bincount(ids.ravel(), minlength=len(xy) + 1)[1:nd + 1]
+            counts += np.bincount(ids.ravel(), minlength=nd + 1)[1:nd + 1]
         return counts
 
 
@@ -423,11 +423,13 @@ def clip_near_batch(polys: np.ndarray, near: float = NEAR) -> np.ndarray:
 
 
 def scene_boxes(scene, sample: int) -> dict:
-    """Render-ready boxes of a recorded scene's actors at ``sample`` (the ego excluded)."""
+    """Render-ready boxes of a recorded scene's actors at ``sample`` (the ego excluded), with
+    ``ids``, each box's actor index in ``scene.agents`` (the ground truth's instance id)."""
     tr = scene.tracks[sample]
     sel = [i for i, a in enumerate(scene.agents) if tr[i, 4] > 0 and not a.is_ego]
     ag = [scene.agents[i] for i in sel]
     return {
+        "ids": sel,
         "xy": tr[sel, :2],
         "lwh": np.array([(a.length, a.width, a.height) for a in ag], float).reshape(-1, 3),
         "yaw": tr[sel, 2],
@@ -475,10 +477,8 @@ class SceneCamera:
     def box_pixels(self, sample: int) -> dict[int, int]:
         """Visible pixels of every actor box at ``sample`` (:meth:`Renderer.box_pixels`), by
         the actor's index in ``scene.agents``."""
-        tr = self.scene.tracks[sample]
-        sel = [i for i, a in enumerate(self.scene.agents) if tr[i, 4] > 0 and not a.is_ego]
-        counts = self.renderer.box_pixels(self.scene.ego2world(sample), scene_boxes(self.scene, sample))
-        return dict(zip(sel, counts.tolist()))
+        boxes = scene_boxes(self.scene, sample)
+        return dict(zip(boxes["ids"], self.renderer.box_pixels(self.scene.ego2world(sample), boxes).tolist()))
 
     def render(self, sample: int) -> np.ndarray:
         return self.renderer.render(self.scene.ego2world(sample), scene_boxes(self.scene, sample),

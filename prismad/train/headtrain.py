@@ -26,8 +26,8 @@ from prismad.eval.evaluate import ground_truth, score
 from prismad.sequences import run_sequences
 from prismad.model.fusion import select_command
 from prismad.model.prismad import Perception, plan_step_from, sanitize_state
-from prismad.train.losses import detection_loss, labels_in_range
-from prismad.train.trainer import Trainer, planner_terms
+from prismad.train.losses import detection_loss
+from prismad.train.trainer import Trainer, detection_targets, planner_terms
 
 # Per frame, the cache holds the fields of Perception (what the planning step reads of perception),
 # "det_assign" (the GT box matched to each detection instance, -1: none; for the motion loss)
@@ -61,8 +61,7 @@ def cache_perception(model, dataset, lanes: int = 32, progress: bool = True) -> 
     n = len(dataset)
     for slots, batch, st, _, aux in run_sequences(model, dataset, lanes=lanes, progress=progress,
                                                   desc="perception cache"):
-        labels = labels_in_range(batch["gt_boxes"], batch["gt_labels"], model.cfg.detection.range_xy,
-                                 batch.get("gt_visible_px"))
+        labels = detection_targets(batch, model.cfg.detection.range_xy)
         _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], labels)
         rec = {**Perception.of(aux, sanitize_state(st, st["valid"])).tensors(), "det_assign": assign}
         index = torch.tensor([s.index for s in slots])
