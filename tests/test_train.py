@@ -140,6 +140,27 @@ def test_a_config_file_names_its_training_preset(tmp_path):
     assert (tc.name, tc.lr, tc.epochs, tc.lanes) == ("tiny", 5e-4, (2, 2, 2), 4)
 
 
+def test_plan_modes_flag_overrides_only_the_planners_modes(tmp_path, capsys):
+    import argparse
+    import dataclasses
+
+    from prismad.cli import main
+    from prismad.commands import train as train_cmd
+
+    parser = argparse.ArgumentParser()
+    train_cmd.register(parser.add_subparsers())
+    base = ["train", "--config", "tiny", "--out", str(tmp_path)]
+    tiny = get_config("tiny")
+    assert train_cmd.model_config(parser.parse_args(base)) == tiny
+    six = train_cmd.model_config(parser.parse_args(base + ["--plan-modes", "6"]))
+    assert six.planner.plan_modes == 6 and tiny.planner.plan_modes == 1
+    assert six == dataclasses.replace(tiny, planner=dataclasses.replace(tiny.planner, plan_modes=6))
+    assert PrismAD(six).plan_anchors.shape[1] == 6
+    assert main(base + ["--plan-modes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--plan-modes" in err and "Traceback" not in err
+
+
 def test_torchrun_two_processes(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",

@@ -7,7 +7,11 @@
 # Steps (the schedule is fixed here, before training; the base planner's later cycles were added
 # after the first schedule's train and val fit showed it underfit; nothing is picked by test):
 #   1. perception + base planner on sequence lanes (8 scenes in parallel), 4 epochs, with query
-#      denoising and dense image supervision (prismad/train/perception_aux.py)
+#      denoising and dense image supervision (prismad/train/perception_aux.py); the planner
+#      beside it has six plan modes per command, SparseDrive's (tiny's one regressed mode takes
+#      the full L1 of every plan from the first step, and its gradient into perception cost
+#      map mAP 0.26 -> 0.15: docs/ARCHITECTURE.md, "Plan modes of the tiny config"); the head
+#      steps re-fit the plan anchors for one mode on the frozen perception
 #   2-4. perception frozen and cached: base planner 120 epochs in three cosine cycles of 30, 30
 #      and 60 epochs (it also trains the intent tokens' status encoder), three experts 30
 #      epochs, router
@@ -52,8 +56,8 @@ heads() {  # heads CONFIG OUT [CYCLES]: steps 2-4 on step 1's frozen perception
   step "$(basename "$out")-router" $P train --config "$cfg" --data "$DATA" --stage 3 --freeze-perception \
     --epochs 5 --lr 1e-3 --out "$out" --threads "$T" --resume --json "$out/train_planner_stage3.json"
 }
-step perception $P train --config tiny --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 4 --lr 1e-3 \
-  --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"
+step perception $P train --config tiny --plan-modes 6 --data "$DATA" --stage 1 --out "$RUNS" --lanes 8 --epochs 4 \
+  --lr 1e-3 --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"
 if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
   heads tiny "$RUNS/planner" "$CYCLES" & a=$!
   heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES" & b=$!

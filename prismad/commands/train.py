@@ -105,6 +105,20 @@ def _head_trainer(args, cfg, train_set, out, sc, init, tc):
     return trainer
 
 
+def model_config(args):
+    """The model ``--config`` names with ``--plan-modes`` over its planner's."""
+    import dataclasses
+
+    from prismad.errors import UserError
+
+    cfg = get_config(args.config)
+    if args.plan_modes is None:
+        return cfg
+    if args.plan_modes < 1:
+        raise UserError(f"--plan-modes must be >= 1, got {args.plan_modes}")
+    return dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, plan_modes=args.plan_modes))
+
+
 def train_config(args):
     """The training preset ``--config`` names (:func:`prismad.config.get_train_config`) with the
     explicit ``--lr`` / ``--epochs`` / ``--lanes`` over it."""
@@ -133,7 +147,7 @@ def _run(args) -> int:
 
     from prismad.devices import resolve_device
 
-    cfg = get_config(args.config)
+    cfg = model_config(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -227,6 +241,10 @@ def register(sub) -> None:
     p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
                    help="the boxes detection learns: 'observed' (default: seen in at least one "
                    "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")
+    p.add_argument("--plan-modes", type=int, metavar="M",
+                   help="plan modes per command of the planner trained (default: the config's); "
+                   "the tiny recipe's perception step trains beside a six-mode planner "
+                   "(docs/ARCHITECTURE.md, \"Plan modes of the tiny config\")")
     p.add_argument("--num-scenes", type=int, help="training scenes (default: the whole split)")
     p.add_argument("--val-scenes", type=int, default=0, help="validate on this many val scenes per epoch")
     p.add_argument("--max-steps", type=int, help="stop a stage after this many steps")
