@@ -10,7 +10,7 @@
 #      denoising and dense image supervision (prismad/train/perception_aux.py); the planner
 #      beside it has six plan modes per command, SparseDrive's (tiny's one regressed mode takes
 #      the full L1 of every plan from the first step, and its gradient into perception cost
-#      map mAP 0.26 -> 0.15: docs/ARCHITECTURE.md, "Plan modes of the tiny config"); the head
+#      map mAP 0.25 -> 0.15 on val: docs/ARCHITECTURE.md, "Plan modes of the tiny config"); the head
 #      steps re-fit the plan anchors for one mode on the frozen perception
 #   2-4. perception frozen and cached: base planner 120 epochs in three cosine cycles of 30, 30
 #      and 60 epochs (it also trains the intent tokens' status encoder), three experts 30
