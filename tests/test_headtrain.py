@@ -102,6 +102,27 @@ def test_head_training_changes_only_the_planners(xs_set, stage1_ckpt, tmp_path, 
     assert torch.equal(again["det_feature"], trainer.cache["det_feature"])
 
 
+def test_two_builders_of_one_cache_do_not_collide(xs_set, tmp_path, monkeypatch):
+    """Two trainings of the same perception building its cache at once (the recipe's two
+    variants side by side): the second finishes while the first is still writing; both get
+    the cache, and one file is left, with no temporary beside it."""
+    import prismad.train.headtrain as ht
+
+    model = _stage3_model()
+    real_save, nested, calls = torch.save, [], []
+
+    def save_while_another_finishes(obj, f, *args, **kwargs):
+        real_save(obj, f, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:  # the other process builds, writes and renames in between
+            nested.append(load_or_build_cache(model, xs_set, tmp_path, progress=False))
+
+    monkeypatch.setattr(ht.torch, "save", save_while_another_finishes)
+    first = load_or_build_cache(model, xs_set, tmp_path, progress=False)
+    assert nested and torch.equal(first["det_feature"], nested[0]["det_feature"])
+    assert [p.suffix for p in tmp_path.iterdir()] == [".pt"]
+
+
 def test_head_trainer_refuses_unfrozen_stages(xs_set, stage1_ckpt, tmp_path):
     with pytest.raises(ValueError, match="frozen perception"):
         HeadTrainer(get_config("xs"), xs_set, tmp_path, StageConfig(stage=2), init_from=stage1_ckpt,

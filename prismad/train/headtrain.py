@@ -17,6 +17,8 @@ does not say whether perception still trains in stage 2.
 from __future__ import annotations
 
 import hashlib
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -91,9 +93,17 @@ def load_or_build_cache(model, dataset, cache_root: str | Path | None = None, la
             return cache
     cache = cache_perception(model, dataset, lanes=lanes, progress=progress)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(cache, tmp)
-    tmp.replace(path)
+    # a temporary file of this writer's own: two trainings of the same perception (the
+    # recipe's two variants side by side) may build the cache at once, and each replaces the
+    # file atomically with the same contents
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(cache, f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return cache
 
 
