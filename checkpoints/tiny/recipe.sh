@@ -61,7 +61,9 @@ step perception $P train --config tiny --plan-modes 6 --data "$DATA" --stage 1 -
 if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
   heads tiny "$RUNS/planner" "$CYCLES" & a=$!
   heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES" & b=$!
-  wait $a; wait $b
+  # wait for both (a failed variant does not orphan the other), then fail if either did
+  ok=1; wait $a || ok=0; wait $b || ok=0
+  if [[ $ok == 0 ]]; then echo "recipe: a variant's head steps failed (see above); run again to resume"; exit 1; fi
 else
   heads tiny "$RUNS/planner" "$CYCLES"
   heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES"
