@@ -35,6 +35,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from prismad.config import BOX_DIM, ModelConfig
+from prismad.errors import replace_atomically
 from prismad.data.groundtruth import frame_ground_truth
 from prismad.data.render import SceneCamera
 from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, load_split_scene
@@ -327,9 +328,7 @@ def _visibility_sidecar(ds: "CachedWorldDataset") -> np.ndarray:
         for f in range(ds.frames_per_scene):
             i = ds.index(s, f)
             vis[i] = visible_px(cam, f, ids[i])
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, vis)
-    tmp.replace(path)
+    replace_atomically(path, lambda f: np.save(f, vis))
     return vis
 
 

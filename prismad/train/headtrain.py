@@ -17,13 +17,12 @@ does not say whether perception still trains in stage 2.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from prismad.errors import replace_atomically
 from prismad.eval.evaluate import ground_truth, score
 from prismad.sequences import run_sequences
 from prismad.model.fusion import select_command
@@ -92,18 +91,8 @@ def load_or_build_cache(model, dataset, cache_root: str | Path | None = None, la
         if len(cache["command"]) == len(dataset):
             return cache
     cache = cache_perception(model, dataset, lanes=lanes, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # a temporary file of this writer's own: two trainings of the same perception (the
-    # recipe's two variants side by side) may build the cache at once, and each replaces the
-    # file atomically with the same contents
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(cache, f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # two trainings of the same perception (the recipe's two variants) may build it at once
+    replace_atomically(path, lambda f: torch.save(cache, f))
     return cache
 
 
