@@ -60,6 +60,9 @@ def _run(args) -> int:
                         "export to --precision fp16|int8), not both")
     if args.from_onnx is not None and args.precision == "fp32":
         raise UserError("--from-onnx converts an fp32 export: give --precision fp16 or int8")
+    if args.from_onnx is not None and args.collision_check:
+        raise UserError("--collision-check traces the check from --checkpoint; --from-onnx keeps "
+                        "the graph of its export")
     if args.calibration_frames < 1:
         raise UserError("--calibration-frames must be >= 1")
     t0 = time.perf_counter()
@@ -69,7 +72,8 @@ def _run(args) -> int:
     else:
         report = export_checkpoint(args.checkpoint, args.out, execution=args.execution,
                                    opset=args.opset or 20, exporter=args.exporter,
-                                   precision=args.precision, calibration_frames=args.calibration_frames)
+                                   precision=args.precision, calibration_frames=args.calibration_frames,
+                                   collision_check=True if args.collision_check else None)
     report["export_seconds"] = round(time.perf_counter() - t0, 2)
     print(f"wrote {report['path']} ({report['bytes'] / 1e6:.2f} MB, {report['execution']} experts, "
           f"{report['precision']}, {report['exporter']} exporter, opset {report['opset']}, "
@@ -118,5 +122,8 @@ def register(sub) -> None:
                    help="auto: torch.export (dynamo), falling back to the TorchScript exporter")
     p.add_argument("--no-verify", dest="verify", action="store_false",
                    help="skip the ONNX Runtime vs PyTorch check on a random batch")
+    p.add_argument("--collision-check", action="store_true",
+                   help="trace the inference-time collision-aware plan check into the graph "
+                        "(docs/ARCHITECTURE.md, \"Collision-aware plan check\"; model id suffix -checked)")
     p.add_argument("--json", metavar="PATH", help="write the export report as JSON")
     p.set_defaults(func=_run)

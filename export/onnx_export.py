@@ -477,7 +477,7 @@ def export_onnx(model, out: str | Path, execution: str = "sparse", opset: int = 
         "execution": execution,
         "extra_outputs": json.dumps(list(EXTRA_OUTPUTS)),
         "weights_sha256": weights_sha256,
-        "model_id": f"prismad-{cfg.name}-{weights_sha256[:12]}",
+        "model_id": f"prismad-{cfg.name}-{weights_sha256[:12]}" + ("-checked" if cfg.planner.collision_check else ""),
         "exporter": kind,
         "expert_gates": str(len(gates)),
         "torch_version": torch.__version__,
@@ -924,7 +924,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, **kwargs) -> dict
 
     if not weights_path(checkpoint).is_file():
         raise FileNotFoundError(2, "no checkpoint", str(weights_path(checkpoint)))
-    model = load_model(checkpoint)
+    model = load_model(checkpoint, collision_check=kwargs.pop("collision_check", None))
     return export_onnx(model, out, weights_sha256=weights_hash(checkpoint), **kwargs)
 
 

@@ -15,6 +15,7 @@ otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from contextlib import contextmanager
@@ -82,6 +83,13 @@ def read_config(path: str | Path) -> ModelConfig:
     return ModelConfig.from_json(cfg_file.read_text())
 
 
+def with_collision_check(cfg: ModelConfig, on: bool | None) -> ModelConfig:
+    """``cfg`` with ``planner.collision_check`` set to ``on`` (unchanged for None)."""
+    if on is None:
+        return cfg
+    return dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, collision_check=bool(on)))
+
+
 def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     wp = weights_path(path)
     out = {}
@@ -144,14 +152,16 @@ def checkpoint_stage(path: str | Path) -> int | None:
     return stage
 
 
-def load_model(path: str | Path, device: str = "cpu", stages=(3,)):
+def load_model(path: str | Path, device: str = "cpu", stages=(3,), collision_check: bool | None = None):
     """The model of a checkpoint, in eval mode.
 
     ``stages``: the training stages accepted (default 3 only); any other raises
     :class:`CheckpointStageError`, as does a checkpoint that records no stage. A stage-3 or
     (accepted) stage-2 checkpoint loads as the mixture, router on (``model.stage`` 3; a
     stage-2 router is untrained); a stage-1 one as its single base planner (``model.stage``
-    1). ``model.checkpoint_stage`` says which stage the weights come from."""
+    1). ``model.checkpoint_stage`` says which stage the weights come from.
+    ``collision_check``: turn the inference-time plan check on or off (None: as the checkpoint's
+    config says; docs/ARCHITECTURE.md, "Collision-aware plan check")."""
     from prismad.model.prismad import PrismAD
 
     stages = tuple(int(s) for s in stages)
@@ -169,7 +179,7 @@ def load_model(path: str | Path, device: str = "cpu", stages=(3,)):
         elif stage is None:
             hint = f" (no 'stage' in its metadata or a {META} beside it)"
         raise CheckpointStageError(f"{weights_path(path)} {what}, not {wanted}{hint}")
-    cfg = read_config(path)
+    cfg = with_collision_check(read_config(path), collision_check)
     model = PrismAD(cfg, with_base_planner=stage == 1)
     sd = load_state_dict(path)
     try:

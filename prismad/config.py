@@ -199,6 +199,10 @@ class PlannerConfig:
     # (DiffusionDrive: truncated diffusion from the same anchors, settings in ``diffusion``)
     kind: str = "anchor"
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    # inference only: retime the output plan to stop short of a confident agent's predicted
+    # path (prismad/model/collision_check.py; docs/ARCHITECTURE.md, "Collision-aware plan check")
+    collision_check: bool = False
+    collision_check_score: float = 0.3  # detection score an agent needs to count
 
 
 @dataclass

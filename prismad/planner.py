@@ -61,8 +61,10 @@ class TorchPlanner(PlannerBase):
     def from_checkpoint(cls, path: str | Path, **kwargs) -> "TorchPlanner":
         from prismad.checkpoint import load_model, weights_hash
 
-        model = load_model(path)
-        kwargs.setdefault("model_id", f"prismad-{model.cfg.name}-{weights_hash(path)[:12]}")
+        check = kwargs.pop("collision_check", None)
+        model = load_model(path, collision_check=check)
+        suffix = "-checked" if model.cfg.planner.collision_check else ""
+        kwargs.setdefault("model_id", f"prismad-{model.cfg.name}-{weights_hash(path)[:12]}{suffix}")
         if kwargs.pop("fold_batchnorm", True):  # nobody else holds this model: fold it, no copy
             from prismad.model.backbone import fold_batchnorm
 

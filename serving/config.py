@@ -38,6 +38,10 @@ class ServingConfig(BaseSettings):
     device: str = _opt("auto", "torch backend: cpu, cuda or cuda:N (auto: cuda when available)")
     compile: bool = _opt(False, "torch backend: run the model through torch.compile (compiled "
                          "at the warm-up batch sizes)")
+    collision_check: bool = _opt(False, "torch backend: the inference-time collision-aware plan "
+                                 "check on (docs/ARCHITECTURE.md, \"Collision-aware plan check\"); "
+                                 "an ONNX graph has it from its export (prismad export "
+                                 "--collision-check)")
     providers: str = _opt("auto", "onnx backend: comma list of ONNX Runtime execution providers "
                           "(cpu, cuda, tensorrt or full names); auto: cuda when this onnxruntime "
                           "has it, else cpu; an unavailable one is logged and skipped; "

@@ -44,6 +44,9 @@ def load_planners(config: ServingConfig) -> list:
     threads, instances = budget["threads_per_instance"], budget["instances"]
     backend = config.resolved_backend()
     if backend == "onnx":
+        if config.collision_check:
+            raise ValueError("--collision-check applies to the torch backend; an ONNX graph has "
+                             "the check from its export (prismad export --collision-check)")
         try:
             import export.ort_planner  # noqa: F401
         except ImportError as exc:
@@ -63,7 +66,8 @@ def load_planners(config: ServingConfig) -> list:
     if not path.is_dir() or (path / "model.safetensors").is_file():
         digest, verified = verify_weights(path)  # a mismatch: ValueError, one line
     # loaded before the warning, so an unreadable file fails in one line with nothing before it
-    planners = [load_planner(path, "torch", threads, device=config.device, compile=config.compile)
+    planners = [load_planner(path, "torch", threads, device=config.device, compile=config.compile,
+                             collision_check=True if config.collision_check else None)
                 for _ in range(instances)]
     if not verified:
         log.warning("%s: no %s beside the weights, so they are not verified (sha256 %s); "

@@ -240,6 +240,7 @@ def test_cli_end_to_end_and_errors(xs_checkpoint, tmp_path, capsys):
     capsys.readouterr()
     assert main(["closed-loop", "--scenarios", "stationary"]) == 2  # neither --checkpoint nor --url
     assert main(["closed-loop", "--url", "http://127.0.0.1:9", "--top-k", "2"]) == 2
+    assert main(["closed-loop", "--url", "http://127.0.0.1:9", "--collision-check"]) == 2
     assert main(["closed-loop", "--checkpoint", str(xs_checkpoint), "--scenarios", "rear"]) == 2
     assert main(["closed-loop", "--checkpoint", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err

@@ -354,6 +354,8 @@ def test_cli_export(xs_checkpoint, tmp_path):
     for argv, match in ((["--from-onnx", str(out), "--checkpoint", str(xs_checkpoint), "--precision", "int8"],
                          "not both"),
                         (["--from-onnx", str(out)], "fp16 or int8"),
+                        (["--from-onnx", str(out), "--precision", "fp16", "--collision-check"],
+                         "--collision-check"),
                         ([], "--checkpoint")):
         args = parser.parse_args(["export", "--out", str(tmp_path / "x.onnx"), *argv])
         with pytest.raises(UserError, match=match):

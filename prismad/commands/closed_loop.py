@@ -40,6 +40,10 @@ def register(subparsers) -> None:
                    help="experts per head for --checkpoint, one table row per value (e.g. 1,2,3; "
                         "default: the checkpoint's default). Not available with --url: the "
                         "NeuroNCAP API carries no top-K, the server's default applies")
+    p.add_argument("--collision-check", action="store_true",
+                   help="serve --checkpoint and --stage1 with the inference-time collision-aware "
+                        "plan check on (the plan retimed to stop short of a detected agent's "
+                        "predicted path; docs/ARCHITECTURE.md, \"Collision-aware plan check\")")
     p.add_argument("--scenarios", default="stationary,frontal,side",
                    help="comma-separated categories (default: all three)")
     p.add_argument("--runs", type=int, default=3, help="jittered runs per base scene (default 3)")
@@ -107,12 +111,13 @@ class FixedTopKPlanner:
         return self.inner.plan(inputs, state)
 
 
-def load_planner(path: str | Path, threads: int = 0, top_k: int | None = None):
+def load_planner(path: str | Path, threads: int = 0, top_k: int | None = None,
+                 collision_check: bool | None = None):
     """A TorchPlanner for a stage-3 checkpoint, or for a stage-1 one (its single planner)."""
     from export.planners import load_planner as load
 
     path = Path(path)
-    planner = load(path, "torch", threads or None, allow_stage1=True)
+    planner = load(path, "torch", threads or None, allow_stage1=True, collision_check=collision_check)
     stage1 = getattr(planner, "stage", None) == 1
     if stage1 and top_k is not None:
         raise ValueError(f"{path} is a stage-1 checkpoint (one planner): --top-k does not apply")
@@ -199,6 +204,8 @@ def run(args) -> int:
     if args.url and args.top_k:
         raise UserError("--top-k needs --checkpoint: the NeuroNCAP API has no top-K field "
                         "(start the server with the wanted model instead)")
+    if args.url and args.collision_check:
+        raise UserError("--collision-check needs --checkpoint: a server at --url runs its own model")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     logging.getLogger("prismad.serving").setLevel(logging.WARNING)
 
@@ -212,12 +219,14 @@ def run(args) -> int:
     else:
         models.append(("server", f"server {args.url}", None, None))
 
+    if args.collision_check:  # the same weights, another plan: say so in every row
+        models = [(n, f"{label} + collision check", path, k) for n, label, path, k in models]
     planners = {}
     for i, (name, label, path, k) in enumerate(models):  # load first: a bad path fails early
         if path is not None:
-            planners[name] = load_planner(path, args.threads, k)
+            planners[name] = load_planner(path, args.threads, k, True if args.collision_check else None)
             if planners[name].stage == 1 and name != "stage1":  # --checkpoint of a stage-1 model
-                models[i] = (name, LABELS["stage1"], path, k)
+                models[i] = (name, LABELS["stage1"] + (" + collision check" if args.collision_check else ""), path, k)
     if args.image_size == "auto":
         if planners:
             w = next(iter(planners.values())).cfg.image_width
@@ -277,6 +286,7 @@ def run(args) -> int:
             "ego_box": list(R.NEURONCAP_EGO), "vehicle_classes": sorted(R.VEHICLE_CLASSES),
             "image_size": [hw[1], hw[0]], "controller": "pure pursuit + progress/speed control, "
             "kinematic bicycle, 10 Hz", "server": args.url or "local (uvicorn, 127.0.0.1)",
+            "collision_check": bool(args.collision_check),
         },
         "table": rows,
         "table_markdown": table,

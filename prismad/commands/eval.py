@@ -38,7 +38,9 @@ def evaluate(args) -> dict:
 
     untrained_router = bool(getattr(args, "allow_untrained_router", False))
     args.device = str(resolve_device(getattr(args, "device", None)))  # auto: CUDA when available
-    model = load_model(args.checkpoint, args.device, stages=(2, 3) if untrained_router else (3,))
+    check = True if getattr(args, "collision_check", False) else None
+    model = load_model(args.checkpoint, args.device, stages=(2, 3) if untrained_router else (3,),
+                       collision_check=check)
     cfg = model.cfg
     model.fusion = args.fusion
     data = open_split(args.data, args.split, cfg, args.num_scenes)
@@ -52,6 +54,7 @@ def evaluate(args) -> dict:
         # a stage-2 checkpoint evaluated as the mixture: its router was never trained
         "untrained_router": model.checkpoint_stage != 3,
         "top_k": args.top_k, "experts": experts or list(EXPERT_NAMES), "fusion": args.fusion,
+        "collision_check": cfg.planner.collision_check,
         "frames": int(len(rec["plan"])),
         "must_slow_frames": int(gt["must_slow"].sum()), "hazard_frames": int(gt["hazard"].sum()),
         "turning_frames": int(gt["turning"].sum()),
@@ -68,7 +71,7 @@ def evaluate(args) -> dict:
         result["blind"] = score_all_subsets(blind_plans(blind, gt["command"], gt["ego_status"]), gt)
         stage1 = Path(args.stage1) if args.stage1 else Path(args.checkpoint).parent / "stage1"
         if (stage1 / "model.safetensors").is_file():
-            base = load_model(stage1, args.device, stages=(1,))  # its single base planner (model.stage 1)
+            base = load_model(stage1, args.device, stages=(1,), collision_check=check)  # its single base planner (model.stage 1)
             rec1 = collect(base, data, max_scenes=args.max_scenes)
             result["stage1_single_planner"] = score_all_subsets(rec1["plan"], gt)
     if args.ablations:
@@ -103,7 +106,8 @@ def ablations(model, data, gt, args, params) -> dict:
     if args.gating_checkpoint:  # a separate stage-3 training without router noise
         from prismad.checkpoint import load_model
 
-        gating = load_model(args.gating_checkpoint, getattr(args, "device", "cpu"))
+        gating = load_model(args.gating_checkpoint, getattr(args, "device", "cpu"),
+                            collision_check=model.cfg.planner.collision_check)
         rec = collect(gating, data, top_k=3, max_scenes=args.max_scenes, progress=False)
         out["fusion"].append({"fusion": "gating (trained without noise)", **score(rec["plan"], gt)})
     for k in (1, 2, 3):
@@ -240,6 +244,9 @@ def register(sub) -> None:
     p.add_argument("--fusion", default="router", choices=("router", "uniform"),
                    help="router weights (as trained) or uniform weights over the top-K")
     p.add_argument("--baselines", action="store_true", help="add constant velocity, blind and stage-1 planners")
+    p.add_argument("--collision-check", action="store_true",
+                   help="evaluate PrismAD (and --stage1, --gating-checkpoint) with the inference-time "
+                        "collision-aware plan check on (docs/ARCHITECTURE.md, \"Collision-aware plan check\")")
     p.add_argument("--train-scenes", type=int,
                    help="training scenes the blind baseline learns from (default: the whole train split)")
     p.add_argument("--stage1", help="stage-1 checkpoint for the single-planner baseline (default: ../stage1)")

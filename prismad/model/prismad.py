@@ -13,6 +13,7 @@ from torch import nn
 
 from prismad.config import EXPERT_NAMES, ModelConfig
 from prismad.model.backbone import build_image_encoder
+from prismad.model.collision_check import collision_checked_plan
 from prismad.model.experts import PlanningExpert
 from prismad.model.fusion import FUSED_KEYS, empty_fused, expert_contribution, select_command
 from prismad.model.layers import gather_rows, inverse_4x4
@@ -163,6 +164,9 @@ class PrismAD(nn.Module):
 
         # 6. Decode the fused outputs to the interface.
         plan, plan_modes, plan_prob = select_command(fused["plan"], fused["plan_prob"], command)
+        if cfg.planner.collision_check and not self.training:
+            plan = collision_checked_plan(plan, agents["boxes"], agents["scores"], fused["motion"],
+                                          fused["motion_prob"], cfg.planner.collision_check_score)
         map_out = self._select_map(map_)
         outputs = {
             "plan": plan,
