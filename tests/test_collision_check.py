@@ -36,6 +36,9 @@ def test_a_car_standing_in_the_lane_is_met_at_the_hand_computed_waypoint():
     # a conflict where |20 - (x_k + 0.5)| < 4.542, i.e. x_k in (14.96, 24.04): waypoints 15 and 20
     hit = plan_conflicts(straight_plan(), *standing_car(20.0), min_score=0.3)
     assert hit.tolist() == [[False, False, True, True, False, False]]
+    # only the first two waypoints checked: none of them meets it
+    assert not plan_conflicts(straight_plan(), *standing_car(20.0), min_score=0.3, steps=2).any()
+    assert plan_conflicts(straight_plan(), *standing_car(20.0), min_score=0.3, steps=3)[0, 2]
     # 3.7 m to the side (the next lane): |dy| 3.7 >= 0.925 + 0.95 + 0.25
     assert not plan_conflicts(straight_plan(), *standing_car(20.0, y=3.7), min_score=0.3).any()
     # a car turned 90 degrees across the lane: its width (1.9) now lies along the ego's axis
