@@ -444,6 +444,7 @@ def test_query_class_decoding_and_the_observed_boxes_metric():
     logits[0, 1, car], logits[0, 1, truck] = logit(0.6), logit(0.5)
     anchor = torch.zeros(1, 2, 11)
     anchor[0, :, 0] = torch.tensor([10.2, 20.1])
+    anchor[0, 0, 8] = 2.0  # the car's vx
     map_logits = torch.full((1, 1, len(MAP_CLASSES)), logit(0.01))
     aux = {"det": {"anchor": anchor, "logits": logits},
            "map": {"anchor": torch.zeros(1, 1, 40), "logits": map_logits}}
@@ -452,6 +453,7 @@ def test_query_class_decoding_and_the_observed_boxes_metric():
 
     gt_boxes = np.zeros((4, 11), np.float32)
     gt_boxes[:3, 0] = [10.0, 20.0, 30.0]
+    gt_boxes[0, 8] = 5.0
     targets = {"gt_boxes": gt_boxes, "gt_labels": np.array([car, truck, car, -1]),
                "gt_visible_px": np.array([300, 80, 0, 0], np.int32),
                "gt_map_polylines": np.zeros((1, 20, 2), np.float32), "gt_map_labels": np.array([-1])}
@@ -468,6 +470,30 @@ def test_query_class_decoding_and_the_observed_boxes_metric():
     # truck: found by the second query's truck score; best-class decoding would give 0
     assert det["truck"]["ap"] == 1.0 and obs["truck"]["ap"] == 1.0
     assert q["detection"]["map"] == pytest.approx(0.75) and q["detection_observed"]["map"] == 1.0
+    # velocity: the car matched at 0.2 m (|2 - 5| = 3 m/s), the truck by its truck score (0)
+    assert q["velocity"]["per_class"] == {"car": {"ave": 3.0, "matches": 1}, "truck": {"ave": 0.0, "matches": 1}}
+    assert q["velocity"]["mave"] == 1.5
     # without the pixel counts (nuScenes targets), only the metric over every box
     del targets["gt_visible_px"]
     assert "detection_observed" not in perception_quality(inst, OneFrame(), [0], 40.0)
+
+
+def test_velocity_error_against_a_hand_computed_case():
+    from prismad.eval.perception_metrics import velocity_error
+
+    names = ("car", "truck", "barrier")
+    frame = {
+        "pred": np.array([[10.0, 0.0], [20.5, 0.0], [30.0, 0.0], [40.0, 5.0], [50.0, 0.0]]),
+        "pred_label": np.array([0, 0, 0, 1, 2]),
+        "pred_score": np.array([0.9, 0.8, 0.2, 0.7, 0.9]),
+        "pred_vel": np.array([[1.0, 0.0], [0.0, 0.0], [9.0, 9.0], [3.0, 4.0], [5.0, 0.0]]),
+        "gt": np.array([[10.5, 0.0], [20.0, 0.0], [30.0, 0.0], [40.0, 0.0], [50.0, 0.0]]),
+        "gt_label": np.array([0, 0, 0, 1, 2]),
+        "gt_vel": np.array([[4.0, 0.0], [0.0, 0.0], [8.0, 0.0], [0.0, 0.0], [0.0, 0.0]]),
+    }
+    v = velocity_error([frame], 3, names, skip=("barrier",))
+    # car: matches 0 -> 0 (|1 - 4| = 3) and 1 -> 1 (0); the third is below the score; the truck
+    # is 5 m off (no match at 2 m); the barrier is skipped
+    assert v["per_class"] == {"car": {"ave": 1.5, "matches": 2}}
+    assert v["mave"] == 1.5
+    assert v["moving_matches"] == 1 and v["moving_pred_speed"] == 1.0 and v["moving_gt_speed"] == 4.0

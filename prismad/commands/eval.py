@@ -185,6 +185,15 @@ def markdown(result: dict) -> str:
             "Perception quality (mAP over thresholds %s m and %s m)" % (
                 "/".join(f"{t:g}" for t in det["thresholds_m"]), "/".join(f"{t:g}" for t in mp["thresholds_m"])),
             ["task", "mAP", "AP per class"], rows))
+        v = q.get("velocity")
+        if v and v["per_class"]:
+            speeds = ("" if v["moving_gt_speed"] is None else
+                      f"; moving GT ({v['moving_matches']} matches): predicted speed "
+                      f"{v['moving_pred_speed']:.2f} against {v['moving_gt_speed']:.2f} m/s")
+            parts.append(_markdown_table(
+                "Velocity (matches at %g m with score >= %g%s)" % (v["threshold_m"], v["min_score"], speeds),
+                ["mAVE (m/s)", "AVE per class"],
+                [[v["mave"], " / ".join(f"{k} {x['ave']:.2f}" for k, x in v["per_class"].items())]]))
     ts = result.get("tsne")
     if ts:
         sil = ts["silhouette"]

@@ -72,9 +72,11 @@ def _instances(aux: dict, b: int) -> list[dict]:
         return xy.repeat_interleave(k, dim=1), labels, scores
 
     d_xy, d_lab, d_conf = per_class(det["anchor"][..., :2].cpu(), det["logits"].float().cpu())
+    d_vel = det["anchor"][..., 8:10].float().cpu().repeat_interleave(det["logits"].shape[-1], dim=1)
     m_pts, m_lab, m_conf = per_class(map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2).cpu(),
                                      map_["logits"].float().cpu())
-    return [{"det_xy": d_xy[i].numpy(), "det_label": d_lab.numpy(), "det_score": d_conf[i].numpy(),
+    return [{"det_xy": d_xy[i].numpy(), "det_vel": d_vel[i].numpy(), "det_label": d_lab.numpy(),
+             "det_score": d_conf[i].numpy(),
              "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy()}
             for i in range(b)]
 
@@ -88,18 +90,21 @@ def perception_quality(instances: list[dict], dataset, indices, det_range: float
     nuScenes benchmark keeps only boxes with a lidar or radar point (docs/ARCHITECTURE.md,
     "Observed boxes"). The predictions are the same in both."""
     from prismad.config import DET_CLASSES, MAP_CLASSES
-    from prismad.eval.perception_metrics import detection_map, map_map
+    from prismad.eval.perception_metrics import detection_map, map_map, velocity_error
 
     det_frames, obs_frames, map_frames = [], [], []
     for inst, idx in zip(instances, indices):
         t = dataset.targets(int(idx))
         valid = np.asarray(t["gt_labels"]) >= 0
         gt_xy, gt_lab = np.asarray(t["gt_boxes"])[valid, :2], np.asarray(t["gt_labels"])[valid]
+        gt_vel = np.asarray(t["gt_boxes"])[valid, 8:10]
         g_in = (np.abs(gt_xy) <= det_range).all(-1)
         p_in = (np.abs(inst["det_xy"]) <= det_range).all(-1)
         pred = {"pred": inst["det_xy"][p_in], "pred_label": inst["det_label"][p_in],
                 "pred_score": inst["det_score"][p_in]}
-        det_frames.append({**pred, "gt": gt_xy[g_in], "gt_label": gt_lab[g_in]})
+        if "det_vel" in inst:
+            pred["pred_vel"] = inst["det_vel"][p_in]
+        det_frames.append({**pred, "gt": gt_xy[g_in], "gt_label": gt_lab[g_in], "gt_vel": gt_vel[g_in]})
         if "gt_visible_px" in t:
             seen = g_in & (np.asarray(t["gt_visible_px"])[valid] > 0)
             obs_frames.append({**pred, "gt": gt_xy[seen], "gt_label": gt_lab[seen]})
@@ -112,6 +117,9 @@ def perception_quality(instances: list[dict], dataset, indices, det_range: float
         out["detection_observed"] = {**detection_map(obs_frames, len(DET_CLASSES), DET_CLASSES),
                                      "range_m": det_range, "gt": "boxes with at least one visible pixel"}
     out["map"] = map_map(map_frames, len(MAP_CLASSES), MAP_CLASSES)
+    if all("pred_vel" in f for f in det_frames):
+        out["velocity"] = velocity_error(det_frames, len(DET_CLASSES), DET_CLASSES,
+                                         skip=("barrier", "traffic_cone"))
     return out
 
 

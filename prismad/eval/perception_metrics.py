@@ -3,7 +3,12 @@
 - detection: nuScenes-style matching by BEV centre distance, per class, thresholds 0.5 / 1 / 2 /
   4 m; mAP = mean over classes (with GT in the split) and thresholds;
 - map: MapTR-style matching by symmetric Chamfer distance between polylines (both resampled to
-  the same points), per class, thresholds 0.5 / 1.0 / 1.5 m.
+  the same points), per class, thresholds 0.5 / 1.0 / 1.5 m;
+- velocity: nuScenes' average velocity error (AVE, m/s) in brief: the mean BEV velocity error
+  of the detections matched at the 2 m threshold with a score of at least 0.3, per class with
+  a velocity (barriers and traffic cones have none, as in nuScenes), mAVE their mean; beside
+  it the mean predicted and GT speed of the matches whose GT moves (>= 0.5 m/s), which a
+  collapsed velocity head shows at once.
 
 Predictions are matched greedily in order of decreasing score to the nearest unmatched GT of
 the same class within the threshold (one GT per prediction, one prediction per GT). AP is the
@@ -37,19 +42,24 @@ def average_precision(scores: np.ndarray, matched: np.ndarray, num_gt: int) -> f
     return float(np.sum((mrec[1:] - mrec[:-1]) * mpre[1:]))
 
 
-def _greedy_match(dist: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
-    """dist [P, G] -> true-positive flag per prediction (in the original order)."""
-    tp = np.zeros(dist.shape[0], bool)
+def _greedy_pairs(dist: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
+    """dist [P, G] -> the GT matched to each prediction (-1: none; in the original order)."""
+    match = np.full(dist.shape[0], -1, np.int64)
     if dist.shape[1] == 0:
-        return tp
+        return match
     taken = np.zeros(dist.shape[1], bool)
     for p in np.argsort(-scores, kind="stable"):
         d = np.where(taken, np.inf, dist[p])
         g = int(np.argmin(d))
         if d[g] <= threshold:
             taken[g] = True
-            tp[p] = True
-    return tp
+            match[p] = g
+    return match
+
+
+def _greedy_match(dist: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
+    """dist [P, G] -> true-positive flag per prediction (in the original order)."""
+    return _greedy_pairs(dist, scores, threshold) >= 0
 
 
 def _mean_ap(frames: list[dict], num_classes: int, thresholds, distance) -> dict:
@@ -96,6 +106,47 @@ def detection_map(frames: list[dict], num_classes: int, class_names=None) -> dic
 def map_map(frames: list[dict], num_classes: int, class_names=None) -> dict:
     res = _mean_ap(frames, num_classes, MAP_THRESHOLDS, chamfer_distance)
     return _named(res, class_names)
+
+
+VELOCITY_THRESHOLD_M = 2.0
+VELOCITY_MIN_SCORE = 0.3
+MOVING_MPS = 0.5
+
+
+def velocity_error(frames: list[dict], num_classes: int, class_names=None, skip=()) -> dict:
+    """AVE per class and mAVE (module docstring). ``frames`` as for :func:`detection_map`, with
+    ``pred_vel`` [P, 2] and ``gt_vel`` [G, 2] (m/s, BEV); classes named in ``skip`` (no velocity)
+    are left out."""
+    per_class, moving_pred, moving_gt = {}, [], []
+    for c in range(num_classes):
+        name = class_names[c] if class_names is not None else c
+        if name in skip:
+            continue
+        errs = []
+        for f in frames:
+            p, g = f["pred_label"] == c, f["gt_label"] == c
+            if not p.any() or not g.any():
+                continue
+            match = _greedy_pairs(centre_distance(f["pred"][p], f["gt"][g]), f["pred_score"][p],
+                                  VELOCITY_THRESHOLD_M)
+            keep = (match >= 0) & (f["pred_score"][p] >= VELOCITY_MIN_SCORE)
+            if not keep.any():
+                continue
+            vp, vg = f["pred_vel"][p][keep], f["gt_vel"][g][match[keep]]
+            errs.append(np.linalg.norm(vp - vg, axis=-1))
+            moving = np.linalg.norm(vg, axis=-1) >= MOVING_MPS
+            moving_pred.append(np.linalg.norm(vp[moving], axis=-1))
+            moving_gt.append(np.linalg.norm(vg[moving], axis=-1))
+        if errs:
+            e = np.concatenate(errs)
+            per_class[name] = {"ave": round(float(e.mean()), 4), "matches": int(len(e))}
+    mp = np.concatenate(moving_pred) if moving_pred else np.zeros(0)
+    mg = np.concatenate(moving_gt) if moving_gt else np.zeros(0)
+    m = float(np.mean([v["ave"] for v in per_class.values()])) if per_class else float("nan")
+    return {"mave": round(m, 4), "threshold_m": VELOCITY_THRESHOLD_M, "min_score": VELOCITY_MIN_SCORE,
+            "per_class": per_class, "moving_matches": int(len(mg)),
+            "moving_pred_speed": round(float(mp.mean()), 3) if len(mp) else None,
+            "moving_gt_speed": round(float(mg.mean()), 3) if len(mg) else None}
 
 
 def _named(res: dict, names) -> dict:
