@@ -37,7 +37,8 @@ def evaluate(checkpoint: str, split: str, lanes: int = 8, progress: bool = True)
 def table(rows: list[dict]) -> str:
     """Markdown: one row per checkpoint and split."""
     out = ["| checkpoint | split | det mAP (all / observed) | car AP (0.5 / 1 / 2 / 4 m), observed | "
-           "pedestrian (all / observed) | truck | map mAP |", "|---|---|---|---|---|---|---|"]
+           "pedestrian (all / observed) | truck | map mAP | mAVE (m/s) | speed of moving matches, "
+           "predicted / GT (m/s) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         det, obs = r["detection"], r.get("detection_observed")
         car = (obs or det)["per_class"]["car"]
@@ -46,6 +47,11 @@ def table(rows: list[dict]) -> str:
         cells = [r["checkpoint"], r["split"], f"{det['map']:.3f} / {obs['map']:.3f}" if obs else f"{det['map']:.3f}",
                  f"{car['ap']:.3f} ({' / '.join(f'{a:.2f}' for a in car['ap_by_threshold'])})",
                  f"{ped:.3f} / {ped_obs:.3f}", f"{det['per_class']['truck']['ap']:.3f}", f"{r['map']['map']:.3f}"]
+        v = r.get("velocity")
+        if v and v["moving_gt_speed"] is not None:
+            cells += [f"{v['mave']:.2f}", f"{v['moving_pred_speed']:.2f} / {v['moving_gt_speed']:.2f}"]
+        else:
+            cells += ["-", "-"]
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 
