@@ -10,6 +10,8 @@ import torch
 
 from prismad.train.anchors import kmeans, motion_anchors, plan_anchors
 from prismad.train.losses import (
+    BOX_WEIGHTS,
+    box_weights,
     detection_loss,
     map_loss,
     motion_loss,
@@ -130,3 +132,20 @@ def test_detection_targets_leave_out_unobserved_and_out_of_range_boxes():
     assert detection_targets({"gt_boxes": boxes, "gt_labels": labels}, 40.0).tolist() == [[0, 8, -1, -1]]
     with pytest.raises(ValueError, match="detection targets"):
         detection_targets(batch, 40.0, "seen")
+
+
+def test_velocity_weight_scales_only_the_velocity_error_of_the_box_l1():
+    w = box_weights(4.0)
+    assert w[8:10].tolist() == [4.0, 4.0] and torch.equal(w[:8], BOX_WEIGHTS[:8]) and w[10] == 0
+    assert torch.equal(box_weights(), BOX_WEIGHTS)
+    gt = torch.zeros(1, 1, 11)
+    gt[0, 0, 7] = 1.0
+    anchor = gt.clone()
+    anchor[0, 0, 0] = 0.5  # x off by 0.5 (weight 2)
+    anchor[0, 0, 8] = 1.5  # vx off by 1.5
+    logits = torch.zeros(1, 1, 10)
+    labels = torch.zeros(1, 1, dtype=torch.long)
+    one, _ = detection_loss([(logits, anchor, None)], gt, labels)
+    four, _ = detection_loss([(logits, anchor, None)], gt, labels, box_weights(4.0))
+    assert math.isclose(float(one["det_box"]), 2 * 0.5 + 1.5, rel_tol=1e-6)
+    assert math.isclose(float(four["det_box"]), 2 * 0.5 + 4 * 1.5, rel_tol=1e-6)

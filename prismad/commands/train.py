@@ -159,6 +159,8 @@ def _run(args) -> int:
         raise UserError("--stage must be 1, 2, 3 or all")
     if not args.collision_weight >= 0:
         raise UserError(f"--collision-weight must be >= 0, got {args.collision_weight}")
+    if not args.velocity_weight >= 0:
+        raise UserError(f"--velocity-weight must be >= 0, got {args.velocity_weight}")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     if args.freeze_perception and stages[0] == 1 and not args.init:
         raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
@@ -180,6 +182,7 @@ def _run(args) -> int:
                          freeze_perception=args.freeze_perception,
                          perception_aux=not args.no_perception_aux,
                          collision_weight=args.collision_weight,
+                         velocity_weight=args.velocity_weight,
                          detection_targets=args.detection_targets)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
@@ -238,6 +241,9 @@ def register(sub) -> None:
                    help="> 0: every plan also learns to keep clear of the GT agents' boxes (a hinge "
                    "on the ego-agent box clearance, VAD's ego-agent constraint) at weight W; "
                    "default 0: imitation only")
+    p.add_argument("--velocity-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the BEV velocity (vx, vy) in detection's box L1 and matching "
+                   "cost (default 1, SparseDrive's; the README's velocity fine-tune used 4)")
     p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
                    help="the boxes detection learns: 'observed' (default: seen in at least one "
                    "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")

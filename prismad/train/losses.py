@@ -25,6 +25,14 @@ from prismad.metrics import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
 # Box-L1 weights over the 11 anchor dims: position counts twice, vz not at all (SparseDrive).
 BOX_WEIGHTS = torch.tensor([2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
 
+
+def box_weights(velocity_weight: float = 1.0) -> torch.Tensor:
+    """:data:`BOX_WEIGHTS` with the BEV velocity (vx, vy) weighted ``velocity_weight``
+    (``prismad train --velocity-weight``)."""
+    w = BOX_WEIGHTS.clone()
+    w[8:10] = float(velocity_weight)
+    return w
+
 # SparseDrive's weights, except that box, polyline and motion regression (summed metres per
 # instance, the largest terms by far at our scale) are scaled down and planning up: in a first
 # tiny run with SparseDrive's ratios the plan-mode classifier did not learn (val L2 2.2 m).
@@ -87,13 +95,15 @@ def labels_in_range(gt_boxes, gt_labels, range_xy: float, visible_px=None):
     return torch.where(keep, gt_labels, torch.full_like(gt_labels, -1))
 
 
-def detection_loss(layers, gt_boxes, gt_labels) -> tuple[dict, torch.Tensor]:
-    """layers: [(logits [B,N,C], anchor [B,N,11], quality [B,N,2] or None)] per decoder layer.
+def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = None) -> tuple[dict, torch.Tensor]:
+    """layers: [(logits [B,N,C], anchor [B,N,11], quality [B,N,2] or None)] per decoder layer;
+    ``weights``: the box L1's per-dimension weights (default :data:`BOX_WEIGHTS`), in the
+    matching cost as in the loss.
 
     Returns the loss terms and the final layer's assignment [B, N] (gt index or -1).
     """
     b, n = layers[-1][0].shape[:2]
-    w = BOX_WEIGHTS.to(gt_boxes.device)
+    w = (BOX_WEIGHTS if weights is None else weights).to(gt_boxes.device)
     total = {"det_cls": 0.0, "det_box": 0.0, "det_quality": 0.0}
     num_gt = max(int((gt_labels >= 0).sum()), 1)
     assign = torch.full((b, n), -1, dtype=torch.long, device=gt_boxes.device)

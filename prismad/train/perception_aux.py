@@ -119,10 +119,11 @@ def _rotate_sincos(sincos, dyaw):
     return torch.stack([s * dc + c * ds, c * dc - s * ds], -1)
 
 
-def box_denoising_loss(layers, gt_index, positive, gt_boxes, gt_labels) -> dict:
+def box_denoising_loss(layers, gt_index, positive, gt_boxes, gt_labels, weights=None) -> dict:
     """Focal classification (positives -> their class, negatives -> background), box L1 and
-    quality on positives, every decoder layer; normalised by the number of positives."""
-    w = BOX_WEIGHTS.to(gt_boxes.device)
+    quality on positives, every decoder layer; normalised by the number of positives.
+    ``weights``: the box L1's per-dimension weights (default ``BOX_WEIGHTS``)."""
+    w = (BOX_WEIGHTS if weights is None else weights).to(gt_boxes.device)
     real = gt_index >= 0
     n_pos = max(int(positive.sum()), 1)
     safe = gt_index.clamp(min=0)

@@ -37,6 +37,7 @@ from prismad.train.perception_aux import (
     line_denoising_queries,
 )
 from prismad.train.losses import (
+    box_weights,
     detection_loss,
     labels_in_range,
     map_loss,
@@ -72,6 +73,8 @@ class StageConfig:
     # > 0: every planner's plan also learns the ego-agent clearance hinge (plan_col,
     # losses.plan_collision_loss) at this weight; 0 (default): imitation only, as the paper trains
     collision_weight: float = 0.0
+    # the box L1's weight of the BEV velocity (vx, vy) in detection and its denoising (1: SparseDrive's)
+    velocity_weight: float = 1.0
     # "observed": the detection head (and the matching that gives the motion targets) learns
     # only the boxes seen in the images (docs/ARCHITECTURE.md, "Observed boxes"); "all": every
     # box in range, seen or not (the shipped perception until 2026-12-21)
@@ -118,31 +121,33 @@ def local_device(device=None) -> torch.device:
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
                  inputs: dict | None = None, denoise: bool = False, generator=None,
                  dense_detached: bool = False, collision_weight: float = 0.0,
-                 targets: str = "observed") -> dict:
+                 targets: str = "observed", velocity_weight: float = 1.0) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
     features with ``dense_detached`` (the head learns, the backbone gets none of its gradient).
-    ``targets``: the boxes detection learns (:func:`detection_targets`)."""
+    ``targets``: the boxes detection learns (:func:`detection_targets`); ``velocity_weight``:
+    the box L1's weight of vx, vy (:func:`losses.box_weights`)."""
     terms = {}
     det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
+    weights = box_weights(velocity_weight)
     if stage in (1, 2):
-        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels)
+        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels, weights)
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
             terms.update(perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
-                                              dense_detached))
+                                              dense_detached, weights))
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
-            _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels)
+            _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels, weights)
     terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
                                aux["fused"], batch, stage, collision_weight))
     return terms
 
 
 def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
-                         dense_detached: bool = False) -> dict:
+                         dense_detached: bool = False, box_w=None) -> dict:
     cfg = model.cfg
     feats, ego2img = aux["feats"], inputs["ego2img"]
     image_wh = (cfg.image_width, cfg.image_height)
@@ -150,7 +155,7 @@ def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, deno
     if denoise:
         anchor, gidx, pos = box_denoising_queries(batch["gt_boxes"], det_labels, cfg.detection.range_xy, generator)
         layers = model.det_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
-        terms.update(box_denoising_loss(layers, gidx, pos, batch["gt_boxes"], det_labels))
+        terms.update(box_denoising_loss(layers, gidx, pos, batch["gt_boxes"], det_labels, box_w))
         anchor, gidx, pos = line_denoising_queries(batch["gt_map_polylines"], batch["gt_map_labels"], generator)
         layers = model.map_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
         terms.update(line_denoising_loss(layers, gidx, pos, batch["gt_map_polylines"], batch["gt_map_labels"]))
@@ -357,7 +362,7 @@ class Trainer:
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
                                  dense_detached=self.step < self.dense_warmup_until,
                                  collision_weight=self.sc.collision_weight,
-                                 targets=self.sc.detection_targets)
+                                 targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight)
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
