@@ -90,6 +90,22 @@ def test_eval_of_a_stage2_checkpoint_needs_the_flag_and_says_so(xs_run, cache, t
     assert "untrained router" in capsys.readouterr().out
 
 
+def test_eval_with_the_collision_check_says_so(xs_run, cache, tmp_path, capsys):
+    out = tmp_path / "c.json"
+    args = ["eval", "--checkpoint", str(xs_run / "stage3"), "--data", f"synthetic:{cache}",
+            "--num-scenes", "1", "--json", str(out)]
+    assert main(args) == 0
+    plain = json.loads(out.read_text())
+    assert plain["collision_check"] is False and "velocity" in plain["perception"]
+    capsys.readouterr()
+    assert main(args + ["--collision-check"]) == 0
+    checked = json.loads(out.read_text())
+    assert checked["collision_check"] is True
+    assert "collision-aware plan check" in capsys.readouterr().out
+    # the same weights and perception: only the plans may differ
+    assert checked["perception"] == plain["perception"]
+
+
 def test_eval_errors_are_one_line(xs_run, tmp_path, capsys):
     assert main(["eval", "--checkpoint", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err.strip()

@@ -161,6 +161,9 @@ def markdown(result: dict) -> str:
     if result.get("untrained_router"):
         parts.append(f"**A stage-{result['checkpoint_stage']} checkpoint with its untrained router "
                      "(--allow-untrained-router): not a trained PrismAD.**\n")
+    if result.get("collision_check"):
+        parts.append("**With the collision-aware plan check (--collision-check): PrismAD and the "
+                     "stage-1 planner brake for the agents they detect; the baselines do not.**\n")
     rows = []
     for key, name in (("prismad", "PrismAD"), ("stage1_single_planner", "stage-1 single planner"),
                       ("blind", "blind (command + ego status)"), ("constant_velocity", "constant velocity")):
