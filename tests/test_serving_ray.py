@@ -7,6 +7,7 @@ where Ray or redis-server is missing.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -41,6 +42,10 @@ def ckpt(xs_model, tmp_path_factory):
 @pytest.fixture(scope="module")
 def ray_url(ckpt, redis_server):  # noqa: F811 - the fixture above
     port = free_port()
+    # Ray Serve gives its HTTP proxy 3 readiness checks of 5 s; on a loaded 2-core machine its
+    # imports alone can take longer, and the proxy is killed before it listens. The raylet that
+    # ray.init starts inherits this environment.
+    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "30")
     ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False,
              namespace="prismad-tests", configure_logging=False)
     try:
