@@ -37,8 +37,8 @@ def evaluate(checkpoint: str, split: str, lanes: int = 8, progress: bool = True)
 def table(rows: list[dict]) -> str:
     """Markdown: one row per checkpoint and split."""
     out = ["| checkpoint | split | det mAP (all / observed) | car AP (0.5 / 1 / 2 / 4 m), observed | "
-           "pedestrian (all / observed) | truck | map mAP | mAVE (m/s) | speed of moving matches, "
-           "predicted / GT (m/s) |", "|---|---|---|---|---|---|---|---|---|"]
+           "pedestrian (all / observed) | truck | map mAP | mAVE (m/s) | car AVE (m/s) | speed of moving "
+           "matches, predicted / GT (m/s) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         det, obs = r["detection"], r.get("detection_observed")
         car = (obs or det)["per_class"]["car"]
@@ -49,9 +49,13 @@ def table(rows: list[dict]) -> str:
                  f"{ped:.3f} / {ped_obs:.3f}", f"{det['per_class']['truck']['ap']:.3f}", f"{r['map']['map']:.3f}"]
         v = r.get("velocity")
         if v and v["moving_gt_speed"] is not None:
-            cells += [f"{v['mave']:.2f}", f"{v['moving_pred_speed']:.2f} / {v['moving_gt_speed']:.2f}"]
+            # the class mean weighs a class with three matches like cars with thousands: the
+            # car AVE beside it is the figure a few rare matches cannot swing
+            car_ave = v.get("per_class", {}).get("car", {}).get("ave")
+            cells += [f"{v['mave']:.2f}", "-" if car_ave is None else f"{car_ave:.2f}",
+                      f"{v['moving_pred_speed']:.2f} / {v['moving_gt_speed']:.2f}"]
         else:
-            cells += ["-", "-"]
+            cells += ["-", "-", "-"]
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 

@@ -9,6 +9,7 @@ import torch
 
 from prismad.checkpoint import load_model, save_checkpoint
 from prismad.cli import main
+from prismad.commands.eval import markdown
 from prismad.config import get_config
 from prismad.data.dataset import WorldDataset
 from prismad.train.trainer import StageConfig, Trainer
@@ -113,3 +114,14 @@ def test_eval_errors_are_one_line(xs_run, tmp_path, capsys):
     rc = main(["eval", "--checkpoint", str(xs_run / "stage3"), "--data", f"synthetic:{tmp_path / 'c'}",
                "--num-scenes", "1", "--experts", "geometry,nope"])
     assert rc == 2 and "nope" in capsys.readouterr().err
+
+
+def test_markdown_velocity_row_gives_each_class_its_match_count():
+    det = {"range_m": 40, "map": 0.05, "thresholds_m": [0.5, 1, 2, 4], "per_class": {"car": {"ap": 0.25}}}
+    mp = {"map": 0.25, "thresholds_m": [0.5, 1, 1.5], "per_class": {"divider": {"ap": 0.42}}}
+    vel = {"mave": 4.9, "threshold_m": 2.0, "min_score": 0.3, "moving_matches": 10,
+           "moving_pred_speed": 0.29, "moving_gt_speed": 4.7,
+           "per_class": {"car": {"ave": 1.92, "matches": 4309}, "bus": {"ave": 7.95, "matches": 3}}}
+    md = markdown({"split": "val", "top_k": 2, "perception": {"detection": det, "map": mp, "velocity": vel}})
+    assert "car 1.92 (4309) / bus 7.95 (3)" in md
+    assert "predicted speed 0.29 against 4.70 m/s" in md

@@ -195,8 +195,9 @@ def markdown(result: dict) -> str:
                       f"{v['moving_pred_speed']:.2f} against {v['moving_gt_speed']:.2f} m/s")
             parts.append(_markdown_table(
                 "Velocity (matches at %g m with score >= %g%s)" % (v["threshold_m"], v["min_score"], speeds),
-                ["mAVE (m/s)", "AVE per class"],
-                [[v["mave"], " / ".join(f"{k} {x['ave']:.2f}" for k, x in v["per_class"].items())]]))
+                ["mAVE (m/s)", "AVE per class (matches)"],
+                [[v["mave"], " / ".join(f"{k} {x['ave']:.2f} ({x['matches']})"
+                                        for k, x in v["per_class"].items())]]))
     ts = result.get("tsne")
     if ts:
         sil = ts["silhouette"]
