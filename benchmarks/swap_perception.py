@@ -1,0 +1,71 @@
+"""A stage-1 checkpoint with the planner side of one checkpoint and the perception of another.
+
+    python -m benchmarks.swap_perception --planner checkpoints/tiny/stage1 \\
+        --perception runs/vel4x4/stage1 --out runs/vel4x4/merged
+
+The README's velocity experiments (issue 14) train a base planner on a fine-tuned perception
+starting from the shipped planner: this writes that starting point. Perception is what
+``PrismAD.perception_modules`` names (image encoder, detection and map heads, the ego
+encoder), weights and batch-norm statistics; everything else (partition, base planner, plan
+and motion anchors, experts, router) and the config come from ``--planner``. The two
+perceptions must have the same shapes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+PERCEPTION_PREFIXES = ("encoder.", "det_head.", "map_head.", "ego_encoder.")
+
+
+def swap(planner: str, perception: str, out: str) -> int:
+    """Write the merged checkpoint to ``out``; returns the number of tensors taken from
+    ``perception``. ValueError when the perceptions do not fit each other."""
+    from prismad.checkpoint import load_model, load_state_dict, save_checkpoint
+
+    model = load_model(planner, stages=(1,))
+    own = model.state_dict()
+    theirs = {k: v for k, v in load_state_dict(perception).items() if k.startswith(PERCEPTION_PREFIXES)}
+    mine = {k for k in own if k.startswith(PERCEPTION_PREFIXES)}
+    if set(theirs) != mine:
+        diff = sorted(set(theirs) ^ mine)
+        raise ValueError(f"the perceptions differ in their tensors ({len(diff)}, e.g. {diff[0]})")
+    bad = [k for k, v in theirs.items() if v.shape != own[k].shape]
+    if bad:
+        raise ValueError(f"the perceptions differ in shape: {bad[0]} {tuple(theirs[bad[0]].shape)} "
+                         f"against {tuple(own[bad[0]].shape)}")
+    model.load_state_dict(theirs, strict=False)
+    meta_path = Path(planner) / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"stage": 1}
+    meta["stage"] = 1
+    meta["swapped_perception"] = {"planner_from": str(planner), "perception_from": str(perception)}
+    save_checkpoint(model, out, meta=meta)
+    return len(theirs)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.swap_perception", description=__doc__.split("\n")[0])
+    ap.add_argument("--planner", required=True, help="stage-1 checkpoint whose planner side and config are kept")
+    ap.add_argument("--perception", required=True, help="checkpoint (any stage) whose perception is taken")
+    ap.add_argument("--out", required=True, help="directory of the merged stage-1 checkpoint")
+    args = ap.parse_args(argv)
+    for c in (args.planner, args.perception):
+        if not (Path(c) / "model.safetensors").is_file():
+            print(f"swap_perception: no checkpoint at {c} (model.safetensors not found)", file=sys.stderr)
+            return 2
+    from prismad.checkpoint import CheckpointStageError
+
+    try:
+        n = swap(args.planner, args.perception, args.out)
+    except (ValueError, CheckpointStageError) as exc:
+        print(f"swap_perception: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.out}: planner of {args.planner}, perception of {args.perception} ({n} tensors)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
