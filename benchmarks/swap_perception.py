@@ -18,7 +18,11 @@ import json
 import sys
 from pathlib import Path
 
-PERCEPTION_PREFIXES = ("encoder.", "det_head.", "map_head.", "ego_encoder.")
+
+def perception_prefixes(model) -> tuple[str, ...]:
+    """State-dict prefixes of the modules ``model.perception_modules()`` names."""
+    modules = model.perception_modules()
+    return tuple(f"{name}." for name, m in model.named_children() if any(m is p for p in modules))
 
 
 def swap(planner: str, perception: str, out: str) -> int:
@@ -27,9 +31,10 @@ def swap(planner: str, perception: str, out: str) -> int:
     from prismad.checkpoint import load_model, load_state_dict, save_checkpoint
 
     model = load_model(planner, stages=(1,))
+    prefixes = perception_prefixes(model)
     own = model.state_dict()
-    theirs = {k: v for k, v in load_state_dict(perception).items() if k.startswith(PERCEPTION_PREFIXES)}
-    mine = {k for k in own if k.startswith(PERCEPTION_PREFIXES)}
+    theirs = {k: v for k, v in load_state_dict(perception).items() if k.startswith(prefixes)}
+    mine = {k for k in own if k.startswith(prefixes)}
     if set(theirs) != mine:
         diff = sorted(set(theirs) ^ mine)
         raise ValueError(f"the perceptions differ in their tensors ({len(diff)}, e.g. {diff[0]})")
@@ -39,7 +44,7 @@ def swap(planner: str, perception: str, out: str) -> int:
                          f"against {tuple(own[bad[0]].shape)}")
     model.load_state_dict(theirs, strict=False)
     meta_path = Path(planner) / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"stage": 1}
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     meta["stage"] = 1
     meta["swapped_perception"] = {"planner_from": str(planner), "perception_from": str(perception)}
     save_checkpoint(model, out, meta=meta)

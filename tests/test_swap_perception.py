@@ -30,17 +30,16 @@ def test_merged_has_the_perception_of_one_and_the_planner_of_the_other(two):
     assert swap_perception.main(["--planner", str(a), "--perception", str(b), "--out", str(out)]) == 0
     merged, sa, sb = load_state_dict(out), load_state_dict(a), load_state_dict(b)
     assert set(merged) == set(sa)
-    perception = [k for k in merged if k.startswith(swap_perception.PERCEPTION_PREFIXES)]
+    model = load_model(out, stages=(1,))
+    prefixes = swap_perception.perception_prefixes(model)
+    assert set(prefixes) == {"encoder.", "det_head.", "map_head.", "ego_encoder."}
+    perception = [k for k in merged if k.startswith(prefixes)]
     planner = [k for k in merged if k.startswith(("base_planner.", "partition."))]
     assert perception and planner
     # the two sources differ, so each tensor says where it came from
     assert any(not torch.equal(sa[k], sb[k]) for k in perception)
     assert all(torch.equal(merged[k], sb[k]) for k in perception)
     assert all(torch.equal(merged[k], sa[k]) for k in merged if k not in perception)
-    # every perception module is covered: the prefixes are what the model calls perception
-    model = load_model(out, stages=(1,))
-    names = {n for n, m in model.named_children() if any(m is p for p in model.perception_modules())}
-    assert {p.rstrip(".") for p in swap_perception.PERCEPTION_PREFIXES} == names
 
 
 def test_errors_are_one_line(two, tmp_path, capsys):
