@@ -14,6 +14,7 @@ from prismad.train.perception_aux import (
     box_denoising_queries,
     dense_aux_loss,
     dense_aux_targets,
+    lagged_copies,
     line_denoising_queries,
 )
 
@@ -94,6 +95,51 @@ def test_box_denoising_queries_stay_near_or_away_from_their_box():
         assert d_pos <= math.hypot(*(0.5 + 0.25 * size).tolist()) + 1e-5
         assert d_neg >= 2.0
     assert torch.equal(anchor[..., 8:], torch.zeros_like(anchor[..., 8:]))
+
+
+def test_lagged_copies_miss_their_box_by_the_velocity_error_times_dt():
+    # every uniform draw 0.5: s = 0.1 + 1.1 * 0.5 = 0.65, the Box-Muller noise
+    # sqrt(-2 ln 0.5) * cos(pi) * 0.5 = -0.58871 per axis, no position noise
+    gt = torch.tensor([[_box(10.0, 5.0)], [_box(-3.0, 1.0)]])
+    gt[0, 0, 8:11] = torch.tensor([8.0, 0.0, 0.3])
+    gt[1, 0, 8:10] = torch.tensor([0.0, -2.0])
+
+    def half(*shape):
+        return torch.full(shape, 0.5)
+
+    out = lagged_copies(gt, torch.tensor([0.5, 0.0]), half)  # row 1: no interval -> 0.5 s
+    n = math.sqrt(-2 * math.log(0.5)) * -0.5
+    va0 = torch.tensor([0.65 * 8 + n, n])
+    va1 = torch.tensor([n, 0.65 * -2 + n])
+    assert torch.allclose(out[0, 0, 8:10], va0, atol=1e-5) and torch.allclose(out[1, 0, 8:10], va1, atol=1e-5)
+    assert torch.allclose(out[0, 0, :2], torch.tensor([10.0, 5.0]) - (torch.tensor([8.0, 0.0]) - va0) * 0.5,
+                          atol=1e-5)
+    assert torch.allclose(out[1, 0, :2], torch.tensor([-3.0, 1.0]) - (torch.tensor([0.0, -2.0]) - va1) * 0.5,
+                          atol=1e-5)
+    assert out[0, 0, 10] == 0.0 and torch.equal(out[..., 2:8], gt[..., 2:8])
+    # another interval scales the lag
+    out2 = lagged_copies(gt, torch.tensor([0.25, 0.25]), half)
+    assert torch.allclose(out2[0, 0, 0], torch.tensor(10.0 - (8.0 - va0[0].item()) * 0.25), atol=1e-5)
+
+
+def test_box_denoising_with_lag_replaces_only_positives_and_lag_zero_changes_nothing():
+    gt = torch.tensor([[_box(10.0, 5.0), _box(-20.0, 3.0), _box(5.0, -4.0)]])
+    gt[0, :, 8:10] = torch.tensor([[6.0, 1.0], [-4.0, 0.0], [0.0, 3.0]])
+    labels = torch.tensor([[0, 0, 1]])
+    plain = box_denoising_queries(gt, labels, 40.0, torch.Generator().manual_seed(5))
+    zero = box_denoising_queries(gt, labels, 40.0, torch.Generator().manual_seed(5), lag=0.0, dt=torch.tensor([0.5]))
+    assert all(torch.equal(a, b) for a, b in zip(plain, zero))
+    anchor, gidx, pos = box_denoising_queries(gt, labels, 40.0, torch.Generator().manual_seed(5), lag=1.0,
+                                              dt=torch.tensor([0.5]))
+    assert torch.equal(gidx, plain[1]) and torch.equal(pos, plain[2])
+    k = 3
+    # the negatives are drawn as before; every positive is lagged: a velocity near its box's,
+    # the centre behind the box by the velocity error over 0.5 s, within the position noise
+    assert torch.equal(anchor[0, k:], plain[0][0, k:])
+    v, va = gt[0, :, 8:10], anchor[0, :k, 8:10]
+    assert (va != 0).all()
+    resid = anchor[0, :k, :2] + (v - va) * 0.5 - gt[0, :, :2]
+    assert resid.abs().max() <= 0.3 + 1e-5
 
 
 def test_line_denoising_negatives_are_far():
@@ -191,3 +237,12 @@ def test_a_fresh_dense_head_warms_up_without_reaching_the_backbone():
         grads[detached] = sum(float(g.abs().sum()) for g in back if g is not None)
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters() if p.requires_grad)
     assert grads[True] == 0.0 and grads[False] > 0.0
+
+
+def test_cli_refuses_a_lag_share_outside_0_1(tmp_path, capsys):
+    from prismad.cli import main
+
+    for bad in ("-0.1", "1.5"):
+        assert main(["train", "--config", "xs", "--out", str(tmp_path), "--dn-lag", bad]) == 2
+        err = capsys.readouterr().err
+        assert "--dn-lag" in err and "Traceback" not in err

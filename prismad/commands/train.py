@@ -161,6 +161,8 @@ def _run(args) -> int:
         raise UserError(f"--collision-weight must be >= 0, got {args.collision_weight}")
     if not args.velocity_weight >= 0:
         raise UserError(f"--velocity-weight must be >= 0, got {args.velocity_weight}")
+    if not 0 <= args.dn_lag <= 1:
+        raise UserError(f"--dn-lag must be within [0, 1], got {args.dn_lag}")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     if args.freeze_perception and stages[0] == 1 and not args.init:
         raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
@@ -182,7 +184,7 @@ def _run(args) -> int:
                          freeze_perception=args.freeze_perception,
                          perception_aux=not args.no_perception_aux,
                          collision_weight=args.collision_weight,
-                         velocity_weight=args.velocity_weight,
+                         velocity_weight=args.velocity_weight, dn_lag=args.dn_lag,
                          detection_targets=args.detection_targets)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
@@ -244,6 +246,10 @@ def register(sub) -> None:
     p.add_argument("--velocity-weight", type=float, default=1.0, metavar="W",
                    help="weight of the BEV velocity (vx, vy) in detection's box L1 and matching "
                    "cost (default 1, SparseDrive's; the README's velocity fine-tune used 4)")
+    p.add_argument("--dn-lag", type=float, default=0.0, metavar="P",
+                   help="share (0-1) of the positive box-denoising copies that are lagged like an "
+                   "instance carried from the last frame with a wrong velocity, so the head learns "
+                   "velocity from the offset (default 0, as the shipped perception trained)")
     p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
                    help="the boxes detection learns: 'observed' (default: seen in at least one "
                    "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")

@@ -36,7 +36,7 @@ DN_LINES = 16  # map polylines per frame that get denoising copies
 
 # -- query denoising ---------------------------------------------------------------------------
 def box_denoising_queries(gt_boxes, gt_labels, range_xy: float, generator: torch.Generator | None = None,
-                          max_gt: int = DN_BOXES):
+                          max_gt: int = DN_BOXES, lag: float = 0.0, dt=None):
     """Positive and negative noisy copies of each frame's first ``max_gt`` valid GT boxes.
 
     gt_boxes [B, G, 11] in the anchor encoding, gt_labels [B, G] (-1 pad). Returns
@@ -45,6 +45,12 @@ def box_denoising_queries(gt_boxes, gt_labels, range_xy: float, generator: torch
     +-0.2 and their yaw by +-0.3 rad; negatives move 2-4 m (+ half the box size) in a random
     direction, so they never lie within the 2 m matching distance of their box. Velocities
     start at zero, as the learned anchors' do.
+
+    ``lag`` > 0: that share of the positives are *lagged* copies instead, shaped like an
+    instance carried from the previous frame whose velocity was wrong
+    (:func:`lagged_copies`); ``dt`` [B] the frame interval in seconds (rows with 0, a scene's
+    first frame, use :data:`LAG_DT`). With ``lag`` 0 the draws, and so the copies, are the
+    same as without the argument.
     """
     b, g, _ = gt_boxes.shape
     dev = gt_boxes.device
@@ -71,9 +77,54 @@ def box_denoising_queries(gt_boxes, gt_labels, range_xy: float, generator: torch
     neg[..., 1] = base[..., 1] + dist * torch.sin(phi)
     anchor = torch.cat([pos, neg], 1)
     anchor[..., 8:11] = 0.0
+    if lag > 0:
+        lagged = lagged_copies(base, dt, rand)
+        pick = rand(b, k) < lag
+        anchor[:, :k] = torch.where(pick[..., None], lagged, anchor[:, :k])
     gt_index = torch.cat([idx, idx], 1)
     positive = torch.cat([idx >= 0, torch.zeros_like(idx, dtype=torch.bool)], 1)
     return anchor.detach(), gt_index, positive
+
+
+# the frame interval a lagged copy assumes where a row has none (the synthetic world's 2 Hz)
+LAG_DT = 0.5
+# lagged copies: the carried velocity is the true one times U(LAG_SCALE), plus N(0, LAG_VEL_SIGMA)
+# per axis; the centre then misses the box by what that wrong velocity did over dt, plus a
+# small localisation error of up to LAG_POS_NOISE m per axis
+LAG_SCALE = (0.1, 1.2)
+LAG_VEL_SIGMA = 0.5
+LAG_POS_NOISE = 0.3
+
+
+def lagged_copies(base, dt, rand):
+    """Denoising copies shaped like carried instances (the temporal part of Sparse4Dv3's
+    temporal instance denoising, without carrying queries between frames): a box tracked into
+    this frame moves by its *estimated* velocity ``v_a`` (:func:`~prismad.model.perception.warp_boxes`),
+    so when ``v_a`` is wrong its centre lags the box by ``(v - v_a) * dt``. Each copy gets
+    ``v_a = s * v + noise`` (s ~ U(:data:`LAG_SCALE`), noise ~ N(0, :data:`LAG_VEL_SIGMA`)
+    per axis), its centre at ``centre - (v - v_a) * dt`` plus up to :data:`LAG_POS_NOISE` m
+    per axis, size and yaw as the box's. Supervised against the box, it teaches the head what
+    the learned anchors (velocity 0, anywhere) cannot: that a carried instance's offset from
+    its box is its velocity error. base [B, K, 11] GT boxes; dt [B] seconds or None."""
+    b, k, _ = base.shape
+    dev = base.device
+    if dt is None:
+        step = torch.full((b,), LAG_DT, device=dev)
+    else:
+        step = torch.where(dt > 0, dt.to(base.dtype), torch.full_like(dt, LAG_DT, dtype=base.dtype))
+    v = base[..., 8:10]
+    lo, hi = LAG_SCALE
+    s = lo + (hi - lo) * rand(b, k, 1)
+    # Box-Muller from the same uniform stream (torch.randn takes no generator on every device)
+    u1, u2 = rand(b, k, 2).clamp(min=1e-7), rand(b, k, 2)
+    noise = torch.sqrt(-2.0 * torch.log(u1)) * torch.cos(2 * math.pi * u2) * LAG_VEL_SIGMA
+    va = s * v + noise
+    out = base.clone()
+    out[..., 0:2] = base[..., 0:2] - (v - va) * step[:, None, None] \
+        + (rand(b, k, 2) * 2 - 1) * LAG_POS_NOISE
+    out[..., 8:10] = va
+    out[..., 10] = 0.0
+    return out
 
 
 def line_denoising_queries(gt_lines, gt_labels, generator: torch.Generator | None = None,

@@ -75,6 +75,9 @@ class StageConfig:
     collision_weight: float = 0.0
     # the box L1's weight of the BEV velocity (vx, vy) in detection and its denoising (1: SparseDrive's)
     velocity_weight: float = 1.0
+    # the share of positive box-denoising copies that are lagged like a carried instance with a
+    # wrong velocity (perception_aux.lagged_copies); 0: none, as the shipped perception trained
+    dn_lag: float = 0.0
     # "observed": the detection head (and the matching that gives the motion targets) learns
     # only the boxes seen in the images (docs/ARCHITECTURE.md, "Observed boxes"); "all": every
     # box in range, seen or not (the shipped perception until 2026-12-21)
@@ -121,13 +124,14 @@ def local_device(device=None) -> torch.device:
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
                  inputs: dict | None = None, denoise: bool = False, generator=None,
                  dense_detached: bool = False, collision_weight: float = 0.0,
-                 targets: str = "observed", velocity_weight: float = 1.0) -> dict:
+                 targets: str = "observed", velocity_weight: float = 1.0, dn_lag: float = 0.0) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
     features with ``dense_detached`` (the head learns, the backbone gets none of its gradient).
     ``targets``: the boxes detection learns (:func:`detection_targets`); ``velocity_weight``:
-    the box L1's weight of vx, vy (:func:`losses.box_weights`)."""
+    the box L1's weight of vx, vy (:func:`losses.box_weights`); ``dn_lag``: the share of lagged
+    box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`)."""
     terms = {}
     det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
     weights = box_weights(velocity_weight)
@@ -137,7 +141,7 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
             terms.update(perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
-                                              dense_detached, weights))
+                                              dense_detached, weights, dn_lag))
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels, weights)
@@ -147,13 +151,14 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
 
 
 def perception_aux_terms(model, aux, batch, inputs, det_labels, dense_head, denoise, generator,
-                         dense_detached: bool = False, box_w=None) -> dict:
+                         dense_detached: bool = False, box_w=None, dn_lag: float = 0.0) -> dict:
     cfg = model.cfg
     feats, ego2img = aux["feats"], inputs["ego2img"]
     image_wh = (cfg.image_width, cfg.image_height)
     terms = {}
     if denoise:
-        anchor, gidx, pos = box_denoising_queries(batch["gt_boxes"], det_labels, cfg.detection.range_xy, generator)
+        anchor, gidx, pos = box_denoising_queries(batch["gt_boxes"], det_labels, cfg.detection.range_xy, generator,
+                                                  lag=dn_lag, dt=batch.get("dt"))
         layers = model.det_head.denoise(feats, ego2img, image_wh, anchor, gidx >= 0)
         terms.update(box_denoising_loss(layers, gidx, pos, batch["gt_boxes"], det_labels, box_w))
         anchor, gidx, pos = line_denoising_queries(batch["gt_map_polylines"], batch["gt_map_labels"], generator)
@@ -362,7 +367,8 @@ class Trainer:
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
                                  dense_detached=self.step < self.dense_warmup_until,
                                  collision_weight=self.sc.collision_weight,
-                                 targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight)
+                                 targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight,
+                                 dn_lag=self.sc.dn_lag)
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
