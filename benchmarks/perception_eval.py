@@ -38,7 +38,8 @@ def table(rows: list[dict]) -> str:
     """Markdown: one row per checkpoint and split."""
     out = ["| checkpoint | split | det mAP (all / observed) | car AP (0.5 / 1 / 2 / 4 m), observed | "
            "pedestrian (all / observed) | truck | map mAP | mAVE (m/s) | car AVE (m/s) | speed of moving "
-           "matches, predicted / GT (m/s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+           "matches, predicted / GT (m/s) | moving matches carried / new (carried: predicted / GT m/s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         det, obs = r["detection"], r.get("detection_observed")
         car = (obs or det)["per_class"]["car"]
@@ -56,6 +57,13 @@ def table(rows: list[dict]) -> str:
                       f"{v['moving_pred_speed']:.2f} / {v['moving_gt_speed']:.2f}"]
         else:
             cells += ["-", "-", "-"]
+        c, n = (v or {}).get("carried"), (v or {}).get("new")
+        if c and n:
+            tail = "" if c["moving_gt_speed"] is None else \
+                f" ({c['moving_pred_speed']:.2f} / {c['moving_gt_speed']:.2f})"
+            cells.append(f"{c['moving_matches']} / {n['moving_matches']}{tail}")
+        else:
+            cells.append("-")
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 

@@ -125,3 +125,8 @@ def test_markdown_velocity_row_gives_each_class_its_match_count():
     md = markdown({"split": "val", "top_k": 2, "perception": {"detection": det, "map": mp, "velocity": vel}})
     assert "car 1.92 (4309) / bus 7.95 (3)" in md
     assert "predicted speed 0.29 against 4.70 m/s" in md
+    carried = {"moving_matches": 3, "moving_pred_speed": 0.1, "moving_gt_speed": 3.0}
+    new = {"moving_matches": 7, "moving_pred_speed": 0.37, "moving_gt_speed": 5.43}
+    md = markdown({"split": "val", "top_k": 2, "perception": {"detection": det, "map": mp, "velocity": {
+        **vel, "carried": carried, "new": new}}})
+    assert "carried instances 3 (0.10 against 3.00), new instances 7 (0.37 against 5.43)" in md

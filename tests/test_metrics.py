@@ -473,6 +473,13 @@ def test_query_class_decoding_and_the_observed_boxes_metric():
     # velocity: the car matched at 0.2 m (|2 - 5| = 3 m/s), the truck by its truck score (0)
     assert q["velocity"]["per_class"] == {"car": {"ave": 3.0, "matches": 1}, "truck": {"ave": 0.0, "matches": 1}}
     assert q["velocity"]["mave"] == 1.5
+    assert "carried" not in q["velocity"]  # outputs without instance-bank slots: no split
+    # with slots: the car query (slot 3) was carried, the other (-1) is new; the one moving
+    # match (the car, 2 against 5 m/s) counts as carried
+    aux["det"]["slot"] = torch.tensor([[3, -1]])
+    v = perception_quality(_instances(aux, 1), OneFrame(), [0], 40.0)["velocity"]
+    assert v["carried"] == {"moving_matches": 1, "moving_pred_speed": 2.0, "moving_gt_speed": 5.0}
+    assert v["new"]["moving_matches"] == 0
     # without the pixel counts (nuScenes targets), only the metric over every box
     del targets["gt_visible_px"]
     assert "detection_observed" not in perception_quality(inst, OneFrame(), [0], 40.0)
@@ -497,3 +504,27 @@ def test_velocity_error_against_a_hand_computed_case():
     assert v["per_class"] == {"car": {"ave": 1.5, "matches": 2}}
     assert v["mave"] == 1.5
     assert v["moving_matches"] == 1 and v["moving_pred_speed"] == 1.0 and v["moving_gt_speed"] == 4.0
+
+
+def test_velocity_error_splits_the_moving_matches_into_carried_and_new():
+    from prismad.eval.perception_metrics import velocity_error
+
+    frame = {
+        "pred": np.array([[10.0, 0.0], [20.0, 0.0], [30.0, 0.0], [40.0, 0.0]]),
+        "pred_label": np.array([0, 0, 0, 0]),
+        "pred_score": np.array([0.9, 0.8, 0.7, 0.6]),
+        "pred_vel": np.array([[3.0, 0.0], [1.0, 0.0], [0.0, 2.0], [0.0, 0.0]]),
+        "pred_carried": np.array([True, False, False, True]),
+        "gt": np.array([[10.0, 0.5], [20.0, 0.0], [30.0, 0.0], [40.0, 0.0]]),
+        "gt_label": np.array([0, 0, 0, 0]),
+        "gt_vel": np.array([[4.0, 0.0], [5.0, 0.0], [0.0, 6.0], [0.2, 0.0]]),
+    }
+    v = velocity_error([frame], 1, ("car",))
+    # moving: the carried car (3 against 4 m/s) and two new ones (1 against 5, 2 against 6);
+    # the fourth GT moves at 0.2 m/s, below the 0.5 m/s of "moving"
+    assert v["carried"] == {"moving_matches": 1, "moving_pred_speed": 3.0, "moving_gt_speed": 4.0}
+    assert v["new"] == {"moving_matches": 2, "moving_pred_speed": 1.5, "moving_gt_speed": 5.5}
+    assert v["moving_matches"] == 3 and v["moving_pred_speed"] == 2.0 and v["moving_gt_speed"] == 5.0
+    # without the flag on every frame there is no split
+    del frame["pred_carried"]
+    assert "carried" not in velocity_error([frame], 1, ("car",))

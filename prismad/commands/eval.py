@@ -193,6 +193,12 @@ def markdown(result: dict) -> str:
             speeds = ("" if v["moving_gt_speed"] is None else
                       f"; moving GT ({v['moving_matches']} matches): predicted speed "
                       f"{v['moving_pred_speed']:.2f} against {v['moving_gt_speed']:.2f} m/s")
+            if speeds and v.get("carried"):
+                speeds += "; " + ", ".join(
+                    f"{k} instances {x['moving_matches']}"
+                    + ("" if x["moving_gt_speed"] is None else
+                       f" ({x['moving_pred_speed']:.2f} against {x['moving_gt_speed']:.2f})")
+                    for k, x in (("carried", v["carried"]), ("new", v["new"])))
             parts.append(_markdown_table(
                 "Velocity (matches at %g m with score >= %g%s)" % (v["threshold_m"], v["min_score"], speeds),
                 ["mAVE (m/s)", "AVE per class (matches)"],

@@ -73,12 +73,19 @@ def _instances(aux: dict, b: int) -> list[dict]:
 
     d_xy, d_lab, d_conf = per_class(det["anchor"][..., :2].cpu(), det["logits"].float().cpu())
     d_vel = det["anchor"][..., 8:10].float().cpu().repeat_interleave(det["logits"].shape[-1], dim=1)
+    # instances carried from the previous frame (their instance-bank slot) against new ones
+    d_carried = (det["slot"] >= 0).cpu().repeat_interleave(det["logits"].shape[-1], dim=1) \
+        if "slot" in det else None
     m_pts, m_lab, m_conf = per_class(map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2).cpu(),
                                      map_["logits"].float().cpu())
-    return [{"det_xy": d_xy[i].numpy(), "det_vel": d_vel[i].numpy(), "det_label": d_lab.numpy(),
-             "det_score": d_conf[i].numpy(),
-             "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy()}
-            for i in range(b)]
+    out = [{"det_xy": d_xy[i].numpy(), "det_vel": d_vel[i].numpy(), "det_label": d_lab.numpy(),
+            "det_score": d_conf[i].numpy(),
+            "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy()}
+           for i in range(b)]
+    if d_carried is not None:
+        for i, o in enumerate(out):
+            o["det_carried"] = d_carried[i].numpy()
+    return out
 
 
 def perception_quality(instances: list[dict], dataset, indices, det_range: float) -> dict:
@@ -104,6 +111,8 @@ def perception_quality(instances: list[dict], dataset, indices, det_range: float
                 "pred_score": inst["det_score"][p_in]}
         if "det_vel" in inst:
             pred["pred_vel"] = inst["det_vel"][p_in]
+        if "det_carried" in inst:
+            pred["pred_carried"] = inst["det_carried"][p_in]
         det_frames.append({**pred, "gt": gt_xy[g_in], "gt_label": gt_lab[g_in], "gt_vel": gt_vel[g_in]})
         if "gt_visible_px" in t:
             seen = g_in & (np.asarray(t["gt_visible_px"])[valid] > 0)

@@ -116,8 +116,11 @@ MOVING_MPS = 0.5
 def velocity_error(frames: list[dict], num_classes: int, class_names=None, skip=()) -> dict:
     """AVE per class and mAVE (module docstring). ``frames`` as for :func:`detection_map`, with
     ``pred_vel`` [P, 2] and ``gt_vel`` [G, 2] (m/s, BEV); classes named in ``skip`` (no velocity)
-    are left out."""
-    per_class, moving_pred, moving_gt = {}, [], []
+    are left out. Where every frame also has ``pred_carried`` [P] (the prediction is an
+    instance carried from the previous frame), the moving matches are also split into
+    ``carried`` and ``new`` (matches, mean predicted and GT speed)."""
+    split = bool(frames) and all("pred_carried" in f for f in frames)
+    per_class, moving_pred, moving_gt, moving_carried = {}, [], [], []
     for c in range(num_classes):
         name = class_names[c] if class_names is not None else c
         if name in skip:
@@ -137,16 +140,26 @@ def velocity_error(frames: list[dict], num_classes: int, class_names=None, skip=
             moving = np.linalg.norm(vg, axis=-1) >= MOVING_MPS
             moving_pred.append(np.linalg.norm(vp[moving], axis=-1))
             moving_gt.append(np.linalg.norm(vg[moving], axis=-1))
+            if split:
+                moving_carried.append(np.asarray(f["pred_carried"][p][keep][moving], bool))
         if errs:
             e = np.concatenate(errs)
             per_class[name] = {"ave": round(float(e.mean()), 4), "matches": int(len(e))}
     mp = np.concatenate(moving_pred) if moving_pred else np.zeros(0)
     mg = np.concatenate(moving_gt) if moving_gt else np.zeros(0)
     m = float(np.mean([v["ave"] for v in per_class.values()])) if per_class else float("nan")
-    return {"mave": round(m, 4), "threshold_m": VELOCITY_THRESHOLD_M, "min_score": VELOCITY_MIN_SCORE,
-            "per_class": per_class, "moving_matches": int(len(mg)),
-            "moving_pred_speed": round(float(mp.mean()), 3) if len(mp) else None,
-            "moving_gt_speed": round(float(mg.mean()), 3) if len(mg) else None}
+    out = {"mave": round(m, 4), "threshold_m": VELOCITY_THRESHOLD_M, "min_score": VELOCITY_MIN_SCORE,
+           "per_class": per_class, **_moving(mp, mg)}
+    if split:
+        mc = np.concatenate(moving_carried) if moving_carried else np.zeros(0, bool)
+        out["carried"], out["new"] = _moving(mp[mc], mg[mc]), _moving(mp[~mc], mg[~mc])
+    return out
+
+
+def _moving(pred_speed: np.ndarray, gt_speed: np.ndarray) -> dict:
+    return {"moving_matches": int(len(gt_speed)),
+            "moving_pred_speed": round(float(pred_speed.mean()), 3) if len(pred_speed) else None,
+            "moving_gt_speed": round(float(gt_speed.mean()), 3) if len(gt_speed) else None}
 
 
 def _named(res: dict, names) -> dict:
