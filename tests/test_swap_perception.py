@@ -42,6 +42,19 @@ def test_merged_has_the_perception_of_one_and_the_planner_of_the_other(two):
     assert all(torch.equal(merged[k], sa[k]) for k in merged if k not in perception)
 
 
+def test_keep_leaves_the_named_perception_module_as_the_planner_has_it(two):
+    a, b, root = two
+    out = root / "kept"
+    assert swap_perception.main(["--planner", str(a), "--perception", str(b), "--out", str(out),
+                                 "--keep", "ego_encoder"]) == 0
+    merged, sa, sb = load_state_dict(out), load_state_dict(a), load_state_dict(b)
+    ego = [k for k in merged if k.startswith("ego_encoder.")]
+    heads = [k for k in merged if k.startswith(("encoder.", "det_head.", "map_head."))]
+    assert ego and any(not torch.equal(sa[k], sb[k]) for k in ego)
+    assert all(torch.equal(merged[k], sa[k]) for k in ego)
+    assert all(torch.equal(merged[k], sb[k]) for k in heads)
+
+
 def test_errors_are_one_line(two, tmp_path, capsys):
     a, b, _ = two
     assert swap_perception.main(["--planner", str(tmp_path / "nope"), "--perception", str(b),
@@ -62,3 +75,8 @@ def test_errors_are_one_line(two, tmp_path, capsys):
     assert swap_perception.main(["--planner", str(stage3), "--perception", str(b),
                                  "--out", str(tmp_path / "o")]) == 2
     assert "stage" in capsys.readouterr().err
+    # --keep names something that is not a perception module
+    assert swap_perception.main(["--planner", str(a), "--perception", str(b), "--out", str(tmp_path / "o"),
+                                 "--keep", "base_planner"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'base_planner' is not a perception module" in err
