@@ -78,14 +78,11 @@ def _instances(aux: dict, b: int) -> list[dict]:
         if "slot" in det else None
     m_pts, m_lab, m_conf = per_class(map_["anchor"].view(b, map_["anchor"].shape[1], -1, 2).cpu(),
                                      map_["logits"].float().cpu())
-    out = [{"det_xy": d_xy[i].numpy(), "det_vel": d_vel[i].numpy(), "det_label": d_lab.numpy(),
-            "det_score": d_conf[i].numpy(),
-            "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy()}
-           for i in range(b)]
-    if d_carried is not None:
-        for i, o in enumerate(out):
-            o["det_carried"] = d_carried[i].numpy()
-    return out
+    return [{"det_xy": d_xy[i].numpy(), "det_vel": d_vel[i].numpy(), "det_label": d_lab.numpy(),
+             "det_score": d_conf[i].numpy(),
+             "map_pts": m_pts[i].numpy(), "map_label": m_lab.numpy(), "map_score": m_conf[i].numpy(),
+             **({} if d_carried is None else {"det_carried": d_carried[i].numpy()})}
+            for i in range(b)]
 
 
 def perception_quality(instances: list[dict], dataset, indices, det_range: float) -> dict:

@@ -115,7 +115,7 @@ def lagged_copies(base, dt, rand):
     v = base[..., 8:10]
     lo, hi = LAG_SCALE
     s = lo + (hi - lo) * rand(b, k, 1)
-    # Box-Muller from the same uniform stream (torch.randn takes no generator on every device)
+    # Gaussian noise by Box-Muller from ``rand``, so every draw comes from the one seeded stream
     u1, u2 = rand(b, k, 2).clamp(min=1e-7), rand(b, k, 2)
     noise = torch.sqrt(-2.0 * torch.log(u1)) * torch.cos(2 * math.pi * u2) * LAG_VEL_SIGMA
     va = s * v + noise
