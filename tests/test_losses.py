@@ -149,3 +149,54 @@ def test_velocity_weight_scales_only_the_velocity_error_of_the_box_l1():
     four, _ = detection_loss([(logits, anchor, None)], gt, labels, box_weights(4.0))
     assert math.isclose(float(one["det_box"]), 2 * 0.5 + 1.5, rel_tol=1e-6)
     assert math.isclose(float(four["det_box"]), 2 * 0.5 + 4 * 1.5, rel_tol=1e-6)
+
+
+def test_forced_matching_keeps_a_carried_query_on_its_object_in_every_layer_but_the_first():
+    # query 2 is nearest GT 0, but query 0 (a carried instance, further away) was matched to
+    # that object last frame: from the second layer on it keeps it, and Hungarian matches the
+    # rest (GT 1 -> query 1); the first layer (the learned anchors alone) is not forced
+    gt = torch.stack([_box(10, 0), _box(-5, 3)])[None]
+    labels = torch.tensor([[0, 8]])
+    anchors = torch.stack([_box(12, 1), _box(-5.2, 3.1), _box(10.1, 0.0)])[None]
+    logits = torch.full((1, 3, 10), -4.0)
+    forced = torch.tensor([[0, -1, -1]])
+    layer = (logits, anchors, None)
+    _, plain = detection_loss([layer, layer], gt, labels)
+    assert plain.tolist() == [[-1, 1, 0]]
+    _, assign = detection_loss([layer, layer], gt, labels, forced=forced)
+    assert assign.tolist() == [[0, 1, -1]]
+    _, first_only = detection_loss([layer], gt, labels, forced=forced)
+    assert first_only.tolist() == [[-1, 1, 0]]
+    # the box loss follows the assignment: query 0 pays its 2 m + 1 m offset (x2 weights)
+    terms_f, _ = detection_loss([layer, layer], gt, labels, forced=forced)
+    terms_p, _ = detection_loss([layer, layer], gt, labels)
+    assert float(terms_f["det_box"]) > float(terms_p["det_box"]) + 2.0
+
+
+def test_forced_matching_ignores_padding_and_repeated_claims():
+    gt = torch.stack([_box(10, 0), _box(-5, 3), _box(0, 0)])[None]
+    labels = torch.tensor([[0, -1, 8]])  # row 1 is padding (not a target)
+    anchors = torch.stack([_box(0.1, 0), _box(10, 0.2), _box(20, 20), _box(9.9, 0)])[None]
+    logits = torch.full((1, 4, 10), -4.0)
+    layer = (logits, anchors, None)
+    # query 2 claims the padding row: ignored, Hungarian decides (query 3 is the nearest to row 0)
+    forced = torch.tensor([[-1, -1, 1, -1]])
+    _, a = detection_loss([layer, layer], gt, labels, forced=forced)
+    assert a.tolist() == [[2, -1, -1, 0]]
+    forced = torch.tensor([[-1, 0, -1, 0]])  # two claims of row 0: the first one wins
+    _, a = detection_loss([layer, layer], gt, labels, forced=forced)
+    assert a.tolist() == [[2, 0, -1, -1]]
+
+
+def test_track_targets_follow_the_bank_slot_to_this_frames_gt_row():
+    from prismad.train.losses import bank_track_ids, track_targets
+
+    prev = torch.tensor([[7, 9, -1]])        # bank slots 0..2: GT ids 7, 9, none
+    slot = torch.tensor([[1, 0, 2, -1]])     # queries 0..2 carried from slots 1, 0, 2; query 3 new
+    gt_ids = torch.tensor([[9, 5, 7, -1]])
+    labels = torch.tensor([[0, 1, -1, -1]])  # id 7 is here but not a target this frame
+    assert track_targets(prev, slot, gt_ids, labels).tolist() == [[0, -1, -1, -1]]
+    # and back: the final assignment gives the ids the kept bank instances carry on
+    assign = torch.tensor([[0, -1, 1, -1]])
+    keep = torch.tensor([[2, 0, 3]])
+    assert bank_track_ids(assign, gt_ids, keep).tolist() == [[5, 9, -1]]

@@ -246,3 +246,12 @@ def test_cli_refuses_a_lag_share_outside_0_1(tmp_path, capsys):
         assert main(["train", "--config", "xs", "--out", str(tmp_path), "--dn-lag", bad]) == 2
         err = capsys.readouterr().err
         assert "--dn-lag" in err and "Traceback" not in err
+
+
+def test_cli_refuses_track_matching_with_a_frozen_perception(tmp_path, capsys):
+    from prismad.cli import main
+
+    assert main(["train", "--config", "xs", "--out", str(tmp_path), "--stage", "1", "--init", str(tmp_path),
+                 "--freeze-perception", "--track-match"]) == 2
+    err = capsys.readouterr().err
+    assert "--track-match" in err and "Traceback" not in err

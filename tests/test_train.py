@@ -174,3 +174,23 @@ def test_torchrun_two_processes(tmp_path):
 
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["stages"][0]["steps"] == 3
+
+
+def test_track_matching_carries_gt_ids_through_the_bank_and_resumes_them(xs_train_set, tmp_path):
+    cfg = get_config("xs")
+    sc = dict(stage=1, epochs=1, lanes=2, lr=1e-3, warmup_steps=2, checkpoint_every=1000, track_match=True)
+    full = Trainer(cfg, xs_train_set, tmp_path / "full", StageConfig(**sc, max_steps=4), progress=False)
+    full.fit()
+    ids = full.track_ids
+    assert ids.shape == (2, cfg.detection.num_temporal) and int((ids >= 0).sum()) > 0
+    known = {int(i) for n in range(len(xs_train_set)) for i in xs_train_set[n]["gt_instance_ids"] if i >= 0}
+    assert {int(i) for i in ids.flatten() if i >= 0} <= known
+    cut = Trainer(cfg, xs_train_set, tmp_path / "cut", StageConfig(**sc, max_steps=2), progress=False)
+    cut.fit()
+    resumed = Trainer(cfg, xs_train_set, tmp_path / "cut", StageConfig(**sc, max_steps=4), progress=False)
+    assert resumed.try_resume() and torch.equal(resumed.track_ids, cut.track_ids)
+    resumed.fit()
+    assert torch.equal(resumed.track_ids, full.track_ids)
+    a, b = _weights(full.model), _weights(resumed.model)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k

@@ -163,6 +163,8 @@ def _run(args) -> int:
         raise UserError(f"--velocity-weight must be >= 0, got {args.velocity_weight}")
     if not 0 <= args.dn_lag <= 1:
         raise UserError(f"--dn-lag must be within [0, 1], got {args.dn_lag}")
+    if args.track_match and args.freeze_perception:
+        raise UserError("--track-match trains detection: it does not go with --freeze-perception")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     if args.freeze_perception and stages[0] == 1 and not args.init:
         raise UserError("stage 1 with --freeze-perception continues a trained stage-1 checkpoint: give --init")
@@ -185,6 +187,7 @@ def _run(args) -> int:
                          perception_aux=not args.no_perception_aux,
                          collision_weight=args.collision_weight,
                          velocity_weight=args.velocity_weight, dn_lag=args.dn_lag,
+                         track_match=args.track_match,
                          detection_targets=args.detection_targets)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
@@ -250,6 +253,11 @@ def register(sub) -> None:
                    help="share (0-1) of the positive box-denoising copies that are lagged like an "
                    "instance carried from the last frame with a wrong velocity, so the head learns "
                    "velocity from the offset (default 0, as the shipped perception trained)")
+    p.add_argument("--track-match", action="store_true",
+                   help="track-consistent matching in detection's loss: an instance carried from "
+                   "the last frame stays matched to the GT object it was matched to there (MOTR's "
+                   "rule for track queries); default off, Hungarian matching alone as the shipped "
+                   "perception trained")
     p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
                    help="the boxes detection learns: 'observed' (default: seen in at least one "
                    "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")

@@ -95,10 +95,55 @@ def labels_in_range(gt_boxes, gt_labels, range_xy: float, visible_px=None):
     return torch.where(keep, gt_labels, torch.full_like(gt_labels, -1))
 
 
-def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = None) -> tuple[dict, torch.Tensor]:
+def _assign(cost: torch.Tensor, forced: torch.Tensor | None) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian matching of the rows (queries) to the columns (GT) of ``cost`` [N, G], with
+    ``forced`` [N] (column or -1) rows matched to their column first (each column once, the
+    first row that claims it); the rest are matched among themselves."""
+    if forced is None or not bool((forced >= 0).any()):
+        return hungarian(cost)
+    f = forced.cpu().numpy()
+    rows_f, cols_f = [], []
+    for q in np.flatnonzero(f >= 0):
+        if f[q] not in cols_f:
+            rows_f.append(int(q))
+            cols_f.append(int(f[q]))
+    free_r = np.setdiff1d(np.arange(cost.shape[0]), rows_f)
+    free_c = np.setdiff1d(np.arange(cost.shape[1]), cols_f)
+    sub = cost[torch.as_tensor(free_r, device=cost.device)][:, torch.as_tensor(free_c, device=cost.device)]
+    r, c = hungarian(sub) if free_c.size else (np.zeros(0, int), np.zeros(0, int))
+    rows = np.concatenate([np.asarray(rows_f, int), free_r[r]])
+    cols = np.concatenate([np.asarray(cols_f, int), free_c[c]])
+    return rows, cols
+
+
+def track_targets(prev_ids: torch.Tensor, slot: torch.Tensor, gt_ids: torch.Tensor,
+                  gt_labels: torch.Tensor) -> torch.Tensor:
+    """The forced assignment of track-consistent matching (MOTR's rule for track queries):
+    a query carried from bank slot ``s`` (``slot`` [B, N], -1 for new queries) whose instance
+    was matched last frame to GT instance ``prev_ids[b, s]`` ([B, Nt], -1: none) is matched
+    again to that instance when it is among this frame's targets (``gt_ids`` [B, G] with
+    ``gt_labels`` [B, G] >= 0). Returns [B, N]: the GT row, or -1 (Hungarian decides)."""
+    ids = torch.gather(prev_ids, 1, slot.clamp(min=0))
+    ids = torch.where(slot >= 0, ids, torch.full_like(ids, -1))
+    hit = (ids[:, :, None] == gt_ids[:, None, :]) & (ids[:, :, None] >= 0) & (gt_labels[:, None, :] >= 0)
+    return torch.where(hit.any(-1), hit.float().argmax(-1), torch.full_like(ids, -1))
+
+
+def bank_track_ids(assign: torch.Tensor, gt_ids: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """The GT instance id of each instance the bank keeps (``keep`` [B, Nt] query indices),
+    from the final layer's ``assign`` [B, N] (GT row or -1): [B, Nt], -1 for unmatched."""
+    ids = torch.gather(gt_ids, 1, assign.clamp(min=0))
+    ids = torch.where(assign >= 0, ids, torch.full_like(ids, -1))
+    return torch.gather(ids, 1, keep)
+
+
+def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = None,
+                   forced: torch.Tensor | None = None) -> tuple[dict, torch.Tensor]:
     """layers: [(logits [B,N,C], anchor [B,N,11], quality [B,N,2] or None)] per decoder layer;
     ``weights``: the box L1's per-dimension weights (default :data:`BOX_WEIGHTS`), in the
-    matching cost as in the loss.
+    matching cost as in the loss; ``forced`` [B, N] (GT row or -1, :func:`track_targets`):
+    queries matched to those GT before the Hungarian matching of the rest, in every layer but
+    the first (whose queries are the learned anchors alone, before the carried instances join).
 
     Returns the loss terms and the final layer's assignment [B, N] (gt index or -1).
     """
@@ -118,7 +163,13 @@ def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = N
             with torch.no_grad():
                 cost = 2.0 * _focal_class_cost(logits[i], g_lab) + \
                     0.25 * ((anchor[i][:, None] - g_box[None]).abs() * w).sum(-1)
-            r, c = hungarian(cost)
+            f_i = None
+            if forced is not None and li > 0:  # GT row -> its column among the valid ones
+                col = torch.cumsum(valid.long(), 0) - 1
+                f = forced[i]
+                ok = (f >= 0) & valid[f.clamp(min=0)]
+                f_i = torch.where(ok, col[f.clamp(min=0)], torch.full_like(f, -1))
+            r, c = _assign(cost, f_i)
             r_t, c_t = torch.as_tensor(r, device=logits.device), torch.as_tensor(c, device=logits.device)
             targets[i, r_t, g_lab[c_t]] = 1.0
             diff = (anchor[i, r_t] - g_box[c_t]).abs() * w

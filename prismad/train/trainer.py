@@ -37,6 +37,7 @@ from prismad.train.perception_aux import (
     line_denoising_queries,
 )
 from prismad.train.losses import (
+    bank_track_ids,
     box_weights,
     detection_loss,
     labels_in_range,
@@ -45,6 +46,7 @@ from prismad.train.losses import (
     plan_collision_loss,
     plan_loss,
     status_loss,
+    track_targets,
     weighted_total,
 )
 
@@ -78,6 +80,10 @@ class StageConfig:
     # the share of positive box-denoising copies that are lagged like a carried instance with a
     # wrong velocity (perception_aux.lagged_copies); 0: none, as the shipped perception trained
     dn_lag: float = 0.0
+    # track-consistent matching (losses.track_targets): an instance carried from the last frame
+    # stays matched to the GT instance it was matched to there; False: Hungarian alone, as the
+    # shipped perception trained
+    track_match: bool = False
     # "observed": the detection head (and the matching that gives the motion targets) learns
     # only the boxes seen in the images (docs/ARCHITECTURE.md, "Observed boxes"); "all": every
     # box in range, seen or not (the shipped perception until 2026-12-21)
@@ -124,19 +130,23 @@ def local_device(device=None) -> torch.device:
 def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, dense_head=None,
                  inputs: dict | None = None, denoise: bool = False, generator=None,
                  dense_detached: bool = False, collision_weight: float = 0.0,
-                 targets: str = "observed", velocity_weight: float = 1.0, dn_lag: float = 0.0) -> dict:
+                 targets: str = "observed", velocity_weight: float = 1.0, dn_lag: float = 0.0,
+                 det_forced: torch.Tensor | None = None) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
     features with ``dense_detached`` (the head learns, the backbone gets none of its gradient).
     ``targets``: the boxes detection learns (:func:`detection_targets`); ``velocity_weight``:
     the box L1's weight of vx, vy (:func:`losses.box_weights`); ``dn_lag``: the share of lagged
-    box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`)."""
+    box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`); ``det_forced``:
+    queries matched to given GT rows first (:func:`losses.track_targets`). The final layer's
+    assignment is left in ``aux["det_assign"]`` (for the training loop's track ids)."""
     terms = {}
     det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
     weights = box_weights(velocity_weight)
     if stage in (1, 2):
-        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels, weights)
+        det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels, weights,
+                                           forced=det_forced)
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
@@ -145,6 +155,7 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels, weights)
+    aux["det_assign"] = assign
     terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
                                aux["fused"], batch, stage, collision_weight))
     return terms
@@ -265,6 +276,9 @@ class Trainer:
         self.epoch = 0
         self.pos = 0  # step within the epoch
         self.lane_state = self.model.initial_state(sc.lanes)
+        # track-consistent matching: the GT instance id of each lane's bank instance (-1: none)
+        self.track_ids = torch.full((sc.lanes, model_cfg.detection.num_temporal), -1, dtype=torch.long,
+                                    device=self.device)
         self.history: list[dict] = []
 
     def _build_model(self, cfg: ModelConfig, init_from) -> PrismAD:
@@ -303,6 +317,7 @@ class Trainer:
             "step": self.step, "epoch": self.epoch, "pos": self.pos,
             "rng": torch.get_rng_state(),
             "lane_state": self.lane_state,
+            "track_ids": self.track_ids,
             "aux_gen": self.aux_gen.get_state(),
         }
         if self.dense_head is not None:
@@ -323,6 +338,8 @@ class Trainer:
         self.step, self.epoch, self.pos = state["step"], state["epoch"], state["pos"]
         torch.set_rng_state(state["rng"])
         self.lane_state = {k: v.to(self.device) for k, v in state["lane_state"].items()}
+        if "track_ids" in state and state["track_ids"].shape == self.track_ids.shape:
+            self.track_ids = state["track_ids"].to(self.device)
         if "aux_gen" in state:
             try:
                 self.aux_gen.set_state(state["aux_gen"])
@@ -361,14 +378,22 @@ class Trainer:
         aux_on = self.sc.perception_aux and not self.sc.freeze_perception
         if self.dense_head is not None:
             self.dense_head.train()
+        track = self.sc.track_match and not self.sc.freeze_perception and self.sc.stage in (1, 2)
         with autocast(dev, self.precision):
             out, new_state, aux = fwd(inputs, state)
+            forced = None
+            if track:
+                labels = detection_targets(batch, self.model.cfg.detection.range_xy, self.sc.detection_targets)
+                forced = track_targets(self.track_ids[lanes], aux["det"]["slot"], batch["gt_instance_ids"], labels)
             terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
                                  dense_detached=self.step < self.dense_warmup_until,
                                  collision_weight=self.sc.collision_weight,
                                  targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight,
-                                 dn_lag=self.sc.dn_lag)
+                                 dn_lag=self.sc.dn_lag, det_forced=forced)
+        if track:
+            self.track_ids[lanes] = bank_track_ids(aux["det_assign"], batch["gt_instance_ids"],
+                                                   aux["det"]["bank_keep"])
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
