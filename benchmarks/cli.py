@@ -310,13 +310,13 @@ def register(sub) -> None:
         "preprocess", help="JPEG decode + resize of a six-camera frame, per decoder",
         description="Decode six 1600x900 JPEGs and resize/crop them to the model input "
                     "(prismad.preprocess), ms of wall time per frame, for each decoder "
-                    "available: cv2, PIL, simplejpeg (one thread), the server's path with "
+                    "available: cv2, PIL, simplejpeg, PyTurboJPEG (one thread), the server's path with "
                     "reduced-size JPEG decoding and without it (six images in parallel, and on "
                     "one thread); then the plan shift of the reduced-size decode against a full "
                     "decode on the http benchmark's frames.")
     q.add_argument("--config", default="tiny,paper", help="comma list of configs (input sizes)")
     q.add_argument("--decoders", default=None, help="comma list of cv2, pil, simplejpeg, "
-                   "server, server-full, server-1t, server-full-1t")
+                   "turbojpeg, server, server-full, server-1t, server-full-1t")
     q.add_argument("--iters", type=int, default=30)
     q.add_argument("--warmup", type=int, default=3)
     q.add_argument("--quality", type=int, default=90)

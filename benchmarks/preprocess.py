@@ -14,7 +14,10 @@ scale to the input width, crop from the top, intrinsics adjusted):
 - ``server-1t`` / ``server-full-1t``: the server's path with the six images decoded one
   after the other on one thread (``parallel=False``), to show what the parallel decode buys;
 - ``simplejpeg`` (when installed): ``simplejpeg.decode_jpeg`` at the same DCT scale as the
-  server, then the same fused resize/crop (libjpeg-turbo both; a side-by-side of the binding).
+  server, then the same fused resize/crop (libjpeg-turbo both; a side-by-side of the binding);
+- ``turbojpeg`` (when PyTurboJPEG and the system's libturbojpeg are installed): the same
+  through TurboJPEG's own API (``TurboJPEG.decode`` with the same scaling factor), the
+  system's libjpeg-turbo build instead of the one inside the OpenCV wheel.
 
 OpenCV's own threading is off (``cv2.setNumThreads(1)``); ``cv2``, ``pil``, ``simplejpeg`` and
 the ``-1t`` rows run on one thread, ``server`` and ``server-full`` decode a frame's six images
@@ -36,7 +39,7 @@ import numpy as np
 
 from benchmarks.common import latency_summary, machine_info
 
-DECODERS = ("cv2", "pil", "simplejpeg", "server", "server-full", "server-1t", "server-full-1t")
+DECODERS = ("cv2", "pil", "simplejpeg", "turbojpeg", "server", "server-full", "server-1t", "server-full-1t")
 
 
 def make_jpegs(height: int = 900, width: int = 1600, quality: int = 90) -> tuple[list[bytes], dict]:
@@ -57,7 +60,17 @@ def make_jpegs(height: int = 900, width: int = 1600, quality: int = 90) -> tuple
                    "bytes_per_frame": sum(len(j) for j in jpegs)}
 
 
-def _decoders(cfg, available_pil: bool, available_sj: bool = False):
+def _turbojpeg():
+    """A ``TurboJPEG`` handle, or None when PyTurboJPEG or its shared library is missing."""
+    try:
+        from turbojpeg import TurboJPEG
+
+        return TurboJPEG()
+    except (ImportError, OSError, RuntimeError):  # no package / no libturbojpeg / wrong version
+        return None
+
+
+def _decoders(cfg, available_pil: bool, available_sj: bool = False, tj=None):
     import cv2
 
     from prismad.config import CAMERA_NAMES
@@ -102,6 +115,18 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False):
                                               min_height=1))
         return out
 
+    def tj_decode(jpegs):
+        from turbojpeg import TJPF_RGB
+
+        from serving.frames import jpeg_reduction
+
+        out = []
+        for j in jpegs:
+            w = tj.decode_header(j)[0]
+            r = jpeg_reduction(w, cfg.image_width)
+            out.append(tj.decode(j, TJPF_RGB, scaling_factor=(1, r) if r > 1 else None))
+        return out
+
     def sj_prep(images):
         pix = np.empty((len(images), h, w, 3), np.uint8)
         for i, im in enumerate(images):
@@ -113,6 +138,8 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False):
         out["pil"] = (pil_decode, prep)
     if available_sj:
         out["simplejpeg"] = (sj_decode, sj_prep)
+    if tj is not None:
+        out["turbojpeg"] = (tj_decode, sj_prep)
     out["server"] = (None, server(True))
     out["server-full"] = (None, server(False))
     out["server-1t"] = (None, server(True, False))
@@ -143,13 +170,14 @@ def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
         have_sj = True
     except ImportError:
         have_sj = False
+    tj = _turbojpeg()
     cv2.setNumThreads(1)
     pool_threads = image_pool()._max_workers
     jpegs, frame = make_jpegs(height, width, quality)
     rows = []
     for name in configs:
         cfg = get_config(name)
-        table = _decoders(cfg, have_pil, have_sj)
+        table = _decoders(cfg, have_pil, have_sj, tj)
         wanted = decoders or list(table)
         unknown = [d for d in wanted if d not in DECODERS]
         if unknown:

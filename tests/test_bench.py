@@ -207,3 +207,25 @@ def test_precision_table_has_as_many_separators_as_columns():
               "speed": {c: {p: {"fps": 1.0, "speedup": 1.0} for p in ("fp32", "int8")} for c in ("tiny", "paper")}}
     rows = [line for line in precision_markdown(report).splitlines() if line.startswith("|")]
     assert len(rows) == 4 and len({row.count("|") for row in rows}) == 1, rows
+
+
+def test_turbojpeg_row_decodes_the_same_pixels_as_opencv_at_the_same_scale():
+    """The ``turbojpeg`` row (when PyTurboJPEG and libturbojpeg are installed) decodes at the
+    server's DCT scale: the same pixels as OpenCV's libjpeg-turbo within one level."""
+    import cv2
+    import numpy as np
+
+    from benchmarks.preprocess import _decoders, _turbojpeg, make_jpegs
+    from prismad.config import get_config
+
+    tj = _turbojpeg()
+    if tj is None:
+        pytest.skip("PyTurboJPEG or libturbojpeg not installed")
+    cfg = get_config("tiny")
+    jpegs, _ = make_jpegs()  # 1600x900: a 1/2 decode for the 256-wide input
+    decode, _ = _decoders(cfg, False, False, tj)["turbojpeg"]
+    got = decode(jpegs[:2])
+    for j, im in zip(jpegs, got):
+        ref = cv2.cvtColor(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_REDUCED_COLOR_2), cv2.COLOR_BGR2RGB)
+        assert im.shape == ref.shape == (450, 800, 3)
+        assert int(np.abs(im.astype(int) - ref).max()) <= 1
