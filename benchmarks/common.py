@@ -45,6 +45,15 @@ def cpu_flags() -> list[str]:
     return []
 
 
+def _stopped(pid: str) -> bool:
+    """Whether process ``pid`` is stopped (state T: paused with SIGSTOP, using no CPU)."""
+    try:
+        with open(f"/proc/{int(pid)}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (OSError, ValueError, IndexError):
+        return False
+
+
 def other_load() -> dict:
     """What else runs on the machine: load average and whether a training job is alive."""
     out = {}
@@ -56,13 +65,16 @@ def other_load() -> dict:
         r = subprocess.run(["pgrep", "-f", "prismad train"], capture_output=True, text=True,
                            timeout=5)
         pids = [p for p in r.stdout.split() if p.strip() and int(p) != os.getpid()]
-        out["training_job_running"] = bool(pids)
+        paused = [p for p in pids if _stopped(p)]  # SIGSTOPped for the benchmark: not load
+        out["training_job_running"] = len(pids) > len(paused)
+        if paused:
+            out["training_jobs_paused"] = len(paused)
         r = subprocess.run(["pgrep", "-af", "prismad "], capture_output=True, text=True, timeout=5)
         others = []
         for line in r.stdout.splitlines():
             pid, _, cmd = line.partition(" ")
             words = cmd.split()
-            if int(pid) == os.getpid() or "prismad" not in cmd or "pgrep" in cmd:
+            if int(pid) == os.getpid() or "prismad" not in cmd or "pgrep" in cmd or _stopped(pid):
                 continue
             for i, w in enumerate(words):  # "prismad <subcommand>" only, no paths or arguments
                 if w.endswith("prismad") and i + 1 < len(words) and words[i + 1] != "bench":

@@ -15,14 +15,20 @@ scale to the input width, crop from the top, intrinsics adjusted):
   after the other on one thread (``parallel=False``), to show what the parallel decode buys;
 - ``simplejpeg`` (when installed): ``simplejpeg.decode_jpeg`` at the same DCT scale as the
   server, then the same fused resize/crop (libjpeg-turbo both; a side-by-side of the binding);
+- ``floor`` / ``floor-1t``: the least any decode of these bytes costs here, to set the
+  targets against: the six JPEGs decoded at 1/8 scale (libjpeg's DC-only path: the entropy
+  decoding and hardly anything else) with no resize, in parallel on the server's pool and on
+  one thread;
 - ``turbojpeg`` (when PyTurboJPEG and the system's libturbojpeg are installed): the same
   through TurboJPEG's own API (``TurboJPEG.decode`` with the same scaling factor), the
   system's libjpeg-turbo build instead of the one inside the OpenCV wheel.
 
-OpenCV's own threading is off (``cv2.setNumThreads(1)``); ``cv2``, ``pil``, ``simplejpeg`` and
-the ``-1t`` rows run on one thread, ``server`` and ``server-full`` decode a frame's six images
-in parallel on the server's image pool (every CPU available). Milliseconds of wall time per
-frame (six images), median and p90 over ``iters`` frames after warm-up, plus the decode share.
+OpenCV's own threading is off (``cv2.setNumThreads(1)``); ``cv2``, ``pil``, ``simplejpeg``,
+``turbojpeg`` and the ``-1t`` rows run on one thread, ``server``, ``server-full`` and ``floor``
+decode a frame's six images in parallel on the server's image pool (every CPU available).
+Milliseconds of wall time per frame (six images), median and p90 over ``iters`` frames after
+warm-up, plus the decode share. The decoders take turns frame by frame (round robin), so that
+a drift of the machine's speed shifts every row alike.
 
 The plan shift (``shift``): the frames of ``prismad bench http`` (the same rendered
 sequences), each planned from a reduced-scale decode (``fast``) and from a full decode with
@@ -39,7 +45,7 @@ import numpy as np
 
 from benchmarks.common import latency_summary, machine_info
 
-DECODERS = ("cv2", "pil", "simplejpeg", "turbojpeg", "server", "server-full", "server-1t", "server-full-1t")
+DECODERS = ("cv2", "pil", "simplejpeg", "turbojpeg", "floor", "floor-1t", "server", "server-full", "server-1t", "server-full-1t")
 
 
 def make_jpegs(height: int = 900, width: int = 1600, quality: int = 90) -> tuple[list[bytes], dict]:
@@ -140,6 +146,20 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False, tj=None):
         out["simplejpeg"] = (sj_decode, sj_prep)
     if tj is not None:
         out["turbojpeg"] = (tj_decode, sj_prep)
+    def floor(parallel):
+        from serving.frames import image_pool
+
+        flag = cv2.IMREAD_REDUCED_COLOR_8
+
+        def one(j):
+            return cv2.imdecode(np.frombuffer(j, np.uint8), flag)
+
+        def run(jpegs):
+            return list(image_pool().map(one, jpegs)) if parallel else [one(j) for j in jpegs]
+        return run
+
+    out["floor"] = (None, floor(True))
+    out["floor-1t"] = (None, floor(False))
     out["server"] = (None, server(True))
     out["server-full"] = (None, server(False))
     out["server-1t"] = (None, server(True, False))
@@ -182,13 +202,19 @@ def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
         unknown = [d for d in wanted if d not in DECODERS]
         if unknown:
             raise ValueError(f"--decoders: {unknown[0]} is not one of {', '.join(DECODERS)}")
+        present = []
         for dec in wanted:
-            if dec not in table:
+            if dec in table:
+                present.append(dec)
+            else:
                 log(f"  {dec}: not installed, skipped")
-                continue
-            decode, finish = table[dec]
-            total, decode_only = [], []
-            for i in range(warmup + iters):
+        # round robin: each iteration times one frame of every decoder in turn, so that a
+        # drift of the machine's speed during the run shifts every row alike
+        total = {d: [] for d in present}
+        decode_only = {d: [] for d in present}
+        for i in range(warmup + iters):
+            for dec in present:
+                decode, finish = table[dec]
                 t0 = time.perf_counter()
                 if decode is None:
                     finish(jpegs)
@@ -199,16 +225,18 @@ def run_preprocess(configs=("tiny", "paper"), iters: int = 30, warmup: int = 3,
                     finish(images)
                 t2 = time.perf_counter()
                 if i >= warmup:
-                    total.append(t2 - t0)
+                    total[dec].append(t2 - t0)
                     if t1 is not None:
-                        decode_only.append(t1 - t0)
-            threads = pool_threads if dec in ("server", "server-full") else 1
+                        decode_only[dec].append(t1 - t0)
+        for dec in present:
+            threads = pool_threads if dec in ("server", "server-full", "floor") else 1
             row = {"config": cfg.name, "input": f"{cfg.image_width}x{cfg.image_height}",
                    "decoder": dec, "threads": threads, "iterations": iters,
-                   **latency_summary(total, "ms_per_frame")}
-            if decode_only:
-                row["decode_ms_p50"] = round(float(np.median(decode_only)) * 1e3, 3)
-                row["decode_share"] = round(float(np.median(decode_only)) / float(np.median(total)), 3)
+                   **latency_summary(total[dec], "ms_per_frame")}
+            if decode_only[dec]:
+                med = float(np.median(decode_only[dec]))
+                row["decode_ms_p50"] = round(med * 1e3, 3)
+                row["decode_share"] = round(med / float(np.median(total[dec])), 3)
             rows.append(row)
             log(f"  {cfg.name} {dec}: {row['ms_per_frame_p50']:.2f} ms per frame (six images)")
     shift = None
@@ -303,7 +331,8 @@ def preprocess_markdown(report: dict) -> str:
                      f"| {r['ms_per_frame_p50']:.2f} | {r['ms_per_frame_p90']:.2f} | {share} |")
     lines += ["", "`server` is `serving.frames.decode_frame` (reduced-size JPEG decoding on, the "
               "six images in parallel), `server-full` the same with it off, `-1t` the same on "
-              "one thread."]
+              "one thread; `floor` the six JPEGs decoded at 1/8 scale with no resize (the "
+              "entropy decoding, the least any decode of these bytes costs)."]
     sh = report.get("plan_shift")
     if sh:
         lines += ["", f"Plan shift of the server's decode ({sh['decode']}, config {sh['config']}) "

@@ -229,3 +229,27 @@ def test_turbojpeg_row_decodes_the_same_pixels_as_opencv_at_the_same_scale():
         ref = cv2.cvtColor(cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_REDUCED_COLOR_2), cv2.COLOR_BGR2RGB)
         assert im.shape == ref.shape == (450, 800, 3)
         assert int(np.abs(im.astype(int) - ref).max()) <= 1
+
+
+def test_a_paused_job_is_reported_as_paused_not_as_load():
+    import signal
+    import time
+    import subprocess
+    import sys
+
+    from benchmarks.common import _stopped
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert not _stopped(str(proc.pid))
+        proc.send_signal(signal.SIGSTOP)
+        for _ in range(100):
+            if _stopped(str(proc.pid)):
+                break
+            time.sleep(0.01)
+        assert _stopped(str(proc.pid))
+        proc.send_signal(signal.SIGCONT)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not _stopped("999999999")  # no such process
