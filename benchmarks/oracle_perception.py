@@ -96,9 +96,20 @@ def oracle_cache(model, cache: dict, targets: dict, det: bool = True, map_: bool
     return out
 
 
+def fresh_planner(model, seed: int = 0) -> None:
+    """Re-initialise ``model``'s planner side (the partition and the base planner) in place, as
+    a new model with ``seed`` would have it; perception and the k-means anchors stay."""
+    from prismad.model.prismad import PrismAD
+
+    torch.manual_seed(seed)
+    new = PrismAD(model.cfg, with_base_planner=True)
+    for name in ("partition", "base_planner"):
+        getattr(model, name).load_state_dict(getattr(new, name).state_dict())
+
+
 def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, batch_size: int = 64,
         data: str = "synthetic", seed: int = 0, progress: bool = True, out_dir: str | None = None,
-        log=print) -> dict:
+        fresh: bool = False, log=print) -> dict:
     from prismad.checkpoint import read_config
     from prismad.commands.data_access import open_split
     from prismad.eval.evaluate import ground_truth, score
@@ -122,6 +133,8 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
                               progress=progress)
         flags = {"det": v in ("det", "both"), "map_": v in ("map", "both")}
         model = trainer.model
+        if fresh:
+            fresh_planner(model, seed)
         val_cache = load_or_build_cache(model, val_set, progress=progress)
         trainer.cache = oracle_cache(model, trainer.cache, tr_t, **flags)
         val_cache = oracle_cache(model, val_cache, va_t, **flags)
@@ -134,11 +147,12 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
         log(f"  {v}: val L2 {row['all']['l2_avg']:.3f} m, {row['all']['frames_with_collision']} colliding "
             f"frames; hazard {h.get('l2_avg', float('nan')):.3f} m, {h.get('frames_with_collision')}")
     return {"benchmark": "oracle_perception", "checkpoint": str(checkpoint), "config": cfg.name,
-            "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed, "rows": rows}
+            "planner": "fresh" if fresh else "continued", "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed, "rows": rows}
 
 
 def markdown(report: dict) -> str:
-    lines = [f"Stage-1 planners of `{report['checkpoint']}` continued {report['epochs']} epochs on "
+    how = ("trained afresh" if report.get("planner") == "fresh" else "continued")
+    lines = [f"Stage-1 planners of `{report['checkpoint']}` {how} {report['epochs']} epochs on "
              "oracle instances (val):", "",
              "| instances | val L2 (m) | collision rate | colliding frames | hazard L2 | hazard colliding |",
              "|---|---|---|---|---|---|"]
@@ -161,6 +175,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--data", default="synthetic")
+    p.add_argument("--fresh-planner", action="store_true",
+                   help="start the planner side (partition, base planner) from a fresh initialisation "
+                   "instead of the checkpoint's (perception and anchors stay)")
     p.add_argument("--out-dir", help="where the trained planners go (default: a temporary directory)")
     p.add_argument("--json", help="write the report here")
     p.add_argument("--no-progress", action="store_true")
@@ -174,7 +191,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     try:
         report = run(args.checkpoint, tuple(v for v in args.variants.split(",") if v), args.epochs, args.lr,
-                     args.batch_size, args.data, progress=not args.no_progress, out_dir=args.out_dir)
+                     args.batch_size, args.data, progress=not args.no_progress, out_dir=args.out_dir,
+                     fresh=args.fresh_planner)
     except ValueError as exc:
         print(f"oracle_perception: error: {exc}", file=sys.stderr)
         return 2

@@ -73,3 +73,22 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["--checkpoint", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint" in err[0]
+
+
+def test_fresh_planner_resets_the_planner_side_only():
+    from benchmarks.oracle_perception import fresh_planner
+
+    torch.manual_seed(3)
+    m = PrismAD(get_config("xs"), with_base_planner=True)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(1.0)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    fresh_planner(m, seed=0)
+    torch.manual_seed(0)
+    ref = PrismAD(get_config("xs"), with_base_planner=True).state_dict()
+    for k, v in m.state_dict().items():
+        if k.startswith(("partition.", "base_planner.")):
+            assert torch.equal(v, ref[k]), k
+        else:
+            assert torch.equal(v, before[k]), k
