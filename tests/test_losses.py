@@ -200,3 +200,16 @@ def test_track_targets_follow_the_bank_slot_to_this_frames_gt_row():
     assign = torch.tensor([[0, -1, 1, -1]])
     keep = torch.tensor([[2, 0, 3]])
     assert bank_track_ids(assign, gt_ids, keep).tolist() == [[5, 9, -1]]
+
+
+def test_a_gated_track_further_than_the_gate_is_matched_by_hungarian():
+    gt = torch.stack([_box(10, 0), _box(-5, 3)])[None]
+    labels = torch.tensor([[0, 8]])
+    anchors = torch.stack([_box(12, 1), _box(-5.2, 3.1), _box(10.1, 0.0)])[None]  # query 0: 2.24 m off
+    logits = torch.full((1, 3, 10), -4.0)
+    layer = (logits, anchors, None)
+    forced = torch.tensor([[0, -1, -1]])
+    _, a = detection_loss([layer, layer], gt, labels, forced=forced, gate=3.0)
+    assert a.tolist() == [[0, 1, -1]]  # within the gate: kept
+    _, a = detection_loss([layer, layer], gt, labels, forced=forced, gate=2.0)
+    assert a.tolist() == [[-1, 1, 0]]  # lost: Hungarian gives the object to the nearest query

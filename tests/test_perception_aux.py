@@ -255,3 +255,12 @@ def test_cli_refuses_track_matching_with_a_frozen_perception(tmp_path, capsys):
                  "--freeze-perception", "--track-match"]) == 2
     err = capsys.readouterr().err
     assert "--track-match" in err and "Traceback" not in err
+
+
+def test_cli_refuses_a_track_gate_without_track_matching(tmp_path, capsys):
+    from prismad.cli import main
+
+    for argv in (["--track-gate", "3"], ["--track-match", "--track-gate", "0"]):
+        assert main(["train", "--config", "xs", "--out", str(tmp_path)] + argv) == 2
+        err = capsys.readouterr().err
+        assert "--track-gate" in err and "Traceback" not in err

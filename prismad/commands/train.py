@@ -163,6 +163,8 @@ def _run(args) -> int:
         raise UserError(f"--velocity-weight must be >= 0, got {args.velocity_weight}")
     if not 0 <= args.dn_lag <= 1:
         raise UserError(f"--dn-lag must be within [0, 1], got {args.dn_lag}")
+    if args.track_gate is not None and not (args.track_match and args.track_gate > 0):
+        raise UserError(f"--track-gate must be > 0 and goes with --track-match, got {args.track_gate}")
     if args.track_match and args.freeze_perception:
         raise UserError("--track-match trains detection: it does not go with --freeze-perception")
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
@@ -187,7 +189,7 @@ def _run(args) -> int:
                          perception_aux=not args.no_perception_aux,
                          collision_weight=args.collision_weight,
                          velocity_weight=args.velocity_weight, dn_lag=args.dn_lag,
-                         track_match=args.track_match,
+                         track_match=args.track_match, track_gate=args.track_gate,
                          detection_targets=args.detection_targets)
         if stage > 1 and init is None:
             init = out / f"stage{stage - 1}"
@@ -258,6 +260,10 @@ def register(sub) -> None:
                    "the last frame stays matched to the GT object it was matched to there (MOTR's "
                    "rule for track queries); default off, Hungarian matching alone as the shipped "
                    "perception trained")
+    p.add_argument("--track-gate", type=float, default=None, metavar="M",
+                   help="with --track-match: a carried instance whose box centre is more than M "
+                   "metres from its object counts as lost and is matched like a new query "
+                   "(default: no gate)")
     p.add_argument("--detection-targets", default="observed", choices=("observed", "all"),
                    help="the boxes detection learns: 'observed' (default: seen in at least one "
                    "pixel, as nuScenes keeps boxes with a lidar or radar point) or 'all' in range")

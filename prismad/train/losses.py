@@ -138,12 +138,14 @@ def bank_track_ids(assign: torch.Tensor, gt_ids: torch.Tensor, keep: torch.Tenso
 
 
 def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = None,
-                   forced: torch.Tensor | None = None) -> tuple[dict, torch.Tensor]:
+                   forced: torch.Tensor | None = None, gate: float | None = None) -> tuple[dict, torch.Tensor]:
     """layers: [(logits [B,N,C], anchor [B,N,11], quality [B,N,2] or None)] per decoder layer;
     ``weights``: the box L1's per-dimension weights (default :data:`BOX_WEIGHTS`), in the
     matching cost as in the loss; ``forced`` [B, N] (GT row or -1, :func:`track_targets`):
     queries matched to those GT before the Hungarian matching of the rest, in every layer but
-    the first (whose queries are the learned anchors alone, before the carried instances join).
+    the first (whose queries are the learned anchors alone, before the carried instances join);
+    with ``gate`` (m), only where the layer's box centre is within that BEV distance of the GT
+    box (a track further away counts as lost: Hungarian decides).
 
     Returns the loss terms and the final layer's assignment [B, N] (gt index or -1).
     """
@@ -168,6 +170,9 @@ def detection_loss(layers, gt_boxes, gt_labels, weights: torch.Tensor | None = N
                 col = torch.cumsum(valid.long(), 0) - 1
                 f = forced[i]
                 ok = (f >= 0) & valid[f.clamp(min=0)]
+                if gate is not None:
+                    near = (anchor[i, :, :2] - gt_boxes[i, f.clamp(min=0), :2]).norm(dim=-1) <= gate
+                    ok = ok & near
                 f_i = torch.where(ok, col[f.clamp(min=0)], torch.full_like(f, -1))
             r, c = _assign(cost, f_i)
             r_t, c_t = torch.as_tensor(r, device=logits.device), torch.as_tensor(c, device=logits.device)

@@ -84,6 +84,9 @@ class StageConfig:
     # stays matched to the GT instance it was matched to there; False: Hungarian alone, as the
     # shipped perception trained
     track_match: bool = False
+    # with track_match: a carried instance further than this (m, BEV centre) from its object
+    # counts as lost and is matched by Hungarian (None: no gate)
+    track_gate: float | None = None
     # "observed": the detection head (and the matching that gives the motion targets) learns
     # only the boxes seen in the images (docs/ARCHITECTURE.md, "Observed boxes"); "all": every
     # box in range, seen or not (the shipped perception until 2026-12-21)
@@ -131,7 +134,7 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
                  inputs: dict | None = None, denoise: bool = False, generator=None,
                  dense_detached: bool = False, collision_weight: float = 0.0,
                  targets: str = "observed", velocity_weight: float = 1.0, dn_lag: float = 0.0,
-                 det_forced: torch.Tensor | None = None) -> dict:
+                 det_forced: torch.Tensor | None = None, track_gate: float | None = None) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
@@ -139,14 +142,15 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
     ``targets``: the boxes detection learns (:func:`detection_targets`); ``velocity_weight``:
     the box L1's weight of vx, vy (:func:`losses.box_weights`); ``dn_lag``: the share of lagged
     box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`); ``det_forced``:
-    queries matched to given GT rows first (:func:`losses.track_targets`). The final layer's
+    queries matched to given GT rows first (:func:`losses.track_targets`), within ``track_gate``
+    metres of them when given. The final layer's
     assignment is left in ``aux["det_assign"]`` (for the training loop's track ids)."""
     terms = {}
     det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
     weights = box_weights(velocity_weight)
     if stage in (1, 2):
         det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels, weights,
-                                           forced=det_forced)
+                                           forced=det_forced, gate=track_gate)
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
@@ -390,7 +394,7 @@ class Trainer:
                                  dense_detached=self.step < self.dense_warmup_until,
                                  collision_weight=self.sc.collision_weight,
                                  targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight,
-                                 dn_lag=self.sc.dn_lag, det_forced=forced)
+                                 dn_lag=self.sc.dn_lag, det_forced=forced, track_gate=self.sc.track_gate)
         if track:
             self.track_ids[lanes] = bank_track_ids(aux["det_assign"], batch["gt_instance_ids"],
                                                    aux["det"]["bank_keep"])
