@@ -150,6 +150,38 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
             "planner": "fresh" if fresh else "continued", "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed, "rows": rows}
 
 
+def removal_probe(checkpoint: str, det: bool = True, map_: bool = True, data: str = "synthetic",
+                  progress: bool = False) -> dict:
+    """Does a trained stage-1 planner read its instances? Its val plans on the (oracle, as
+    ``det`` / ``map_`` say) cache, against the same with the agents removed (detection
+    confidences -1, features and embeddings 0) and with the map removed alike: the mean and
+    largest per-frame plan change (m) and the L2 of each."""
+    from prismad.checkpoint import load_model
+    from prismad.commands.data_access import open_split
+    from prismad.eval.evaluate import ground_truth, score
+    from prismad.train.headtrain import head_plans, load_or_build_cache
+
+    model = load_model(checkpoint, stages=(1,))
+    model.set_stage(1)
+    val = open_split(data, "val", model.cfg, None, progress)
+    gt = ground_truth(val, np.arange(len(val)))
+    cache = oracle_cache(model, load_or_build_cache(model, val, progress=progress), _targets(val),
+                         det=det, map_=map_)
+    base = head_plans(model, cache)
+    out = {"checkpoint": str(checkpoint), "oracle": {"det": det, "map": map_},
+           "l2_avg": score(base, gt)["l2_avg"]}
+    for name, prefix in (("without_agents", "det"), ("without_map", "map")):
+        edit = dict(cache)
+        edit[f"{prefix}_conf"] = torch.full_like(cache[f"{prefix}_conf"], -1.0)
+        for k in (f"{prefix}_feature", f"{prefix}_embed"):
+            edit[k] = torch.zeros_like(cache[k])
+        plans = head_plans(model, edit)
+        change = np.abs(plans - base).max(axis=(1, 2))
+        out[name] = {"l2_avg": score(plans, gt)["l2_avg"], "plan_change_mean_m": round(float(change.mean()), 4),
+                     "plan_change_max_m": round(float(change.max()), 4)}
+    return out
+
+
 def markdown(report: dict) -> str:
     how = ("trained afresh" if report.get("planner") == "fresh" else "continued")
     lines = [f"Stage-1 planners of `{report['checkpoint']}` {how} {report['epochs']} epochs on "
@@ -179,6 +211,9 @@ def main(argv=None) -> int:
                    help="start the planner side (partition, base planner) from a fresh initialisation "
                    "instead of the checkpoint's (perception and anchors stay)")
     p.add_argument("--out-dir", help="where the trained planners go (default: a temporary directory)")
+    p.add_argument("--probe", metavar="CHECKPOINT",
+                   help="instead of training: how much a trained stage-1 planner's val plans move "
+                   "without its agents and without its map (on the instances --variants names: one)")
     p.add_argument("--json", help="write the report here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -189,6 +224,17 @@ def main(argv=None) -> int:
         print("oracle_perception: error: --epochs must be >= 1", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
+    if args.probe:
+        v = args.variants
+        if v not in VARIANTS or not (Path(args.probe) / "model.safetensors").is_file():
+            print("oracle_perception: error: --probe takes a stage-1 checkpoint and one of --variants "
+                  + ", ".join(VARIANTS), file=sys.stderr)
+            return 2
+        report = removal_probe(args.probe, det=v in ("det", "both"), map_=v in ("map", "both"), data=args.data)
+        if args.json:
+            Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        print(json.dumps(report, indent=2))
+        return 0
     try:
         report = run(args.checkpoint, tuple(v for v in args.variants.split(",") if v), args.epochs, args.lr,
                      args.batch_size, args.data, progress=not args.no_progress, out_dir=args.out_dir,

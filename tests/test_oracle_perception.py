@@ -92,3 +92,11 @@ def test_fresh_planner_resets_the_planner_side_only():
             assert torch.equal(v, ref[k]), k
         else:
             assert torch.equal(v, before[k]), k
+
+
+def test_probe_refuses_a_missing_checkpoint_or_a_list_of_variants(tmp_path, capsys):
+    for argv in (["--probe", str(tmp_path), "--variants", "both"],
+                 ["--probe", "checkpoints/tiny/stage1", "--variants", "det,map"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--probe" in err[0]
