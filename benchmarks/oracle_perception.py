@@ -39,6 +39,16 @@ VARIANTS = ("none", "det", "map", "both")
 _BIG = 10.0  # logit of the GT class (and minus that for the others)
 
 
+def _open(data: str, split: str, cfg, progress: bool):
+    """The split of ``data``: 'synthetic' or 'synthetic:CACHE_DIR' (the embedded world)."""
+    from prismad.data.dataset import open_synthetic
+
+    kind, _, arg = data.partition(":")
+    if kind != "synthetic":
+        raise ValueError(f"--data: 'synthetic' or 'synthetic:CACHE_DIR', got {data!r}")
+    return open_synthetic(split, cfg, Path(arg) if arg else None, None, progress)
+
+
 def _targets(dataset) -> dict[str, torch.Tensor]:
     t = dataset.all_targets()
     keys = ("gt_boxes", "gt_labels", "gt_visible_px", "gt_map_polylines", "gt_map_labels")
@@ -111,7 +121,6 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
         data: str = "synthetic", seed: int = 0, progress: bool = True, out_dir: str | None = None,
         fresh: bool = False, log=print) -> dict:
     from prismad.checkpoint import read_config
-    from prismad.commands.data_access import open_split
     from prismad.eval.evaluate import ground_truth, score
     from prismad.train.headtrain import HeadTrainer, head_plans, load_or_build_cache
     from prismad.train.trainer import StageConfig
@@ -120,8 +129,8 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
     if unknown:
         raise ValueError(f"--variants: {unknown[0]} is not one of {', '.join(VARIANTS)}")
     cfg = read_config(checkpoint)
-    train_set = open_split(data, "train", cfg, None, progress)
-    val_set = open_split(data, "val", cfg, None, progress)
+    train_set = _open(data, "train", cfg, progress)
+    val_set = _open(data, "val", cfg, progress)
     gt = ground_truth(val_set, np.arange(len(val_set)))
     tr_t, va_t = _targets(train_set), _targets(val_set)
     rows = []
@@ -157,13 +166,12 @@ def removal_probe(checkpoint: str, det: bool = True, map_: bool = True, data: st
     confidences -1, features and embeddings 0) and with the map removed alike: the mean and
     largest per-frame plan change (m) and the L2 of each."""
     from prismad.checkpoint import load_model
-    from prismad.commands.data_access import open_split
     from prismad.eval.evaluate import ground_truth, score
     from prismad.train.headtrain import head_plans, load_or_build_cache
 
     model = load_model(checkpoint, stages=(1,))
     model.set_stage(1)
-    val = open_split(data, "val", model.cfg, None, progress)
+    val = _open(data, "val", model.cfg, progress)
     gt = ground_truth(val, np.arange(len(val)))
     cache = oracle_cache(model, load_or_build_cache(model, val, progress=progress), _targets(val),
                          det=det, map_=map_)
@@ -206,7 +214,7 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--data", default="synthetic")
+    p.add_argument("--data", default="synthetic", help="'synthetic' or 'synthetic:CACHE_DIR'")
     p.add_argument("--fresh-planner", action="store_true",
                    help="start the planner side (partition, base planner) from a fresh initialisation "
                    "instead of the checkpoint's (perception and anchors stay)")
