@@ -119,7 +119,7 @@ def fresh_planner(model, seed: int = 0) -> None:
 
 def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, batch_size: int = 64,
         data: str = "synthetic", seed: int = 0, progress: bool = True, out_dir: str | None = None,
-        fresh: bool = False, log=print) -> dict:
+        fresh: bool = False, collision_weight: float = 0.0, log=print) -> dict:
     from prismad.checkpoint import read_config
     from prismad.eval.evaluate import ground_truth, score
     from prismad.train.headtrain import HeadTrainer, head_plans, load_or_build_cache
@@ -137,7 +137,7 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
     root = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="prismad-oracle-"))
     for v in variants:
         sc = StageConfig(stage=1, epochs=epochs, lanes=1, lr=lr, seed=seed, freeze_perception=True,
-                         checkpoint_every=10 ** 9)
+                         checkpoint_every=10 ** 9, collision_weight=collision_weight)
         trainer = HeadTrainer(cfg, train_set, root / v, sc, init_from=checkpoint, batch_size=batch_size,
                               progress=progress)
         flags = {"det": v in ("det", "both"), "map_": v in ("map", "both")}
@@ -156,7 +156,8 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
         log(f"  {v}: val L2 {row['all']['l2_avg']:.3f} m, {row['all']['frames_with_collision']} colliding "
             f"frames; hazard {h.get('l2_avg', float('nan')):.3f} m, {h.get('frames_with_collision')}")
     return {"benchmark": "oracle_perception", "checkpoint": str(checkpoint), "config": cfg.name,
-            "planner": "fresh" if fresh else "continued", "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed, "rows": rows}
+            "planner": "fresh" if fresh else "continued", "collision_weight": collision_weight,
+            "epochs": epochs, "lr": lr, "batch_size": batch_size, "seed": seed, "rows": rows}
 
 
 def removal_probe(checkpoint: str, det: bool = True, map_: bool = True, data: str = "synthetic",
@@ -218,6 +219,9 @@ def main(argv=None) -> int:
     p.add_argument("--fresh-planner", action="store_true",
                    help="start the planner side (partition, base planner) from a fresh initialisation "
                    "instead of the checkpoint's (perception and anchors stay)")
+    p.add_argument("--collision-weight", type=float, default=0.0, metavar="W",
+                   help="train with the ego-agent clearance hinge at weight W, as prismad train "
+                   "--collision-weight (default 0: imitation only)")
     p.add_argument("--out-dir", help="where the trained planners go (default: a temporary directory)")
     p.add_argument("--probe", metavar="CHECKPOINT",
                    help="instead of training: how much a trained stage-1 planner's val plans move "
@@ -227,6 +231,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not (Path(args.checkpoint) / "model.safetensors").is_file():
         print(f"oracle_perception: error: {args.checkpoint}: no checkpoint there", file=sys.stderr)
+        return 2
+    if not args.collision_weight >= 0:
+        print("oracle_perception: error: --collision-weight must be >= 0", file=sys.stderr)
         return 2
     if args.epochs < 1:
         print("oracle_perception: error: --epochs must be >= 1", file=sys.stderr)
@@ -246,7 +253,7 @@ def main(argv=None) -> int:
     try:
         report = run(args.checkpoint, tuple(v for v in args.variants.split(",") if v), args.epochs, args.lr,
                      args.batch_size, args.data, progress=not args.no_progress, out_dir=args.out_dir,
-                     fresh=args.fresh_planner)
+                     fresh=args.fresh_planner, collision_weight=args.collision_weight)
     except ValueError as exc:
         print(f"oracle_perception: error: {exc}", file=sys.stderr)
         return 2

@@ -73,6 +73,9 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["--checkpoint", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint" in err[0]
+    assert main(["--collision-weight", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--collision-weight" in err[0]
 
 
 def test_fresh_planner_resets_the_planner_side_only():
