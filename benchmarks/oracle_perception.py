@@ -73,11 +73,10 @@ def oracle_cache(model, cache: dict, targets: dict, det: bool = True, map_: bool
         for i in range(len(anchor)):
             rows = torch.nonzero(labels[i] >= 0).squeeze(1)
             a = cache["det_assign"][i]
-            have = {int(r) for r in a[a >= 0]}
             free = [int(q) for q in torch.nonzero(a < 0).squeeze(1)]
-            query = {int(a[q]): int(q) for q in torch.nonzero(a >= 0).squeeze(1)}
+            query = {int(a[q]): int(q) for q in torch.nonzero(a >= 0).squeeze(1)}  # GT row -> query
             for r in rows.tolist():
-                if r not in have and free:
+                if r not in query and free:
                     query[r] = free.pop(0)
             for r, q in query.items():
                 if labels[i, r] < 0:
@@ -133,7 +132,7 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
     val_set = _open(data, "val", cfg, progress)
     gt = ground_truth(val_set, np.arange(len(val_set)))
     tr_t, va_t = _targets(train_set), _targets(val_set)
-    rows = []
+    rows, val_raw = [], None
     root = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="prismad-oracle-"))
     for v in variants:
         sc = StageConfig(stage=1, epochs=epochs, lanes=1, lr=lr, seed=seed, freeze_perception=True,
@@ -144,9 +143,10 @@ def run(checkpoint: str, variants=VARIANTS, epochs: int = 30, lr: float = 1e-3, 
         model = trainer.model
         if fresh:
             fresh_planner(model, seed)
-        val_cache = load_or_build_cache(model, val_set, progress=progress)
+        if val_raw is None:  # every variant has the checkpoint's perception
+            val_raw = load_or_build_cache(model, val_set, progress=progress)
         trainer.cache = oracle_cache(model, trainer.cache, tr_t, **flags)
-        val_cache = oracle_cache(model, val_cache, va_t, **flags)
+        val_cache = oracle_cache(model, val_raw, va_t, **flags)
         trainer.fit()
         plans = head_plans(trainer.model, val_cache)
         row = {"variant": v, "all": score(plans, gt),

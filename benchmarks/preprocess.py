@@ -108,30 +108,27 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False, tj=None):
             return decode_frame(cfg, parts, meta, fast=fast, parallel=parallel)
         return run
 
+    def at_server_scale(width_of, decode_at):
+        """Six decodes at the server's DCT scale: ``decode_at(jpeg, width, reduction)``."""
+        from serving.frames import jpeg_reduction
+
+        def run(jpegs):
+            return [decode_at(j, wd, jpeg_reduction(wd, cfg.image_width)) for j, wd in
+                    ((j, width_of(j)) for j in jpegs)]
+        return run
+
     def sj_decode(jpegs):
         import simplejpeg
 
-        from serving.frames import jpeg_reduction
-
-        out = []
-        for j in jpegs:
-            _, w = simplejpeg.decode_jpeg_header(j)[:2]
-            r = jpeg_reduction(w, cfg.image_width)
-            out.append(simplejpeg.decode_jpeg(j, colorspace="RGB", min_width=-(-w // r),
-                                              min_height=1))
-        return out
+        return at_server_scale(lambda j: simplejpeg.decode_jpeg_header(j)[1],
+                               lambda j, wd, r: simplejpeg.decode_jpeg(j, colorspace="RGB", min_width=-(-wd // r),
+                                                                       min_height=1))(jpegs)
 
     def tj_decode(jpegs):
         from turbojpeg import TJPF_RGB
 
-        from serving.frames import jpeg_reduction
-
-        out = []
-        for j in jpegs:
-            w = tj.decode_header(j)[0]
-            r = jpeg_reduction(w, cfg.image_width)
-            out.append(tj.decode(j, TJPF_RGB, scaling_factor=(1, r) if r > 1 else None))
-        return out
+        return at_server_scale(lambda j: tj.decode_header(j)[0],
+                               lambda j, wd, r: tj.decode(j, TJPF_RGB, scaling_factor=(1, r) if r > 1 else None))(jpegs)
 
     def sj_prep(images):
         pix = np.empty((len(images), h, w, 3), np.uint8)
@@ -146,6 +143,7 @@ def _decoders(cfg, available_pil: bool, available_sj: bool = False, tj=None):
         out["simplejpeg"] = (sj_decode, sj_prep)
     if tj is not None:
         out["turbojpeg"] = (tj_decode, sj_prep)
+
     def floor(parallel):
         from serving.frames import image_pool
 

@@ -134,23 +134,27 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
                  inputs: dict | None = None, denoise: bool = False, generator=None,
                  dense_detached: bool = False, collision_weight: float = 0.0,
                  targets: str = "observed", velocity_weight: float = 1.0, dn_lag: float = 0.0,
-                 det_forced: torch.Tensor | None = None, track_gate: float | None = None) -> dict:
+                 track_ids: torch.Tensor | None = None, track_gate: float | None = None) -> dict:
     """Named loss terms of one batch for the given stage. With ``denoise`` (and the model's
     ``inputs``), the sparse heads also learn from noisy GT copies; with ``dense_head``, the
     image features from projected box centres (prismad/train/perception_aux.py), on detached
     features with ``dense_detached`` (the head learns, the backbone gets none of its gradient).
     ``targets``: the boxes detection learns (:func:`detection_targets`); ``velocity_weight``:
     the box L1's weight of vx, vy (:func:`losses.box_weights`); ``dn_lag``: the share of lagged
-    box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`); ``det_forced``:
-    queries matched to given GT rows first (:func:`losses.track_targets`), within ``track_gate``
-    metres of them when given. The final layer's
-    assignment is left in ``aux["det_assign"]`` (for the training loop's track ids)."""
+    box-denoising copies (:func:`~prismad.train.perception_aux.lagged_copies`); ``track_ids``
+    [B, Nt] (stages 1-2): the GT instance id of each bank slot from the last frame, for
+    track-consistent matching (:func:`losses.track_targets`, within ``track_gate`` metres when
+    given); the ids of the new bank are left in ``aux["track_ids"]``."""
     terms = {}
     det_labels = detection_targets(batch, model.cfg.detection.range_xy, targets)
     weights = box_weights(velocity_weight)
     if stage in (1, 2):
+        forced = None if track_ids is None else track_targets(track_ids, aux["det"]["slot"],
+                                                              batch["gt_instance_ids"], det_labels)
         det_terms, assign = detection_loss(aux["det"]["layers"], batch["gt_boxes"], det_labels, weights,
-                                           forced=det_forced, gate=track_gate)
+                                           forced=forced, gate=track_gate)
+        if track_ids is not None:
+            aux["track_ids"] = bank_track_ids(assign, batch["gt_instance_ids"], aux["det"]["bank_keep"])
         terms.update(det_terms)
         terms.update(map_loss(aux["map"]["layers"], batch["gt_map_polylines"], batch["gt_map_labels"]))
         if denoise or dense_head is not None:
@@ -159,7 +163,6 @@ def stage_losses(model: PrismAD, out: dict, aux: dict, batch: dict, stage: int, 
     else:
         with torch.no_grad():  # perception is frozen: only the assignment is needed
             _, assign = detection_loss(aux["det"]["layers"][-1:], batch["gt_boxes"], det_labels, weights)
-    aux["det_assign"] = assign
     terms.update(planner_terms(aux["agent_index"], out["agent_boxes"][..., :2], assign, aux["experts"],
                                aux["fused"], batch, stage, collision_weight))
     return terms
@@ -385,19 +388,15 @@ class Trainer:
         track = self.sc.track_match and not self.sc.freeze_perception and self.sc.stage in (1, 2)
         with autocast(dev, self.precision):
             out, new_state, aux = fwd(inputs, state)
-            forced = None
-            if track:
-                labels = detection_targets(batch, self.model.cfg.detection.range_xy, self.sc.detection_targets)
-                forced = track_targets(self.track_ids[lanes], aux["det"]["slot"], batch["gt_instance_ids"], labels)
             terms = stage_losses(self.model, out, aux, batch, self.sc.stage, self.dense_head, inputs,
                                  denoise=aux_on and self.sc.stage in (1, 2), generator=self.aux_gen,
                                  dense_detached=self.step < self.dense_warmup_until,
                                  collision_weight=self.sc.collision_weight,
                                  targets=self.sc.detection_targets, velocity_weight=self.sc.velocity_weight,
-                                 dn_lag=self.sc.dn_lag, det_forced=forced, track_gate=self.sc.track_gate)
+                                 dn_lag=self.sc.dn_lag, track_ids=self.track_ids[lanes] if track else None,
+                                 track_gate=self.sc.track_gate)
         if track:
-            self.track_ids[lanes] = bank_track_ids(aux["det_assign"], batch["gt_instance_ids"],
-                                                   aux["det"]["bank_keep"])
+            self.track_ids[lanes] = aux["track_ids"]
         logs = self.optimise({k: v.float() if isinstance(v, torch.Tensor) else v for k, v in terms.items()})
         for k, v in new_state.items():  # no gradient through time (SparseDrive detaches too)
             self.lane_state[k][lanes] = v.detach().to(self.lane_state[k].dtype)
