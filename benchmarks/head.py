@@ -45,11 +45,11 @@ class PlanningHead(nn.Module):
 
     def forward(self, det_feature, det_embed, det_conf, det_anchor, det_logits, det_slot,
                 map_feature, map_embed, map_conf, ego_token, agent_hist, agent_hist_mask,
-                ego_hist, ego_hist_mask, command, ego_status, top_k, expert_mask):
+                ego_hist, ego_hist_mask, ego_motion, command, ego_status, top_k, expert_mask):
         m = self.model
         perception = Perception(det_feature, det_embed, det_conf, det_anchor, det_logits,
                                 det_slot, map_feature, map_embed, map_conf, ego_token,
-                                agent_hist, agent_hist_mask, ego_hist, ego_hist_mask)
+                                agent_hist, agent_hist_mask, ego_hist, ego_hist_mask, ego_motion)
         step = plan_step_from(m, perception, command, ego_status, top_k, expert_mask,
                               self.execution, self.trace)
         fused, w_motion, w_plan, executed = step.fused, step.route_motion, step.route_plan, step.executed

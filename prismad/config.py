@@ -48,6 +48,9 @@ INTERACTION = EXPERT_NAMES.index("interaction")
 # Command vocabulary (nuScenes / SparseDrive / NeuroNCAP order).
 COMMANDS = ("right", "left", "straight")
 EGO_STATUS_DIM = 10
+# the ego's motion over one frame interval, from ego2world (prismad/model/partition.py
+# ego_motion_from): velocity x, y (m/s), yaw rate (sine per second), a previous frame exists
+EGO_MOTION_DIM = 4
 # The ego vehicle's bicycle model (steering = atan(WHEELBASE * yaw rate / speed)): the synthetic
 # world, the nuScenes converter, the closed-loop controller and the NeuroNCAP adapter share it.
 WHEELBASE = 2.588  # metres
@@ -186,6 +189,10 @@ class PlannerConfig:
     num_layers: int = 3
     num_agents: int = 50  # motion queries for the top-A detected agents
     queue_length: int = 4  # past frames of agent/ego features kept for temporal attention
+    # frame intervals of the ego's own motion (from ego2world, the last one included) that the
+    # partition adds to the ego token explicitly (0-16); 0: only the last one, through the ego
+    # encoder (docs/ARCHITECTURE.md, "Ego motion history")
+    ego_motion_history: int = 0
     k_interaction: int = 50  # top-k detection tokens for the interaction expert
     k_geometry: int = 10  # top-k map tokens for the geometry expert
     motion_modes: int = 6
@@ -235,6 +242,11 @@ class ModelConfig:
         return len(DET_CLASSES)
 
     @property
+    def ego_motion_rows(self) -> int:
+        """Frame intervals of ego motion the temporal state keeps (at least the last one)."""
+        return max(self.planner.ego_motion_history, 1)
+
+    @property
     def num_map_classes(self) -> int:
         return len(MAP_CLASSES)
 
@@ -254,6 +266,8 @@ class ModelConfig:
             raise ValueError("detection.num_temporal must be in (0, num_anchors)")
         if not 0 < self.map.num_temporal < self.map.num_anchors:
             raise ValueError("map.num_temporal must be in (0, num_anchors)")
+        if not 0 <= self.planner.ego_motion_history <= 16:
+            raise ValueError("planner.ego_motion_history must be in [0, 16]")
         if self.planner.num_agents > self.detection.num_anchors:
             raise ValueError("planner.num_agents must not exceed detection.num_anchors")
         if self.planner.k_interaction > self.detection.num_anchors:

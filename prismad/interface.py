@@ -12,9 +12,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from prismad.config import BOX_DIM, EGO_STATUS_DIM, ModelConfig, check_routing
+from prismad.config import BOX_DIM, EGO_MOTION_DIM, EGO_STATUS_DIM, ModelConfig, check_routing
 
-INTERFACE_VERSION = "1.0"
+INTERFACE_VERSION = "1.1"  # 1.1: the state carries the ego's motion history (ego_motion)
 
 _NUMPY = {"uint8": np.uint8, "float32": np.float32, "int64": np.int64, "bool": np.bool_}
 # KServe / Open Inference Protocol datatype names.
@@ -91,6 +91,9 @@ def state_specs(cfg: ModelConfig) -> list[TensorSpec]:
         TensorSpec("agent_hist_mask", "bool", ("B", q, nt), "which of those are real"),
         TensorSpec("ego_hist", "float32", ("B", q, d), "past ego tokens"),
         TensorSpec("ego_hist_mask", "bool", ("B", q), "which of those are real"),
+        TensorSpec("ego_motion", "float32", ("B", cfg.ego_motion_rows, EGO_MOTION_DIM),
+                   "the ego's motion over the last frame intervals, oldest first (vx, vy m/s, "
+                   "yaw rate, a previous frame existed)"),
         TensorSpec("ego2world", "float32", ("B", 4, 4), "pose of the previous frame"),
     ]
 

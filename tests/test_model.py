@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from prismad.parameters import parameter_report
-from prismad.config import BOX_DIM, EGO_STATUS_DIM, get_config
+from prismad.config import BOX_DIM, EGO_MOTION_DIM, EGO_STATUS_DIM, get_config
 from prismad.geometry import se2_matrix
 from prismad.interface import empty_state, output_specs, state_specs
 from prismad.model.fusion import select_command
@@ -58,6 +58,7 @@ def fake_perception(cfg, batch: int, seed: int = 0) -> dict:
         "ego_token": rnd(batch, 1, d),
         "agent_hist": rnd(batch, q, nt, d), "agent_hist_mask": torch.rand(batch, q, nt, generator=g) < 0.7,
         "ego_hist": rnd(batch, q, d), "ego_hist_mask": torch.rand(batch, q, generator=g) < 0.7,
+        "ego_motion": rnd(batch, cfg.ego_motion_rows, EGO_MOTION_DIM),
     }
 
 

@@ -61,24 +61,27 @@ def _plan_anchors_differ(model, init) -> bool:
 
 
 def check_same_perception(cfg, init_cfg, init) -> None:
-    """``cfg`` may differ from the checkpoint's config in its plan decoder only (kind and its
-    settings; name): the perception, its cache and the rest of the planner are the checkpoint's."""
+    """``cfg`` may differ from the checkpoint's config in its plan decoder (kind and its
+    settings; name), its use of the ego status and its ego motion history only: the perception,
+    its cache and the rest of the planner are the checkpoint's."""
     from prismad.errors import UserError
 
     def rest(c):
         d = c.to_dict()
         d.pop("name")
-        # the plan decoder (kind, its settings, modes) and whether ego status enters the intent
-        # tokens and the router are planner-side: they may differ
+        # the plan decoder (kind, its settings, modes), whether ego status enters the intent
+        # tokens and the router, and the ego query's motion history are planner-side: they may differ
         d.pop("use_ego_status")
-        d["planner"] = {k: v for k, v in d["planner"].items() if k not in ("kind", "diffusion", "plan_modes")}
+        d["planner"] = {k: v for k, v in d["planner"].items()
+                        if k not in ("kind", "diffusion", "plan_modes", "ego_motion_history")}
         return d
 
     a, b = rest(cfg), rest(init_cfg)
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise UserError(f"{init}: its config differs from --config in {', '.join(diff)} "
-                        "(only the plan decoder and use_ego_status may change on a trained perception)")
+                        "(only the plan decoder, use_ego_status and planner.ego_motion_history may change on a "
+                        "trained perception)")
 
 
 def _head_trainer(args, cfg, train_set, out, sc, init, tc):

@@ -14,11 +14,14 @@ from prismad.config import EGO_STATUS_DIM
 
 
 class BlindPlanner(nn.Module):
-    def __init__(self, hidden: int = 128, steps: int = 6):
+    """``inputs``: the width of the per-frame vector beside the command (the ego status's 10;
+    the ego-motion probe feeds other vectors)."""
+
+    def __init__(self, hidden: int = 128, steps: int = 6, inputs: int = EGO_STATUS_DIM):
         super().__init__()
         self.steps = steps
         self.net = nn.Sequential(
-            nn.Linear(3 + EGO_STATUS_DIM, hidden), nn.ReLU(),
+            nn.Linear(3 + inputs, hidden), nn.ReLU(),
             nn.Linear(hidden, hidden), nn.ReLU(),
             nn.Linear(hidden, steps * 2),
         )
@@ -28,20 +31,40 @@ class BlindPlanner(nn.Module):
         return self.net(x).view(-1, self.steps, 2)
 
 
-def train_blind_planner(command, ego_status, future, mask, epochs: int = 400, seed: int = 0) -> BlindPlanner:
-    """Full-batch Adam on L1; inputs are numpy arrays of the training split."""
+def train_blind_planner(command, ego_status, future, mask, epochs: int = 400, seed: int = 0,
+                        schedule: str = "full-batch", hidden: int = 128) -> BlindPlanner:
+    """L1 to the GT; inputs are numpy arrays of the training split (``ego_status`` [N, F], any F).
+
+    ``schedule``: ``full-batch`` (``prismad eval --baselines``: Adam at 3e-3, ``epochs`` steps
+    over the whole split) or ``minibatch`` (AdamW, weight decay 1e-2, one-cycle to 1e-3,
+    ``epochs`` steps of 256 random frames)."""
+    if schedule not in ("full-batch", "minibatch"):
+        raise ValueError("schedule must be 'full-batch' or 'minibatch'")
     torch.manual_seed(seed)
-    model = BlindPlanner()
     cmd = torch.as_tensor(np.asarray(command), dtype=torch.long)
     status = torch.as_tensor(np.asarray(ego_status), dtype=torch.float32)
     fut = torch.as_tensor(np.asarray(future), dtype=torch.float32)
     m = torch.as_tensor(np.asarray(mask), dtype=torch.float32)[..., None]
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    model = BlindPlanner(hidden=hidden, steps=fut.shape[1], inputs=status.shape[1])
+    if schedule == "full-batch":
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        sched = None
+    else:
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=epochs)
+    g = torch.Generator().manual_seed(seed)
     for _ in range(epochs):
-        loss = ((model(cmd, status) - fut).abs() * m).sum() / m.sum().clamp(min=1.0)
+        if sched is None:
+            c, s, f, w = cmd, status, fut, m
+        else:
+            i = torch.randint(0, len(cmd), (256,), generator=g)
+            c, s, f, w = cmd[i], status[i], fut[i], m[i]
+        loss = ((model(c, s) - f).abs() * w).sum() / w.sum().clamp(min=1.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
     return model.eval()
 
 

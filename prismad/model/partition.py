@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from prismad.config import EGO_STATUS_DIM, ModelConfig
+from prismad.config import EGO_MOTION_DIM, EGO_STATUS_DIM, ModelConfig
 from prismad.model.layers import gather_rows, mlp
 
 
@@ -27,8 +27,6 @@ class EgoEncoder(nn.Module):
         x = self.image_fc(front.mean(dim=(-2, -1))) + self.motion_fc(ego_motion)
         return x[:, None]  # [B, 1, D]
 
-
-EGO_MOTION_DIM = 4
 
 
 def ego_motion_from(prev2cur, dt, valid):
@@ -79,6 +77,23 @@ class SemanticPartition(nn.Module):
         self.k_inter = cfg.planner.k_interaction
         self.k_geo = cfg.planner.k_geometry
         self.intent = IntentEncoder(cfg)
+        # the ego's own motion over its last frame intervals (planner-side: stage 1 trains it)
+        self.motion_history = cfg.planner.ego_motion_history
+        d = cfg.embed_dims
+        # no LayerNorm, as in the status MLP: the speeds' magnitude is the signal
+        self.ego_motion_fc = (mlp(EGO_MOTION_DIM * self.motion_history, d, d, num_hidden=2, norm=False)
+                              if self.motion_history else None)
+
+    def ego_query(self, ego_token, ego_motion):
+        """The ego token the experts and the router read: perception's (images and the last
+        interval's motion) plus, with ``planner.ego_motion_history`` = h > 0, an encoding of the
+        ego's motion over its last h frame intervals (``ego_motion`` [B, h, 4], oldest first, the
+        last row this frame's), from which a speed change can be read (docs/ARCHITECTURE.md,
+        "Ego motion history"). h = 0: ``ego_token`` itself."""
+        if self.ego_motion_fc is None:
+            return ego_token
+        recent = ego_motion[:, ego_motion.shape[1] - self.motion_history:]
+        return ego_token + self.ego_motion_fc(recent.flatten(1))[:, None]
 
     def forward(self, det, map_, ego_token, command, ego_status):
         """det/map_: perception outputs (feature, embed, conf).

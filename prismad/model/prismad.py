@@ -155,11 +155,14 @@ class PrismAD(nn.Module):
         map_ = self.map_head(feats, ego2img, image_wh,
                              {"feat": st["map_feat"], "anchor": st["map_anchor"], "conf": st["map_conf"]},
                              prev2cur, dt, valid, table=table)
-        ego_token = self.ego_encoder(feats, ego_motion_from(prev2cur, dt, valid))
+        motion = ego_motion_from(prev2cur, dt, valid)  # [B, 4]: the last frame interval
+        ego_token = self.ego_encoder(feats, motion)
+        # the ego's motion over its last intervals (cfg.ego_motion_rows), oldest first, this one last
+        ego_motion = torch.cat([st["ego_motion"][:, 1:], motion[:, None]], 1)
 
         # 2.-5. Partition, shared queries, router, experts (also run alone on cached perception).
-        step = self.plan_step(det, map_, ego_token, st, command, ego_status, top_k, expert_mask,
-                              execution, trace)
+        step = self.plan_step(det, map_, ego_token, {**st, "ego_motion": ego_motion}, command, ego_status,
+                              top_k, expert_mask, execution, trace)
         agents, fused = step.agents, step.fused
 
         # 6. Decode the fused outputs to the interface.
@@ -182,7 +185,7 @@ class PrismAD(nn.Module):
             "route_plan": step.route_plan,
             "expert_active": step.executed,
         }
-        new_state = self._new_state(det, map_, ego_token, st, ego2world)
+        new_state = self._new_state(det, map_, ego_token, st, ego2world, ego_motion)
         aux = {
             "det": det,
             "map": map_,
@@ -194,6 +197,7 @@ class PrismAD(nn.Module):
             "active_plan": step.active_plan,
             "expert_rows": step.expert_rows,  # rows each expert processed (PlanStep)
             "ego_token": ego_token,
+            "ego_motion": ego_motion,
             "feats": feats,  # for training-only supervision (prismad/train/perception_aux.py)
         }
         return outputs, new_state, aux
@@ -203,7 +207,9 @@ class PrismAD(nn.Module):
         """Steps 2-5 of ``forward`` on perception outputs: partition, the shared queries, the
         router (per stage) and the experts. Training with frozen perception runs this alone on
         cached perception outputs (``prismad/train/headtrain.py``)."""
-        # 2. Semantic partition: X_e = [T_e; x_ego] for e in {interaction, geometry, intent}.
+        # 2. Semantic partition: X_e = [T_e; x_ego] for e in {interaction, geometry, intent};
+        # the ego query is perception's ego token with, when configured, its motion history.
+        ego_token = self.partition.ego_query(ego_token, st["ego_motion"])
         groups = self.partition(det, map_, ego_token, command, ego_status)
 
         # 3. Shared queries: the top-A agents and the ego, with their perception-level history.
@@ -382,7 +388,7 @@ class PrismAD(nn.Module):
         labels = gather_rows(map_["logits"], index).argmax(-1)
         return {"map_polylines": poly, "map_labels": labels, "map_scores": score}
 
-    def _new_state(self, det, map_, ego_token, st, ego2world) -> dict:
+    def _new_state(self, det, map_, ego_token, st, ego2world, ego_motion) -> dict:
         keep = det["bank_keep"]
         slot = torch.gather(det["slot"], 1, keep)
         hist, hist_mask = _history(st["agent_hist"], st["agent_hist_mask"], slot)
@@ -401,6 +407,7 @@ class PrismAD(nn.Module):
             "agent_hist_mask": torch.cat([hist_mask[:, 1:], torch.ones_like(hist_mask[:, :1])], 1),
             "ego_hist": torch.cat([ego_hist[:, 1:], ego_token], 1),
             "ego_hist_mask": torch.cat([st["ego_hist_mask"][:, 1:], torch.ones_like(st["ego_hist_mask"][:, :1])], 1),
+            "ego_motion": ego_motion,
             "ego2world": ego2world,
         }
 
@@ -437,6 +444,7 @@ class Perception:
     agent_hist_mask: torch.Tensor
     ego_hist: torch.Tensor
     ego_hist_mask: torch.Tensor
+    ego_motion: torch.Tensor  # [B, H, 4]: the ego's motion over its last H intervals, this one last
 
     @classmethod
     def of(cls, aux: dict, state: dict) -> "Perception":
@@ -445,7 +453,7 @@ class Perception:
         return cls(det["feature"], det["embed"], det["conf"], det["anchor"], det["logits"],
                    det["slot"], map_["feature"], map_["embed"], map_["conf"], aux["ego_token"],
                    state["agent_hist"], state["agent_hist_mask"], state["ego_hist"],
-                   state["ego_hist_mask"])
+                   state["ego_hist_mask"], aux["ego_motion"])
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Field name -> tensor (the same tensors, not copies)."""
@@ -465,7 +473,7 @@ def plan_step_from(model: PrismAD, perception: "Perception | dict", command, ego
            "anchor": p.det_anchor, "logits": p.det_logits, "slot": p.det_slot}
     map_ = {"feature": p.map_feature, "embed": p.map_embed, "conf": p.map_conf}
     st = {"agent_hist": p.agent_hist, "agent_hist_mask": p.agent_hist_mask,
-          "ego_hist": p.ego_hist, "ego_hist_mask": p.ego_hist_mask}
+          "ego_hist": p.ego_hist, "ego_hist_mask": p.ego_hist_mask, "ego_motion": p.ego_motion}
     return model.plan_step(det, map_, p.ego_token, st, command, ego_status, top_k, expert_mask,
                            execution, trace)
 

@@ -38,14 +38,17 @@ TARGET_KEYS = (
     "command", "ego_status", "gt_ego_status", "gt_ego_future", "gt_ego_future_mask",
     "gt_agent_future", "gt_agent_future_mask", "gt_boxes", "gt_labels",
 )
-CACHE_FORMAT = 2  # 2: det_assign matches observed boxes only (docs/ARCHITECTURE.md, "Observed boxes")
+# 2: det_assign matches observed boxes only (docs/ARCHITECTURE.md, "Observed boxes");
+# 3: the ego's motion history (Perception.ego_motion)
+CACHE_FORMAT = 3
 DEFAULT_CACHE_ROOT = Path("cache") / "perception"  # for datasets without a cache directory
 
 
 def perception_hash(model) -> str:
-    """sha256 over the perception modules' parameters and buffers: a cache is valid for exactly
-    these weights."""
-    h = hashlib.sha256(f"format{CACHE_FORMAT}".encode())
+    """sha256 over the perception modules' parameters and buffers (and the length of the ego
+    motion history the cache holds): a cache is valid for exactly these weights."""
+    # the cached ego motion history has the config's length: part of the key
+    h = hashlib.sha256(f"format{CACHE_FORMAT}-motion{model.cfg.ego_motion_rows}".encode())
     for module in model.perception_modules():
         for name, t in sorted(module.state_dict().items()):
             h.update(name.encode())
