@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -130,3 +131,37 @@ def test_configs_without_it_keep_their_shapes_and_weights(xs_cfg):
 def test_out_of_range_history_is_an_error(xs_cfg, h):
     with pytest.raises(ValueError, match="ego_motion_history"):
         _with_history(xs_cfg, h).validate()
+
+
+def test_onnx_export_carries_the_motion_history_like_pytorch(xs_cfg, tmp_path):
+    """A model with h = 2 exported to ONNX: over three frames of moving poses its plans and its
+    state (the motion rows included) equal PyTorch's."""
+    pytest.importorskip("onnxruntime")
+    from export.onnx_export import export_checkpoint
+    from export.ort_planner import OrtPlanner
+    from prismad.checkpoint import save_checkpoint
+    from prismad.planner import TorchPlanner
+    from tests.test_export import assert_close, np_batch
+
+    torch.manual_seed(3)
+    model = PrismAD(_with_history(xs_cfg, 2)).eval()
+    with torch.no_grad():  # a motion encoder strong enough to move the plans
+        for q in model.partition.ego_motion_fc.parameters():
+            q.mul_(4.0)
+    ckpt = save_checkpoint(model, tmp_path / "h2")
+    onnx_path = export_checkpoint(ckpt, tmp_path / "h2.onnx")["path"]
+    ort, ref = OrtPlanner(onnx_path, cache=False, threads=1), TorchPlanner.from_checkpoint(ckpt)
+    b = 2
+    state_t, state_o = ref.initial_state(b), ort.initial_state(b)
+    assert state_o["ego_motion"].shape == (b, 2, 4)
+    for frame in range(3):
+        inputs = np_batch(model.cfg, b, seed=20 + frame)
+        inputs["ego2world"] = np.broadcast_to(se2_matrix(4.0 * frame + 0.5 * frame ** 2, 0.0, 0.05 * frame),
+                                              (b, 4, 4)).astype(np.float32).copy()
+        want, state_t = ref.plan(inputs, state_t)
+        got, state_o = ort.plan(inputs, state_o)
+        assert_close(want, got, f"frame {frame}: ")
+        np.testing.assert_allclose(state_o["ego_motion"], state_t["ego_motion"], atol=1e-4)
+    # the last two intervals, oldest first: 4.5 m straight ahead, then 5.5 m along x seen from
+    # frame 1 (turned 0.05 rad), each in 0.5 s
+    np.testing.assert_allclose(state_o["ego_motion"][0, :, 0], [9.0, 11.0 * math.cos(0.05)], atol=1e-3)
