@@ -28,7 +28,6 @@ class EgoEncoder(nn.Module):
         return x[:, None]  # [B, 1, D]
 
 
-
 def ego_motion_from(prev2cur, dt, valid):
     """[B, 4]: the ego's mean velocity over the last frame interval (x, y in m/s, sine of the
     yaw change per second, all in the previous frame's axes, a backward difference of poses: causal) and a
