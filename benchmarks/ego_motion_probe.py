@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from prismad.config import EGO_MOTION_DIM, get_config
 from prismad.data.dataset import open_synthetic
+from prismad.errors import write_json
 from prismad.eval.baselines import blind_plans, train_blind_planner
 from prismad.eval.evaluate import constant_velocity_plans, ground_truth, score
 from prismad.model.partition import ego_motion_from
@@ -81,10 +81,7 @@ def main(argv=None) -> int:
                              "l2_avg": s["l2_avg"], "frames_with_collision": s["frames_with_collision"],
                              "cv_l2_avg": cv["l2_avg"], "x_cv": round(s["l2_avg"] / cv["l2_avg"], 3)})
                 print(json.dumps(rows[-1]), flush=True)
-    out = {"ego_motion_dim": EGO_MOTION_DIM, "rows": rows}
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_json(args.json, {"ego_motion_dim": EGO_MOTION_DIM, "rows": rows})
     return 0
 
 

@@ -35,18 +35,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from prismad.errors import write_json
+
 VARIANTS = ("none", "det", "map", "both")
 _BIG = 10.0  # logit of the GT class (and minus that for the others)
 
 
 def _open(data: str, split: str, cfg, progress: bool):
     """The split of ``data``: 'synthetic' or 'synthetic:CACHE_DIR' (the embedded world)."""
-    from prismad.data.dataset import open_synthetic
+    from prismad.data.access import open_split
 
-    kind, _, arg = data.partition(":")
-    if kind != "synthetic":
+    if data.partition(":")[0] != "synthetic":
         raise ValueError(f"--data: 'synthetic' or 'synthetic:CACHE_DIR', got {data!r}")
-    return open_synthetic(split, cfg, Path(arg) if arg else None, None, progress)
+    return open_split(data, split, cfg, None, progress)
 
 
 def _targets(dataset) -> dict[str, torch.Tensor]:
@@ -246,8 +247,7 @@ def main(argv=None) -> int:
                   + ", ".join(VARIANTS), file=sys.stderr)
             return 2
         report = removal_probe(args.probe, det=v in ("det", "both"), map_=v in ("map", "both"), data=args.data)
-        if args.json:
-            Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        write_json(args.json, report)
         print(json.dumps(report, indent=2))
         return 0
     try:
@@ -257,8 +257,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"oracle_perception: error: {exc}", file=sys.stderr)
         return 2
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    write_json(args.json, report)
     print(markdown(report))
     return 0
 

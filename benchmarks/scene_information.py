@@ -25,12 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from prismad.errors import write_json
+from prismad.eval.baselines import fit_minibatch
 from prismad.eval.evaluate import score
 
 KEYS = ("gt_ego_future", "gt_ego_future_mask", "gt_agent_future", "gt_agent_future_yaw",
@@ -88,26 +89,17 @@ class ScenePlanner(nn.Module):
 
 
 def train_and_score(train: dict, val: dict, agents: bool, k: int, steps: int, seed: int = 0) -> dict:
-    """AdamW (weight decay 1e-2), one-cycle to 1e-3, ``steps`` minibatches of 256, L1."""
+    """:func:`prismad.eval.baselines.fit_minibatch`: AdamW, one-cycle to 1e-3, ``steps``
+    minibatches of 256, L1."""
     def tensors(t):
         return (torch.as_tensor(t["command"]).long(), torch.as_tensor(t["ego_status"]).float(),
                 torch.as_tensor(agent_features(t, k)))
 
     torch.manual_seed(seed)
-    c, s, a = tensors(train)
+    inputs = tensors(train)
     y = torch.as_tensor(train["gt_ego_future"]).float()
     m = torch.as_tensor(train["gt_ego_future_mask"]).float()[..., None]
-    model = ScenePlanner(s.shape[1], agents, steps=y.shape[1])
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=steps)
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        i = torch.randint(0, len(c), (256,), generator=g)
-        loss = ((model(c[i], s[i], a[i]) - y[i]).abs() * m[i]).sum() / m[i].sum().clamp(min=1.0)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
+    model = fit_minibatch(ScenePlanner(inputs[1].shape[1], agents, steps=y.shape[1]), inputs, y, m, steps, seed)
     with torch.no_grad():
         plans = model(*tensors(val)).numpy()
     every, hazard = score(plans, val), score(plans, val, val["hazard"])
@@ -159,9 +151,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     report = run(sizes, args.val_scenes, args.agents, args.steps, progress=not args.no_progress)
     print(markdown(report), end="")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    write_json(args.json, report)
     return 0
 
 

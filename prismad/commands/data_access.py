@@ -1,25 +1,12 @@
-"""Resolve a ``--data`` argument to a dataset: the synthetic world's cache (generated on first
-use) or nuScenes. One place, so ``train``, ``eval`` and ``bench`` agree on where data lives."""
+"""``--data`` for the commands: :func:`prismad.data.access.open_split` (re-exported here) and
+the periodic validation callback of training."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from prismad.config import ModelConfig
+from prismad.data.access import open_split
 
-
-def open_split(data: str, split: str, cfg: ModelConfig, num_scenes: int | None = None, progress: bool = True):
-    kind, _, arg = data.partition(":")
-    if kind == "synthetic":
-        from prismad.data.dataset import open_synthetic
-
-        return open_synthetic(split, cfg, Path(arg) if arg else None, num_scenes, progress)
-    if kind == "nuscenes":
-        # nuscenes:ROOT[@v1.0-mini|@v1.0-trainval] (see prismad/data/nuscenes.py)
-        from prismad.data.nuscenes import open_nuscenes
-
-        return open_nuscenes(arg, split, cfg.image_height, cfg.image_width, num_scenes, progress)
-    raise ValueError(f"unknown --data {data!r}: use 'synthetic', 'synthetic:CACHE_DIR' or 'nuscenes:ROOT[@VERSION]'")
+__all__ = ["open_split", "val_callback"]
 
 
 def val_callback(data: str, cfg: ModelConfig, num_scenes: int):

@@ -31,13 +31,30 @@ class BlindPlanner(nn.Module):
         return self.net(x).view(-1, self.steps, 2)
 
 
+def fit_minibatch(model: nn.Module, inputs: tuple[torch.Tensor, ...], future: torch.Tensor,
+                  mask: torch.Tensor, steps: int, seed: int = 0, batch: int = 256) -> nn.Module:
+    """``model(*inputs)`` fitted to ``future`` by masked L1 (``mask`` [N, S, 1]): AdamW (weight
+    decay 1e-2), one-cycle to 1e-3, ``steps`` minibatches of ``batch`` random frames."""
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=steps)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        i = torch.randint(0, len(future), (batch,), generator=g)
+        w = mask[i]
+        loss = ((model(*(x[i] for x in inputs)) - future[i]).abs() * w).sum() / w.sum().clamp(min=1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return model.eval()
+
+
 def train_blind_planner(command, ego_status, future, mask, epochs: int = 400, seed: int = 0,
                         schedule: str = "full-batch", hidden: int = 128) -> BlindPlanner:
     """L1 to the GT; inputs are numpy arrays of the training split (``ego_status`` [N, F], any F).
 
     ``schedule``: ``full-batch`` (``prismad eval --baselines``: Adam at 3e-3, ``epochs`` steps
-    over the whole split) or ``minibatch`` (AdamW, weight decay 1e-2, one-cycle to 1e-3,
-    ``epochs`` steps of 256 random frames)."""
+    over the whole split) or ``minibatch`` (:func:`fit_minibatch`, ``epochs`` steps)."""
     if schedule not in ("full-batch", "minibatch"):
         raise ValueError("schedule must be 'full-batch' or 'minibatch'")
     torch.manual_seed(seed)
@@ -46,25 +63,14 @@ def train_blind_planner(command, ego_status, future, mask, epochs: int = 400, se
     fut = torch.as_tensor(np.asarray(future), dtype=torch.float32)
     m = torch.as_tensor(np.asarray(mask), dtype=torch.float32)[..., None]
     model = BlindPlanner(hidden=hidden, steps=fut.shape[1], inputs=status.shape[1])
-    if schedule == "full-batch":
-        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-        sched = None
-    else:
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2)
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=epochs)
-    g = torch.Generator().manual_seed(seed)
+    if schedule == "minibatch":
+        return fit_minibatch(model, (cmd, status), fut, m, epochs, seed)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     for _ in range(epochs):
-        if sched is None:
-            c, s, f, w = cmd, status, fut, m
-        else:
-            i = torch.randint(0, len(cmd), (256,), generator=g)
-            c, s, f, w = cmd[i], status[i], fut[i], m[i]
-        loss = ((model(c, s) - f).abs() * w).sum() / w.sum().clamp(min=1.0)
+        loss = ((model(cmd, status) - fut).abs() * m).sum() / m.sum().clamp(min=1.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if sched is not None:
-            sched.step()
     return model.eval()
 
 

@@ -77,11 +77,9 @@ class SemanticPartition(nn.Module):
         self.k_geo = cfg.planner.k_geometry
         self.intent = IntentEncoder(cfg)
         # the ego's own motion over its last frame intervals (planner-side: stage 1 trains it)
-        self.motion_history = cfg.planner.ego_motion_history
-        d = cfg.embed_dims
+        h, d = cfg.planner.ego_motion_history, cfg.embed_dims
         # no LayerNorm, as in the status MLP: the speeds' magnitude is the signal
-        self.ego_motion_fc = (mlp(EGO_MOTION_DIM * self.motion_history, d, d, num_hidden=2, norm=False)
-                              if self.motion_history else None)
+        self.ego_motion_fc = mlp(EGO_MOTION_DIM * h, d, d, num_hidden=2, norm=False) if h else None
 
     def ego_query(self, ego_token, ego_motion):
         """The ego token the experts and the router read: perception's (images and the last
@@ -91,8 +89,7 @@ class SemanticPartition(nn.Module):
         "Ego motion history"). h = 0: ``ego_token`` itself."""
         if self.ego_motion_fc is None:
             return ego_token
-        recent = ego_motion[:, ego_motion.shape[1] - self.motion_history:]
-        return ego_token + self.ego_motion_fc(recent.flatten(1))[:, None]
+        return ego_token + self.ego_motion_fc(ego_motion.flatten(1))[:, None]
 
     def forward(self, det, map_, ego_token, command, ego_status):
         """det/map_: perception outputs (feature, embed, conf).
