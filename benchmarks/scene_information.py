@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from prismad.data.world import MAX_EGO_REACTION
 from prismad.errors import write_json
 from prismad.eval.baselines import fit_minibatch
 from prismad.eval.evaluate import score
@@ -39,15 +40,17 @@ KEYS = ("gt_ego_future", "gt_ego_future_mask", "gt_agent_future", "gt_agent_futu
 AGENT_FEATURES = 9
 
 
-def simulate_targets(split: str, scenes: range, progress: bool = False) -> dict[str, np.ndarray]:
-    """Per-frame GT of ``scenes`` of ``split`` (``frame_targets`` form, plus command and ego status)."""
+def simulate_targets(split: str, scenes: range, progress: bool = False,
+                     ego_reaction: float | None = None) -> dict[str, np.ndarray]:
+    """Per-frame GT of ``scenes`` of ``split`` (``frame_targets`` form, plus command and ego
+    status); ``ego_reaction``: the ego driver's reaction time (default: the world's)."""
     from prismad.data.dataset import SCENE_SAMPLES, frame_targets
     from prismad.data.groundtruth import frame_ground_truth
     from prismad.data.world import load_split_scene
 
     rec: dict[str, list] = {k: [] for k in KEYS + ("command", "ego_status")}
     for n, i in enumerate(scenes):
-        scene = load_split_scene(split, i)
+        scene = load_split_scene(split, i, ego_reaction=ego_reaction)
         for f in range(SCENE_SAMPLES):
             gt = frame_ground_truth(scene, f)
             t = frame_targets(gt)
@@ -70,16 +73,41 @@ def agent_features(t: dict, k: int) -> np.ndarray:
     return f
 
 
+LEAD_FEATURES = 4
+LEAD_HALF_WIDTH = 1.6  # m: a box whose centre is this close to the ego's x axis is in its lane
+
+
+def lead_features(t: dict) -> np.ndarray:
+    """[N, 4] of the nearest GT box ahead in the ego's lane (centre ahead of the ego, within
+    :data:`LEAD_HALF_WIDTH` of its axis): gap / 30, its velocity x / 10 and y / 10 (ego frame),
+    present; zeros where none. What the ego's IDM itself follows, straight roads assumed."""
+    b, lab = t["gt_boxes"], t["gt_labels"]
+    ahead = (lab >= 0) & (b[..., 0] > 0.0) & (np.abs(b[..., 1]) < LEAD_HALF_WIDTH)
+    x = np.where(ahead, b[..., 0], np.inf)
+    j = np.argmin(x, axis=1)
+    rows = np.arange(len(b))
+    some = np.isfinite(x[rows, j])
+    f = np.stack([x[rows, j] / 30, b[rows, j, 8] / 10, b[rows, j, 9] / 10, np.ones(len(b))], -1)
+    f[~some] = 0.0
+    return f.astype(np.float32)
+
+
 class ScenePlanner(nn.Module):
-    def __init__(self, status_dim: int, agents: bool, hidden: int = 256, steps: int = 6):
+    """An MLP on command + ego status, with (``agents``) a set encoder of the nearest GT boxes
+    and / or (``lead``) the features of the GT lead box."""
+
+    def __init__(self, status_dim: int, agents: bool, hidden: int = 256, steps: int = 6, lead: bool = False):
         super().__init__()
-        self.steps = steps
+        self.steps, self.lead = steps, lead
         self.agent_net = nn.Sequential(nn.Linear(AGENT_FEATURES, 128), nn.ReLU(), nn.Linear(128, 128)) if agents else None
-        self.net = nn.Sequential(nn.Linear(3 + status_dim + (128 if agents else 0), hidden), nn.ReLU(),
+        width = 3 + status_dim + (128 if agents else 0) + (LEAD_FEATURES if lead else 0)
+        self.net = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(),
                                  nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2))
 
-    def forward(self, command, status, agents):
+    def forward(self, command, status, agents, lead=None):
         x = [nn.functional.one_hot(command, 3).float(), status]
+        if self.lead:
+            x.append(lead)
         if self.agent_net is not None:
             present = agents[..., -1:]
             # max over present agents; a frame without any gets zeros
@@ -88,18 +116,22 @@ class ScenePlanner(nn.Module):
         return self.net(torch.cat(x, -1)).view(-1, self.steps, 2)
 
 
-def train_and_score(train: dict, val: dict, agents: bool, k: int, steps: int, seed: int = 0) -> dict:
+PLANNERS = {"blind": (False, False), "lead": (False, True), "agents": (True, False)}  # (set encoder, lead box)
+
+
+def train_and_score(train: dict, val: dict, agents: bool, k: int, steps: int, seed: int = 0,
+                    lead: bool = False) -> dict:
     """:func:`prismad.eval.baselines.fit_minibatch`: AdamW, one-cycle to 1e-3, ``steps``
     minibatches of 256, L1."""
     def tensors(t):
         return (torch.as_tensor(t["command"]).long(), torch.as_tensor(t["ego_status"]).float(),
-                torch.as_tensor(agent_features(t, k)))
+                torch.as_tensor(agent_features(t, k)), torch.as_tensor(lead_features(t)))
 
     torch.manual_seed(seed)
     inputs = tensors(train)
     y = torch.as_tensor(train["gt_ego_future"]).float()
     m = torch.as_tensor(train["gt_ego_future_mask"]).float()[..., None]
-    model = fit_minibatch(ScenePlanner(inputs[1].shape[1], agents, steps=y.shape[1]), inputs, y, m, steps, seed)
+    model = fit_minibatch(ScenePlanner(inputs[1].shape[1], agents, steps=y.shape[1], lead=lead), inputs, y, m, steps, seed)
     with torch.no_grad():
         plans = model(*tensors(val)).numpy()
     every, hazard = score(plans, val), score(plans, val, val["hazard"])
@@ -108,19 +140,24 @@ def train_and_score(train: dict, val: dict, agents: bool, k: int, steps: int, se
 
 
 def run(train_scenes: list[int], val_scenes: int = 40, agents: int = 16, steps: int = 4000,
-        progress: bool = False) -> dict:
-    val = simulate_targets("val", range(val_scenes), progress)
-    full = simulate_targets("train", range(max(train_scenes)), progress)
+        progress: bool = False, ego_reaction: float | None = None,
+        planners: tuple[str, ...] = ("blind", "agents")) -> dict:
+    from prismad.data.world import EGO_REACTION
+
+    val = simulate_targets("val", range(val_scenes), progress, ego_reaction)
+    full = simulate_targets("train", range(max(train_scenes)), progress, ego_reaction)
     frames = len(full["command"]) // max(train_scenes)
     rows = []
     for n in sorted(train_scenes):
         train = {key: v[: n * frames] for key, v in full.items()}
-        for name, use in (("blind", False), ("agents", True)):
-            r = {"train_scenes": n, "planner": name, **train_and_score(train, val, use, agents, steps)}
+        for name in planners:
+            use, lead = PLANNERS[name]
+            r = {"train_scenes": n, "planner": name, **train_and_score(train, val, use, agents, steps, lead=lead)}
             rows.append(r)
             if progress:
                 print(json.dumps(r), file=sys.stderr, flush=True)
-    return {"val_scenes": val_scenes, "agents": agents, "steps": steps, "rows": rows}
+    return {"val_scenes": val_scenes, "agents": agents, "steps": steps,
+            "ego_reaction": EGO_REACTION if ego_reaction is None else float(ego_reaction), "rows": rows}
 
 
 def markdown(report: dict) -> str:
@@ -138,6 +175,10 @@ def main(argv=None) -> int:
     p.add_argument("--val-scenes", type=int, default=40)
     p.add_argument("--agents", type=int, default=16, help="nearest GT agents the agents planner reads")
     p.add_argument("--steps", type=int, default=4000, help="minibatches of 256 per planner")
+    p.add_argument("--planners", default="blind,agents",
+                   help=f"comma list of {', '.join(PLANNERS)} (lead: blind + the GT lead box in the ego's lane)")
+    p.add_argument("--ego-reaction", type=float, default=None,
+                   help="the ego driver's reaction time in s (default: the world's, prismad.data.world.EGO_REACTION)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="write the report here")
     p.add_argument("--no-progress", action="store_true")
@@ -148,8 +189,15 @@ def main(argv=None) -> int:
         p.error(f"--train-scenes: expected a comma list of integers, got {args.train_scenes!r}")
     if not sizes or min(sizes) <= 0 or args.val_scenes <= 0 or args.agents <= 0 or args.steps <= 0:
         p.error("--train-scenes, --val-scenes, --agents and --steps must be positive")
+    planners = tuple(x.strip() for x in args.planners.split(",") if x.strip())
+    unknown = [x for x in planners if x not in PLANNERS]
+    if unknown or not planners:
+        p.error(f"--planners: unknown {', '.join(unknown) or '(none given)'}; use a comma list of {', '.join(PLANNERS)}")
+    if args.ego_reaction is not None and not 0.0 <= args.ego_reaction <= MAX_EGO_REACTION:
+        p.error(f"--ego-reaction: {args.ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
     torch.set_num_threads(args.threads)
-    report = run(sizes, args.val_scenes, args.agents, args.steps, progress=not args.no_progress)
+    report = run(sizes, args.val_scenes, args.agents, args.steps, progress=not args.no_progress,
+                 ego_reaction=args.ego_reaction, planners=planners)
     print(markdown(report), end="")
     write_json(args.json, report)
     return 0

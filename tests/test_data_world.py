@@ -328,3 +328,31 @@ def test_hazard_flag_in_targets(hazard_scenes):
     f = next(f for f in range(40) if hazard_for_agent(sc, f))
     t = frame_targets(frame_ground_truth(sc, f))
     assert t["hazard"].dtype == np.bool_ and bool(t["hazard"]) and bool(t["must_slow"])
+
+
+def test_ego_view_is_the_obstacles_of_its_reaction_time_ago_moved_on():
+    from prismad.data.world import World, build_world
+
+    world, _ = build_world(scene_seed("val", 2), ego_reaction=0.5)
+    assert isinstance(world, World) and world.ego_reaction_steps == 5
+    rng = np.random.default_rng(0)
+    seen = [rng.normal(size=(4, 9)) for _ in range(8)]
+    views = [world._ego_view(o) for o in seen]
+    assert all(v is None for v in views[:5])  # no such history yet: the ego sees the present
+    for k in (5, 6, 7):
+        want = seen[k - 5].copy()
+        want[:, 1:3] += 0.5 * want[:, 6:8]  # centre moved on at the velocity of then for 0.5 s
+        np.testing.assert_allclose(views[k], want)
+    assert len(world._seen) == 6  # only what it still needs is kept
+    with pytest.raises(ValueError, match="ego_reaction"):
+        build_world(scene_seed("val", 2), ego_reaction=-0.1)
+
+
+def test_ego_reaction_delays_its_braking_for_an_agent_by_exactly_that_time():
+    # val scene 2: the ego brakes for an agent 2.4 s into the recording (the interaction part
+    # of its IDM deceleration over 1 m/s^2); a driver with 1 s of reaction time does so 1 s later
+    now = simulate_scene(scene_seed("val", 2), ego_reaction=0.0)
+    late = simulate_scene(scene_seed("val", 2), ego_reaction=1.0)
+    onset_now = int(np.flatnonzero(now.ego_interaction > 1.0)[0])
+    onset_late = int(np.flatnonzero(late.ego_interaction > 1.0)[0])
+    assert onset_late - onset_now == 10

@@ -60,3 +60,32 @@ def test_bad_arguments_are_one_line_errors(argv, capsys):
         main(argv)
     assert e.value.code == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_lead_features_take_the_nearest_box_in_the_ego_lane_ahead():
+    from benchmarks.scene_information import lead_features
+
+    boxes = np.zeros((2, 4, 11), np.float32)
+    boxes[0, :, 0] = [30.0, 12.0, -5.0, 6.0]  # ahead far, ahead near, behind, near but beside
+    boxes[0, :, 1] = [0.5, -1.0, 0.0, 3.0]
+    boxes[0, :, 8] = [10.0, 4.0, 9.0, 9.0]
+    labels = np.array([[0, 0, 0, 0], [0, -1, -1, -1]])
+    boxes[1, 0, 0] = -3.0  # the second frame: only a box behind
+    f = lead_features({"gt_boxes": boxes, "gt_labels": labels})
+    np.testing.assert_allclose(f[0], [0.4, 0.4, 0.0, 1.0], rtol=1e-6)
+    np.testing.assert_array_equal(f[1], np.zeros(4))
+
+
+def test_planners_and_ego_reaction_reach_the_run():
+    report = run([1], val_scenes=1, agents=4, steps=5, ego_reaction=1.0, planners=("blind", "lead"))
+    assert report["ego_reaction"] == 1.0
+    assert [r["planner"] for r in report["rows"]] == ["blind", "lead"]
+
+
+@pytest.mark.parametrize("argv", [["--planners", "blind,nope"], ["--ego-reaction", "-1"]])
+def test_bad_planner_or_reaction_is_a_one_line_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and argv[0] in err

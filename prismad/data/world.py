@@ -67,6 +67,8 @@ EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.6
 EGO_CENTER_OFFSET = 0.5  # box centre ahead of the rear axle
 HAZARD_KINDS = ("stop", "step_out", "cut_in", "lane_change", "drift")
 HAZARD_TAIL = 2.0  # s: an agent counts as hazardous this long after its manoeuvre ended
+EGO_REACTION = 0.0  # s: the ego driver's reaction time to other actors (World._ego_view)
+MAX_EGO_REACTION = 3.0
 STEER_MIN_DS = 0.02  # m per 0.1 s step: below, the ego stands still and its steering is held
 
 SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000, "turning": 30_000_000}
@@ -174,7 +176,8 @@ class World:
 
     LOOKAHEAD_N = 25
 
-    def __init__(self, net: Network, agents: list[Agent], t: float = 0.0, a_lat: float = 2.0):
+    def __init__(self, net: Network, agents: list[Agent], t: float = 0.0, a_lat: float = 2.0,
+                 ego_reaction: float = 0.0):
         self.net = net
         self.agents = agents
         self.t = t
@@ -185,6 +188,12 @@ class World:
         self.hazard_agents = [a for a in agents if a.man is not None]
         self.ego_steer = 0.0  # road-wheel angle the ego applied over the last step
         self.ego_prev_row = self._ego_row()  # the ego row at the start of the last step
+        # the ego driver's reaction time (s, whole steps): its IDM sees the other actors as
+        # they were this long ago, moved on at their velocity then (see :meth:`_ego_view`)
+        if not 0.0 <= ego_reaction <= MAX_EGO_REACTION:
+            raise ValueError(f"ego_reaction: {ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
+        self.ego_reaction_steps = int(round(ego_reaction / SIM_DT))
+        self._seen: list[np.ndarray] = []  # the obstacle arrays of the last steps, oldest first
 
     # -- rules ------------------------------------------------------------------------
     def _movement_green(self, a: Agent) -> bool:
@@ -257,10 +266,11 @@ class World:
         self._table, self._table_key, self._table_offs = table, key, offs
         return table
 
-    def _idm_accels(self, obs: np.ndarray) -> dict[int, float]:
-        """IDM accelerations of every moving vehicle, vectorised over vehicles."""
+    def _idm_accels(self, obs: np.ndarray, only: int | None = None) -> dict[int, float]:
+        """IDM accelerations of every moving vehicle (``only``: of that agent index alone, if
+        it moves), vectorised over vehicles."""
         movers = [i for i, a in enumerate(self.agents)
-                  if a.alive and a.kind == "vehicle" and not a.external]
+                  if a.alive and a.kind == "vehicle" and not a.external and (only is None or i == only)]
         if not movers:
             return {}
         table = self._path_table()
@@ -355,6 +365,11 @@ class World:
             self._trigger_hazards()
         obs = self._obstacles()
         accels = self._idm_accels(obs)
+        if self.ego_reaction_steps and not self.ego.external:
+            view = self._ego_view(obs)
+            if view is not None:
+                ego_i = self.agents.index(self.ego)
+                accels.update(self._idm_accels(view, only=ego_i))
         for i, a in enumerate(self.agents):
             if not a.alive or a.external:
                 continue
@@ -384,6 +399,22 @@ class World:
                 a.update_pose()
         self.t += dt
         self._track_ego_steer(before)
+
+    def _ego_view(self, obs: np.ndarray) -> np.ndarray | None:
+        """What the ego driver reacts to now: the obstacles as they were ``ego_reaction_steps``
+        steps ago, each moved on at its velocity of then for that time (a driver anticipates
+        steady motion, as in Treiber's human driver model, but notices a change only after its
+        reaction time: a braking lead, a cut-in, a pedestrian stepping out). Actors that
+        appeared since are not seen yet. The ego's own speed and the traffic rules are current.
+        None until that much history exists (the first steps of burn-in)."""
+        self._seen.append(obs)
+        n = self.ego_reaction_steps
+        if len(self._seen) <= n:
+            return None
+        del self._seen[: len(self._seen) - n - 1]
+        view = self._seen[0].copy()
+        view[:, 1:3] += view[:, 6:8] * (n * SIM_DT)
+        return view
 
     def _ego_row(self) -> tuple:
         e = self.ego
@@ -735,7 +766,8 @@ def _random_rigid(rng) -> np.ndarray:
     return m
 
 
-def build_world(seed: int, force_turn: str | None = None, hazards: bool = True) -> tuple[World, SceneSpec]:
+def build_world(seed: int, force_turn: str | None = None, hazards: bool = True,
+                ego_reaction: float | None = None) -> tuple[World, SceneSpec]:
     """Lay out a scene from ``seed`` and return its world at the start of the burn-in
     (``hazards=False``: without the hazard manoeuvres)."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
@@ -842,7 +874,8 @@ def build_world(seed: int, force_turn: str | None = None, hazards: bool = True) 
     if hazards:  # their own random stream: the scene without them is the same as before
         _hazards(b.agents, net, np.random.default_rng(np.random.SeedSequence([int(seed), 7])), ego,
                  ego_speed, turn if layout == "junction" else None, lane)
-    world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)))
+    world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)),
+                  ego_reaction=EGO_REACTION if ego_reaction is None else ego_reaction)
     spec = SceneSpec(seed=int(seed), layout=layout, ego_turn=turn, n_main=n_main, n_cross=n_cross,
                      ego_speed=ego_speed, density=density)
     return world, spec
@@ -1118,10 +1151,12 @@ class Scene:
         return bool(self.spec.extras.get("turned_in_scene", False))
 
 
-def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = True) -> Scene:
+def simulate_scene(seed: int, force_turn: str | None = None, hazards: bool = True,
+                   ego_reaction: float | None = None) -> Scene:
     """Generate and simulate one scene (deterministic for ``seed``); ``hazards=False``: the
-    traffic without the hazard manoeuvres (closed-loop base scenes)."""
-    world, spec = build_world(seed, force_turn, hazards=hazards)
+    traffic without the hazard manoeuvres (closed-loop base scenes); ``ego_reaction``: the
+    ego driver's reaction time in s (default :data:`EGO_REACTION`)."""
+    world, spec = build_world(seed, force_turn, hazards=hazards, ego_reaction=ego_reaction)
     n_burn = int(round(BURN_IN / SIM_DT))
     for _ in range(n_burn):
         world.step(SIM_DT)
@@ -1202,16 +1237,16 @@ def scene_seed(split: str, index: int) -> int:
     return SPLIT_SEED_BASE[split] + int(index)
 
 
-def load_split_scene(split: str, index: int, hazards: bool = True) -> Scene:
+def load_split_scene(split: str, index: int, hazards: bool = True, ego_reaction: float | None = None) -> Scene:
     """Scene ``index`` of a split. The turning split holds whole scenes whose route turns
     left or right at a junction within the scene: candidate seeds are tried in order until
     one does (deterministic)."""
     if split != "turning":
-        return simulate_scene(scene_seed(split, index), hazards=hazards)
+        return simulate_scene(scene_seed(split, index), hazards=hazards, ego_reaction=ego_reaction)
     for attempt in range(20):
         seed = scene_seed(split, 0) + index * 100 + attempt
         turn = "left" if (index + attempt) % 2 == 0 else "right"
-        scene = simulate_scene(seed, force_turn=turn, hazards=hazards)
+        scene = simulate_scene(seed, force_turn=turn, hazards=hazards, ego_reaction=ego_reaction)
         if scene.ego_turns:
             return scene
     return scene
