@@ -87,3 +87,33 @@ def test_visible_pixels_in_the_targets_and_the_sidecar_of_an_older_cache(ds, cfg
     assert np.array_equal(old.arrays["gt_visible_px"], stored)
     assert (tmp_path / "visible_px.npy").is_file()
     assert np.array_equal(CachedWorldDataset(tmp_path).targets(5)["gt_visible_px"], stored[5])
+
+
+def test_generate_records_the_ego_reaction_and_a_root_keeps_one_world(cfg, tmp_path, capsys):
+    import json
+
+    from prismad.cli import main
+    from prismad.data.dataset import root_ego_reaction
+
+    out = tmp_path / "root" / "128x48" / "val-1"
+    assert main(["data", "generate", "--split", "val", "--num-scenes", "1", "--config", "xs",
+                 "--scene-offset", "2", "--ego-reaction", "1.0", "--out", str(out), "--no-progress"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["ego_reaction"] == 1.0
+    late = CachedWorldDataset(out).all_targets()["gt_ego_future"]
+    # val scene 2: the ego brakes for an agent (scene 0 has no interaction to be late for)
+    now = generate_split("val", 1, tmp_path / "now", cfg.image_height, cfg.image_width, seed_base=2,
+                         progress=False)
+    assert now["ego_reaction"] == 0.0
+    assert not np.array_equal(CachedWorldDataset(tmp_path / "now").all_targets()["gt_ego_future"], late)
+    # a split rendered beside it takes its world; a cache from before the option counts as 0
+    assert root_ego_reaction(out.parent / "test-1") == 1.0
+    assert root_ego_reaction(out) is None
+    old = out.parent / "train-1"
+    old.mkdir()
+    (old / "meta.json").write_text(json.dumps({"version": 3}))
+    with pytest.raises(ValueError, match="different ego reaction times"):
+        root_ego_reaction(out.parent / "test-1")
+    assert main(["data", "generate", "--split", "val", "--num-scenes", "1", "--ego-reaction", "5",
+                 "--out", str(tmp_path / "bad")]) != 0
+    assert "--ego-reaction" in capsys.readouterr().err

@@ -32,6 +32,10 @@ def register(subparsers) -> None:
     g.add_argument("--width", type=int, default=None, help="image width (default: tiny's 256)")
     g.add_argument("--scene-offset", type=int, default=0,
                    help="first scene index of the split to generate (for sharding)")
+    g.add_argument("--ego-reaction", type=float, default=None, metavar="SECONDS",
+                   help="the ego driver's reaction time to other actors (default: the world's, 0): "
+                        "its IDM sees them as they were that long ago (docs/ARCHITECTURE.md, "
+                        "'Ego driver reaction time'); recorded in meta.json")
     g.add_argument("--json", default=None, metavar="PATH", help="write the cache metadata here")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=_generate)
@@ -94,9 +98,13 @@ def _generate(args: argparse.Namespace) -> int:
         raise UserError("--num-scenes is required for this split")
     if args.num_scenes is not None and args.num_scenes < 1:
         raise UserError("--num-scenes must be >= 1")
+    from prismad.data.world import MAX_EGO_REACTION
+
+    if args.ego_reaction is not None and not 0.0 <= args.ego_reaction <= MAX_EGO_REACTION:
+        raise UserError(f"--ego-reaction: {args.ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
     h, w = _size(args)
-    meta = generate_split(args.split, args.num_scenes, args.out, h, w,
-                          seed_base=args.scene_offset, progress=not args.no_progress)
+    meta = generate_split(args.split, args.num_scenes, args.out, h, w, seed_base=args.scene_offset,
+                          progress=not args.no_progress, ego_reaction=args.ego_reaction)
     print(f"wrote {meta['num_scenes']} scenes ({meta['num_scenes'] * meta['frames_per_scene']} frames, "
           f"{h}x{w}) to {args.out}: {meta['bytes_per_scene'] / 1e6:.1f} MB per scene")
     write_json(args.json, meta)

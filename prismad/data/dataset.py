@@ -38,7 +38,7 @@ from prismad.config import BOX_DIM, ModelConfig
 from prismad.errors import replace_atomically
 from prismad.data.groundtruth import frame_ground_truth
 from prismad.data.render import SceneCamera
-from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, load_split_scene
+from prismad.data.world import EGO_REACTION, SCENE_SAMPLES, TURNING_SCENES, load_split_scene
 
 NMAX = 96  # boxes per frame kept (nearest first)
 MMAX = 64  # map polylines per frame kept (nearest first)
@@ -171,8 +171,9 @@ class WorldDataset(_SequenceDataset):
     """
 
     def __init__(self, split: str, num_scenes: int | None, height: int, width: int,
-                 keep_scenes: int = 4, scene_offset: int = 0):
+                 keep_scenes: int = 4, scene_offset: int = 0, ego_reaction: float | None = None):
         self.split = split
+        self.ego_reaction = EGO_REACTION if ego_reaction is None else float(ego_reaction)
         self.num_scenes = split_size(split, num_scenes)
         self.height, self.width = int(height), int(width)
         self.scene_offset = int(scene_offset)
@@ -188,7 +189,7 @@ class WorldDataset(_SequenceDataset):
         if i in self._cache:
             self._cache.move_to_end(i)
             return self._cache[i]
-        scene = load_split_scene(self.split, i + self.scene_offset)
+        scene = load_split_scene(self.split, i + self.scene_offset, ego_reaction=self.ego_reaction)
         cam = SceneCamera(scene, self.height, self.width)
         self._cache[i] = (scene, cam)
         while len(self._cache) > self.keep:
@@ -213,15 +214,19 @@ class WorldDataset(_SequenceDataset):
 # on-disk cache
 
 def generate_split(split: str, num_scenes: int | None, out_dir, height: int, width: int,
-                   seed_base: int | None = None, progress: bool = True) -> dict:
+                   seed_base: int | None = None, progress: bool = True,
+                   ego_reaction: float | None = None) -> dict:
     """Render a split once into ``out_dir``: ``images.npy`` (a uint8 .npy memmap
     [S, 40, 6, H, W, 3]), ``targets.npz`` (every other array, leading dim S * 40) and
     ``meta.json``. ``seed_base`` offsets the scene indices (default 0: scenes 0..S-1 of the
-    split's seed range). Returns the metadata (sizes in bytes included)."""
+    split's seed range); ``ego_reaction``: the ego driver's reaction time (default: the
+    world's, :data:`~prismad.data.world.EGO_REACTION`), recorded in the metadata. Returns the
+    metadata (sizes in bytes included)."""
     num = split_size(split, num_scenes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ds = WorldDataset(split, num, height, width, keep_scenes=1, scene_offset=seed_base or 0)
+    ds = WorldDataset(split, num, height, width, keep_scenes=1, scene_offset=seed_base or 0,
+                      ego_reaction=ego_reaction)
     f = SCENE_SAMPLES
     images = np.lib.format.open_memmap(out / "images.npy", mode="w+", dtype=np.uint8,
                                        shape=(num, f, 6, height, width, 3))
@@ -251,6 +256,7 @@ def generate_split(split: str, num_scenes: int | None, out_dir, height: int, wid
         "height": height,
         "width": width,
         "scene_offset": int(seed_base or 0),
+        "ego_reaction": ds.ego_reaction,
         "nmax": NMAX,
         "mmax": MMAX,
         "turning_scenes": int(sum(turns)),
@@ -401,24 +407,43 @@ def synthetic_cache_dir(root: Path, split: str, num: int, cfg: ModelConfig) -> P
     return root / f"{cfg.image_width}x{cfg.image_height}" / f"{split}-{num}"
 
 
+def root_ego_reaction(d: Path) -> float | None:
+    """The ego driver's reaction time of the caches beside ``d`` (its siblings under the same
+    root and image size), so that a split rendered into a root is of the same world as the
+    others there; None if there are none. Caches from before the option have 0."""
+    values = set()
+    for meta in d.parent.glob("*/meta.json"):
+        if meta.parent != d:
+            values.add(float(json.loads(meta.read_text()).get("ego_reaction", 0.0)))
+    if len(values) > 1:
+        raise ValueError(f"{d.parent}: its caches are of worlds with different ego reaction times "
+                         f"{sorted(values)} s; keep one world per cache root")
+    return values.pop() if values else None
+
+
 def open_synthetic(split: str, cfg: ModelConfig, root: Path | None = None, num_scenes: int | None = None,
                    progress: bool = True) -> CachedWorldDataset:
     """A split of the synthetic world at the config's image size, rendered into its cache under
     ``root`` (default :data:`CACHE_ROOT`) on first use (by rank 0 under ``torchrun``; the others
-    wait) and rendered again when the cache is of an older version."""
+    wait) and rendered again when the cache is of an older version. A split rendered into a
+    root that holds caches already takes their world (:func:`root_ego_reaction`)."""
     if split not in DEFAULT_SCENES:
         raise ValueError(f"unknown split {split!r}: use one of {sorted(DEFAULT_SCENES)}")
     num = num_scenes or DEFAULT_SCENES[split]
     d = synthetic_cache_dir(root or CACHE_ROOT, split, num, cfg)
     import torch.distributed as dist
 
+    def render():
+        generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress,
+                       ego_reaction=root_ego_reaction(d))
+
     distributed = dist.is_available() and dist.is_initialized()
     if (not distributed or dist.get_rank() == 0) and not (d / "meta.json").is_file():
-        generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
+        render()
     if distributed:
         dist.barrier()  # the other ranks wait for rank 0's cache
     try:
         return CachedWorldDataset(d)
     except ValueError:  # an old cache version: rebuild it
-        generate_split(split, num, d, cfg.image_height, cfg.image_width, progress=progress)
+        render()
         return CachedWorldDataset(d)
