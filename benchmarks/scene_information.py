@@ -3,13 +3,19 @@
     python -m benchmarks.scene_information --train-scenes 160,640,1280 \\
         --json benchmarks/results/scene_information.json
 
-Two MLPs, trained the same way on the synthetic world's training scenes and scored on the val
-split (docs/ARCHITECTURE.md §3 L2 and colliding frames, overall and on the ``hazard`` subset):
+MLPs (``--planners``), trained the same way on the synthetic world's training scenes and scored
+on the val split (docs/ARCHITECTURE.md §3 L2 and colliding frames, overall and on the ``hazard``
+subset):
 
 - ``blind``: command + ego status (the served model's inputs without the cameras);
-- ``agents``: the same plus the *true* boxes of the nearest ``--agents`` agents (position,
-  velocity, heading, size, class; a shared per-agent MLP, max-pooled: a set encoder), what a
-  perfect detector and tracker would give the planner.
+- ``lead``: the same plus the GT gap to and velocity of the nearest box ahead in the ego's lane
+  (what the ego's own IDM follows);
+- ``agents``: the blind inputs plus the *true* boxes of the nearest ``--agents`` agents
+  (position, velocity, heading, size, class; a shared per-agent MLP, max-pooled: a set
+  encoder), what a perfect detector and tracker would give the planner.
+
+``--ego-reaction`` simulates a world whose ego driver has that reaction time
+(docs/ARCHITECTURE.md, "Ego driver reaction time"; default the world's, 0).
 
 No image is rendered: the scenes are simulated and their GT read directly
 (``prismad.data.groundtruth.frame_ground_truth``), so the training split can be made many
