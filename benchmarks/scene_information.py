@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from prismad.data.world import MAX_EGO_REACTION
+from prismad.data.world import ego_reaction_seconds
 from prismad.errors import write_json
 from prismad.eval.baselines import fit_minibatch
 from prismad.eval.evaluate import score
@@ -148,8 +148,7 @@ def train_and_score(train: dict, val: dict, agents: bool, k: int, steps: int, se
 def run(train_scenes: list[int], val_scenes: int = 40, agents: int = 16, steps: int = 4000,
         progress: bool = False, ego_reaction: float | None = None,
         planners: tuple[str, ...] = ("blind", "agents")) -> dict:
-    from prismad.data.world import EGO_REACTION
-
+    ego_reaction = ego_reaction_seconds(ego_reaction)
     val = simulate_targets("val", range(val_scenes), progress, ego_reaction)
     full = simulate_targets("train", range(max(train_scenes)), progress, ego_reaction)
     frames = len(full["command"]) // max(train_scenes)
@@ -163,7 +162,7 @@ def run(train_scenes: list[int], val_scenes: int = 40, agents: int = 16, steps: 
             if progress:
                 print(json.dumps(r), file=sys.stderr, flush=True)
     return {"val_scenes": val_scenes, "agents": agents, "steps": steps,
-            "ego_reaction": EGO_REACTION if ego_reaction is None else float(ego_reaction), "rows": rows}
+            "ego_reaction": ego_reaction, "rows": rows}
 
 
 def markdown(report: dict) -> str:
@@ -199,8 +198,10 @@ def main(argv=None) -> int:
     unknown = [x for x in planners if x not in PLANNERS]
     if unknown or not planners:
         p.error(f"--planners: unknown {', '.join(unknown) or '(none given)'}; use a comma list of {', '.join(PLANNERS)}")
-    if args.ego_reaction is not None and not 0.0 <= args.ego_reaction <= MAX_EGO_REACTION:
-        p.error(f"--ego-reaction: {args.ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
+    try:
+        ego_reaction_seconds(args.ego_reaction, "--ego-reaction")
+    except ValueError as exc:
+        p.error(str(exc))
     torch.set_num_threads(args.threads)
     report = run(sizes, args.val_scenes, args.agents, args.steps, progress=not args.no_progress,
                  ego_reaction=args.ego_reaction, planners=planners)

@@ -98,13 +98,15 @@ def _generate(args: argparse.Namespace) -> int:
         raise UserError("--num-scenes is required for this split")
     if args.num_scenes is not None and args.num_scenes < 1:
         raise UserError("--num-scenes must be >= 1")
-    from prismad.data.world import MAX_EGO_REACTION
+    from prismad.data.world import ego_reaction_seconds
 
-    if args.ego_reaction is not None and not 0.0 <= args.ego_reaction <= MAX_EGO_REACTION:
-        raise UserError(f"--ego-reaction: {args.ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
+    try:  # before anything is written
+        ego_reaction = ego_reaction_seconds(args.ego_reaction, "--ego-reaction")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     h, w = _size(args)
     meta = generate_split(args.split, args.num_scenes, args.out, h, w, seed_base=args.scene_offset,
-                          progress=not args.no_progress, ego_reaction=args.ego_reaction)
+                          progress=not args.no_progress, ego_reaction=ego_reaction)
     print(f"wrote {meta['num_scenes']} scenes ({meta['num_scenes'] * meta['frames_per_scene']} frames, "
           f"{h}x{w}) to {args.out}: {meta['bytes_per_scene'] / 1e6:.1f} MB per scene")
     write_json(args.json, meta)

@@ -38,7 +38,7 @@ from prismad.config import BOX_DIM, ModelConfig
 from prismad.errors import replace_atomically
 from prismad.data.groundtruth import frame_ground_truth
 from prismad.data.render import SceneCamera
-from prismad.data.world import EGO_REACTION, SCENE_SAMPLES, TURNING_SCENES, load_split_scene
+from prismad.data.world import SCENE_SAMPLES, TURNING_SCENES, ego_reaction_seconds, load_split_scene
 
 NMAX = 96  # boxes per frame kept (nearest first)
 MMAX = 64  # map polylines per frame kept (nearest first)
@@ -173,7 +173,7 @@ class WorldDataset(_SequenceDataset):
     def __init__(self, split: str, num_scenes: int | None, height: int, width: int,
                  keep_scenes: int = 4, scene_offset: int = 0, ego_reaction: float | None = None):
         self.split = split
-        self.ego_reaction = EGO_REACTION if ego_reaction is None else float(ego_reaction)
+        self.ego_reaction = ego_reaction_seconds(ego_reaction)
         self.num_scenes = split_size(split, num_scenes)
         self.height, self.width = int(height), int(width)
         self.scene_offset = int(scene_offset)

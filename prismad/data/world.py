@@ -165,6 +165,16 @@ class Agent:
         return self.x, self.y
 
 
+def ego_reaction_seconds(value: float | None, name: str = "ego_reaction") -> float:
+    """An ego reaction time checked against 0..:data:`MAX_EGO_REACTION` (``name`` in the
+    error), None meaning the world's default :data:`EGO_REACTION`."""
+    if value is None:
+        return EGO_REACTION
+    if not 0.0 <= value <= MAX_EGO_REACTION:
+        raise ValueError(f"{name}: {value} s is outside 0..{MAX_EGO_REACTION} s")
+    return float(value)
+
+
 def _smooth(u: float) -> tuple[float, float]:
     """Quintic smoothstep on [0, 1] and its derivative (zero slope and curvature at both ends)."""
     u = min(max(u, 0.0), 1.0)
@@ -190,9 +200,7 @@ class World:
         self.ego_prev_row = self._ego_row()  # the ego row at the start of the last step
         # the ego driver's reaction time (s, whole steps): its IDM sees the other actors as
         # they were this long ago, moved on at their velocity then (see :meth:`_ego_view`)
-        if not 0.0 <= ego_reaction <= MAX_EGO_REACTION:
-            raise ValueError(f"ego_reaction: {ego_reaction} s is outside 0..{MAX_EGO_REACTION} s")
-        self.ego_reaction_steps = int(round(ego_reaction / SIM_DT))
+        self.ego_reaction_steps = int(round(ego_reaction_seconds(ego_reaction) / SIM_DT))
         self._seen: list[np.ndarray] = []  # the obstacle arrays of the last steps, oldest first
 
     # -- rules ------------------------------------------------------------------------
@@ -875,7 +883,7 @@ def build_world(seed: int, force_turn: str | None = None, hazards: bool = True,
         _hazards(b.agents, net, np.random.default_rng(np.random.SeedSequence([int(seed), 7])), ego,
                  ego_speed, turn if layout == "junction" else None, lane)
     world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)),
-                  ego_reaction=EGO_REACTION if ego_reaction is None else ego_reaction)
+                  ego_reaction=ego_reaction_seconds(ego_reaction))
     spec = SceneSpec(seed=int(seed), layout=layout, ego_turn=turn, n_main=n_main, n_cross=n_cross,
                      ego_speed=ego_speed, density=density)
     return world, spec
