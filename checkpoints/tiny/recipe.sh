@@ -13,7 +13,8 @@
 #      map mAP 0.25 -> 0.15 on val: docs/ARCHITECTURE.md, "Plan modes of the tiny config"); the head
 #      steps re-fit the plan anchors for one mode on the frozen perception
 #   2-4. perception frozen and cached: base planner 120 epochs in three cosine cycles of 30, 30
-#      and 60 epochs (it also trains the intent tokens' status encoder), three experts 30
+#      and 60 epochs (it also trains the intent tokens' status encoder; the paper-protocol model:
+#      180 epochs, a fourth cycle of 60, see checkpoints/tiny/README.md), three experts 30
 #      epochs, router
 #      5 epochs; for the served model (tiny: causal ego status in the intent tokens) and the
 #      paper-protocol model (configs/tiny_no_ego_status.json: no ego status anywhere), both
@@ -30,15 +31,16 @@ RUNS=${1:-runs/see}
 DATA=${2:-synthetic}
 P=${PRISMAD:-prismad}
 T=${THREADS:-1}
-CYCLES="30 30 60"  # the base planner's cosine cycles (epochs) for the served and paper-protocol models
+CYCLES="30 30 60"  # the base planner's cosine cycles (epochs): the served model
+NOEGO_CYCLES="30 30 60 60"  # the paper-protocol model (a fourth cycle: its val L2 still fell)
 step() {  # step NAME CMD...: run CMD unless NAME is done; mark it done after
   local name=$1; shift
   if [[ -f "$RUNS/done/$name" ]]; then echo "recipe: $name done"; return; fi
   echo "recipe: $name"; "$@"; mkdir -p "$RUNS/done"; touch "$RUNS/done/$name"
 }
 heads() {  # heads CONFIG OUT [CYCLES]: steps 2-4 on step 1's frozen perception
-  # CYCLES: the base planner's epochs per cosine cycle (default "30"; the served and the
-  # paper-protocol models: "30 30 60", each cycle continuing the last one's planner)
+  # CYCLES: the base planner's epochs per cosine cycle (default "30"; the served model
+  # "30 30 60", the paper-protocol model "30 30 60 60"), each cycle continuing the last one's planner
   local cfg=$1 out=$2 cycles=${3:-30} init="$RUNS/stage1" n=0 dir name
   local last; last=$(wc -w <<< "$cycles")
   for epochs in $cycles; do
@@ -60,13 +62,13 @@ step perception $P train --config tiny --plan-modes 6 --data "$DATA" --stage 1 -
   --lr 1e-3 --threads "${PERCEPTION_THREADS:-1}" --resume --json "$RUNS/train_stage1.json"
 if [[ "${PARALLEL:-1}" == 1 ]]; then  # the two variants side by side, one core each
   heads tiny "$RUNS/planner" "$CYCLES" & a=$!
-  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES" & b=$!
+  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$NOEGO_CYCLES" & b=$!
   # wait for both (a failed variant does not orphan the other), then fail if either did
   ok=1; wait $a || ok=0; wait $b || ok=0
   if [[ $ok == 0 ]]; then echo "recipe: a variant's head steps failed (see above); run again to resume"; exit 1; fi
 else
   heads tiny "$RUNS/planner" "$CYCLES"
-  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$CYCLES"
+  heads configs/tiny_no_ego_status.json "$RUNS/noego" "$NOEGO_CYCLES"
 fi
 if [[ "${DIFFUSION:-1}" == 1 ]]; then heads configs/tiny_diffusion.json "$RUNS/diffusion"; fi
 if [[ "${CONTROLS:-1}" == 0 ]]; then echo "recipe: controls skipped (CONTROLS=0)"; exit 0; fi
