@@ -52,7 +52,7 @@ def test_recipe_schedule_of_each_variant(tmp_path):
     def stage1_cycles(cfg: str) -> list[tuple[str, str, str]]:
         return [(_opt(c, "--init"), _opt(c, "--epochs"), _opt(c, "--out")) for c in calls
                 if _opt(c, "--config") == cfg and _opt(c, "--stage") == "1" and "--freeze-perception" in c
-                and _opt(c, "--out") not in (f"{runs}/single150",)]
+                and _opt(c, "--out") != f"{runs}/single150"]
 
     served, noego = f"{runs}/planner", f"{runs}/noego"
     # the served model: three cycles, each continuing the last, the last one writes OUT/stage1

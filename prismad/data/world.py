@@ -45,6 +45,7 @@ future. :class:`World` is also the stepping engine of closed loop (:mod:`prismad
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,7 +188,7 @@ class World:
     LOOKAHEAD_N = 25
 
     def __init__(self, net: Network, agents: list[Agent], t: float = 0.0, a_lat: float = 2.0,
-                 ego_reaction: float = 0.0):
+                 ego_reaction: float | None = None):
         self.net = net
         self.agents = agents
         self.t = t
@@ -201,7 +202,8 @@ class World:
         # the ego driver's reaction time (s, whole steps): its IDM sees the other actors as
         # they were this long ago, moved on at their velocity then (see :meth:`_ego_view`)
         self.ego_reaction_steps = int(round(ego_reaction_seconds(ego_reaction) / SIM_DT))
-        self._seen: list[np.ndarray] = []  # the obstacle arrays of the last steps, oldest first
+        # the obstacle arrays of the last steps, oldest first: the view's and the ones after it
+        self._seen: deque[np.ndarray] = deque(maxlen=self.ego_reaction_steps + 1)
 
     # -- rules ------------------------------------------------------------------------
     def _movement_green(self, a: Agent) -> bool:
@@ -419,7 +421,6 @@ class World:
         n = self.ego_reaction_steps
         if len(self._seen) <= n:
             return None
-        del self._seen[: len(self._seen) - n - 1]
         view = self._seen[0].copy()
         view[:, 1:3] += view[:, 6:8] * (n * SIM_DT)
         return view
@@ -882,8 +883,7 @@ def build_world(seed: int, force_turn: str | None = None, hazards: bool = True,
     if hazards:  # their own random stream: the scene without them is the same as before
         _hazards(b.agents, net, np.random.default_rng(np.random.SeedSequence([int(seed), 7])), ego,
                  ego_speed, turn if layout == "junction" else None, lane)
-    world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)),
-                  ego_reaction=ego_reaction_seconds(ego_reaction))
+    world = World(net, b.agents, t=-BURN_IN, a_lat=float(rng.uniform(1.6, 2.4)), ego_reaction=ego_reaction)
     spec = SceneSpec(seed=int(seed), layout=layout, ego_turn=turn, n_main=n_main, n_cross=n_cross,
                      ego_speed=ego_speed, density=density)
     return world, spec
